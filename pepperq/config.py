@@ -1,0 +1,203 @@
+"""Configuration: one frozen dataclass per component, loaded from TOML at the edge.
+
+Library code receives these objects; it never reads environment variables or files for its settings.
+Unknown keys and out-of-range values are refused with a message naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, TypeVar
+
+__all__ = [
+    "ConfigError",
+    "TrackerConfig",
+    "DetectorConfig",
+    "LabourConfig",
+    "FarmConfig",
+    "from_mapping",
+    "load_farm_config",
+]
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A configuration value or file is invalid; the message names the source and the key."""
+
+
+def _check_range(source: str, key: str, value: float, lo: float | None, hi: float | None) -> None:
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ConfigError(f"{source}: {key} = {value!r} is out of range [{lo}, {hi}]")
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """The paper's tracking-via-detection parameters (Methods -> Tracking via Detection).
+
+    Defaults are the paper's tuned values (Results -> Experiment II).
+    """
+
+    #: Stage 1: a track takes a detection when their IoU is above this (paper: gamma_dt = 0.3).
+    min_match_iou: float = 0.3
+    #: Stage 2: an unmatched detection is dropped if its IoU with an active track exceeds this (gamma_merge = 0.4).
+    merge_iou: float = 0.4
+    #: Stage 2: ... or if Area(T & D) / Area(D) exceeds this for an active track (gamma_bndry = 0.5).
+    boundary_containment: float = 0.5
+    #: Fraction of the frame width on the side fruit enter where new tracks are not started (Z_start = 0.2).
+    start_zone_frac: float = 0.2
+    #: Fraction of the frame width before the leaving edge where detections and tracks are removed (Z_stop = 0.15).
+    stop_zone_frac: float = 0.15
+    #: A track not matched for this many frames becomes inactive (paper: three frames).
+    max_unseen_frames: int = 3
+    #: Detections below this fruit score are ignored by the tracker.
+    min_score: float = 0.5
+    #: Predict track positions from the image shift between frames before association (beyond the paper).
+    motion_compensation: bool = False
+    #: Quality fusion over a track: "majority" (paper) or "mean_probs".
+    quality_fusion: str = "majority"
+
+    def __post_init__(self) -> None:
+        src = "TrackerConfig"
+        for key in ("min_match_iou", "merge_iou", "boundary_containment", "min_score"):
+            _check_range(src, key, getattr(self, key), 0.0, 1.0)
+        _check_range(src, "start_zone_frac", self.start_zone_frac, 0.0, 0.5)
+        _check_range(src, "stop_zone_frac", self.stop_zone_frac, 0.0, 0.5)
+        _check_range(src, "max_unseen_frames", self.max_unseen_frames, 1, 1000)
+        if self.quality_fusion not in ("majority", "mean_probs"):
+            raise ConfigError(f"{src}: quality_fusion must be 'majority' or 'mean_probs', got {self.quality_fusion!r}")
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """How a detector is built and run; saved beside its weights."""
+
+    #: "parallel" (fruit/background + a parallel quality layer) or "multiclass" (one class per quality).
+    variant: str = "parallel"
+    #: Ordered quality class names; the crop's own, e.g. ("ripe", "unripe") for tomato.
+    qualities: tuple[str, ...] = ("green", "mixed", "red")
+    #: Shorter image side fed to the network, px.
+    min_size: int = 320
+    #: Longer image side cap, px.
+    max_size: int = 427
+    #: Detections below this score are dropped at inference.
+    score_threshold: float = 0.05
+    #: Maximum detections per image.
+    detections_per_img: int = 100
+    #: Backbone name, see pepperq.detect.models.
+    backbone: str = "mobilenet_v3_small_fpn"
+
+    def __post_init__(self) -> None:
+        src = "DetectorConfig"
+        object.__setattr__(self, "qualities", tuple(self.qualities))
+        if self.variant not in ("parallel", "multiclass"):
+            raise ConfigError(f"{src}: variant must be 'parallel' or 'multiclass', got {self.variant!r}")
+        _check_range(src, "min_size", self.min_size, 32, 4096)
+        _check_range(src, "max_size", self.max_size, self.min_size, 8192)
+        _check_range(src, "score_threshold", self.score_threshold, 0.0, 1.0)
+        _check_range(src, "detections_per_img", self.detections_per_img, 1, 10000)
+
+
+@dataclass(frozen=True)
+class LabourConfig:
+    """Labour-planning parameters printed on the report."""
+
+    picking_rate_fruit_per_worker_hour: float = 250.0
+    mean_fruit_mass_kg: float = 0.2
+    shift_hours: float = 8.0
+    #: Days until a mixed fruit is harvest-ready (red), and a green one.
+    days_mixed_to_red: float = 4.0
+    days_green_to_red: float = 14.0
+
+    def __post_init__(self) -> None:
+        src = "LabourConfig"
+        _check_range(src, "picking_rate_fruit_per_worker_hour", self.picking_rate_fruit_per_worker_hour, 1e-6, None)
+        _check_range(src, "mean_fruit_mass_kg", self.mean_fruit_mass_kg, 1e-6, 10.0)
+        _check_range(src, "shift_hours", self.shift_hours, 0.1, 24.0)
+        _check_range(src, "days_mixed_to_red", self.days_mixed_to_red, 0.0, 365.0)
+        _check_range(src, "days_green_to_red", self.days_green_to_red, 0.0, 365.0)
+
+
+@dataclass(frozen=True)
+class FarmConfig:
+    """A farm's whole configuration (one TOML file)."""
+
+    name: str = "demo-farm"
+    timezone: str = "Australia/Brisbane"
+    row_length_m: float = 50.0
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    labour: LabourConfig = field(default_factory=LabourConfig)
+
+
+def from_mapping(cls: type[T], data: Mapping[str, Any], source: str = "config") -> T:
+    """Build dataclass ``cls`` from ``data``, refusing unknown keys and wrong types.
+
+    Nested dataclass fields are built recursively from nested tables.
+
+    Raises:
+        ConfigError: an unknown key, a value of the wrong type, or a value out of range.
+    """
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{source}: expected a table, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"{source}: unknown key(s) {unknown}; expected some of {sorted(fields)}")
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        hint = hints[key]
+        where = f"{source}.{key}"
+        if dataclasses.is_dataclass(hint):
+            kwargs[key] = from_mapping(hint, value, where)
+            continue
+        origin = typing.get_origin(hint)
+        if origin is tuple:
+            if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+                raise ConfigError(f"{where}: expected a list of strings, got {value!r}")
+            kwargs[key] = tuple(value)
+        elif hint is bool:
+            if not isinstance(value, bool):
+                raise ConfigError(f"{where}: expected true/false, got {value!r}")
+            kwargs[key] = value
+        elif hint is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(f"{where}: expected an integer, got {value!r}")
+            kwargs[key] = value
+        elif hint is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"{where}: expected a number, got {value!r}")
+            kwargs[key] = float(value)
+        elif hint is str:
+            if not isinstance(value, str):
+                raise ConfigError(f"{where}: expected a string, got {value!r}")
+            kwargs[key] = value
+        else:
+            kwargs[key] = value
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def load_farm_config(path: str | Path | None) -> FarmConfig:
+    """Load a farm TOML file; ``None`` gives the defaults.
+
+    Raises:
+        ConfigError: the file is missing, is not TOML, or holds unknown keys or bad values.
+    """
+    if path is None:
+        return FarmConfig()
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: config file not found") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    return from_mapping(FarmConfig, data, str(p))

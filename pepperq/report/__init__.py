@@ -1,0 +1,1 @@
+"""pepperq.report."""
