@@ -19,7 +19,6 @@ STAGE_MODULES = (
     "pepperq.track.cli",
     "pepperq.store.cli",
     "pepperq.report.cli",
-    "pepperq.demo",
 )
 
 

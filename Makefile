@@ -1,0 +1,51 @@
+# pepperq — the two commands that matter: `make demo` and `make test`. Both set up everything from a bare
+# machine with Python 3.11 and the package registries.
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+export PREFECT_SERVER_ANALYTICS_ENABLED := false
+export PREFECT_LOGGING_LEVEL ?= WARNING
+
+.PHONY: install demo test test-fast bench browser clean help
+
+help:
+	@echo "make demo   - simulate a small farm for a few nights and run the nightly flow on it"
+	@echo "make test   - run the test suite"
+	@echo "make bench  - run the benchmarks (results in benchmarks/results/)"
+
+$(PY):
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) (Python 3.11) on PATH, or run: make PYTHON=/path/to/python3.11"; exit 1; }
+	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): pyproject.toml | $(PY)
+	$(PY) -m pip install --upgrade pip >/dev/null
+	$(PY) -m pip install -e '.[test,mot,scale]'
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+# Headless Chromium for the report rendering tests (Debian package; the tests skip only where apt is absent).
+browser:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  if command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
+	      || echo "warning: could not install chromium; browser tests will be skipped"; \
+	  else echo "note: chromium not installed and cannot apt-get; browser tests will be skipped"; fi; }
+
+demo: $(STAMP)
+	PREFECT_HOME=$${PREFECT_HOME:-$(CURDIR)/work/prefect-home} $(PY) -m flows.demo
+
+test: $(STAMP) browser
+	PREFECT_HOME=$$(mktemp -d) $(PY) -m pytest -q --timeout=900
+
+test-fast: $(STAMP)
+	PREFECT_HOME=$$(mktemp -d) $(PY) -m pytest -q -m "not slow" -x
+
+bench: $(STAMP)
+	@mkdir -p benchmarks/results
+	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+	@echo "results in benchmarks/results/"
+
+clean:
+	rm -rf work .pytest_cache

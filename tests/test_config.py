@@ -1,0 +1,42 @@
+import pytest
+
+from pepperq.config import ConfigError, FarmConfig, TrackerConfig, load_farm_config
+
+
+def test_defaults_are_the_papers():
+    t = TrackerConfig()
+    assert (t.min_match_iou, t.merge_iou, t.boundary_containment) == (0.3, 0.4, 0.5)
+    assert (t.start_zone_frac, t.stop_zone_frac, t.max_unseen_frames) == (0.2, 0.15, 3)
+
+
+def test_load_farm_config(tmp_path):
+    p = tmp_path / "farm.toml"
+    p.write_text('name = "giru"\n[tracker]\nmin_match_iou = 0.25\n[detector]\nqualities = ["ripe", "unripe"]\n')
+    cfg = load_farm_config(p)
+    assert cfg.name == "giru" and cfg.tracker.min_match_iou == 0.25 and cfg.detector.qualities == ("ripe", "unripe")
+    assert load_farm_config(None) == FarmConfig()
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[tracker]\nmin_match_iuo = 0.3\n", "unknown key(s) ['min_match_iuo']"),
+        ("[tracker]\nmerge_iou = 1.5\n", "merge_iou = 1.5 is out of range"),
+        ("[tracker]\nmax_unseen_frames = 2.5\n", "expected an integer"),
+        ("[labour]\nshift_hours = 0\n", "shift_hours = 0.0 is out of range"),
+        ("colour = 'red'\n", "unknown key(s) ['colour']"),
+        ("[tracker\n", "not valid TOML"),
+    ],
+    ids=["typo-key", "range", "type", "labour-range", "top-unknown", "syntax"],
+)
+def test_bad_config_names_file_and_key(tmp_path, text, message):
+    p = tmp_path / "farm.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_farm_config(p)
+    assert str(p) in str(info.value) and message in str(info.value)
+
+
+def test_missing_config_file(tmp_path):
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_farm_config(tmp_path / "nope.toml")
