@@ -60,6 +60,25 @@ class TrackerConfig:
     motion_compensation: bool = False
     #: Quality fusion over a track: "majority" (paper) or "mean_probs".
     quality_fusion: str = "majority"
+    #: Tracks matched in fewer frames than this are dropped at the end of the run as spurious
+    #: (beyond the paper, which keeps every track: 1).
+    min_track_detections: int = 1
+    #: Which tracks count as fruit of the sub-region. "centre_line": a track whose box centre crosses
+    #: the vertical line at count_line_frac of the width during the run (extrapolated at the track's
+    #: velocity when the crossing itself was not seen), so contiguous sub-regions of a row never count a
+    #: fruit twice (the simulator's ground-truth rule). "all_tracks": every track (the paper, whose
+    #: runs were counted on their own).
+    count_rule: str = "centre_line"
+    #: Position of the counting line as a fraction of the image width.
+    count_line_frac: float = 0.5
+    #: Offline re-linking after the run (beyond the paper): join a track that ended to one that
+    #: started at most this many frames later near its predicted position; 0 disables it (paper).
+    relink_max_gap_frames: int = 0
+    #: Re-linking: how far the new track's first box may lie from where the ended track was heading,
+    #: in box sizes (plus 15 % of the distance travelled in the gap, for the velocity's error).
+    relink_max_distance: float = 1.0
+    #: Re-linking: the two boxes' areas may differ by at most this factor.
+    relink_max_area_ratio: float = 2.0
 
     def __post_init__(self) -> None:
         src = "TrackerConfig"
@@ -68,6 +87,13 @@ class TrackerConfig:
         _check_range(src, "start_zone_frac", self.start_zone_frac, 0.0, 0.5)
         _check_range(src, "stop_zone_frac", self.stop_zone_frac, 0.0, 0.5)
         _check_range(src, "max_unseen_frames", self.max_unseen_frames, 1, 1000)
+        _check_range(src, "min_track_detections", self.min_track_detections, 1, 10000)
+        _check_range(src, "relink_max_gap_frames", self.relink_max_gap_frames, 0, 10000)
+        _check_range(src, "relink_max_distance", self.relink_max_distance, 0.0, 100.0)
+        _check_range(src, "relink_max_area_ratio", self.relink_max_area_ratio, 1.0, 100.0)
+        _check_range(src, "count_line_frac", self.count_line_frac, 0.0, 1.0)
+        if self.count_rule not in ("centre_line", "all_tracks"):
+            raise ConfigError(f"{src}: count_rule must be 'centre_line' or 'all_tracks', got {self.count_rule!r}")
         if self.quality_fusion not in ("majority", "mean_probs"):
             raise ConfigError(f"{src}: quality_fusion must be 'majority' or 'mean_probs', got {self.quality_fusion!r}")
 
@@ -112,9 +138,33 @@ class LabourConfig:
     #: Days until a mixed fruit is harvest-ready (red), and a green one.
     days_mixed_to_red: float = 4.0
     days_green_to_red: float = 14.0
+    #: The harvest-ready quality class; "" means the last (ripest) class of the crop.
+    harvest_ready_quality: str = ""
+    #: Days from turning into a class until harvest-ready, for crops whose classes are not
+    #: green/mixed/red (e.g. ``days_to_ready = {unripe = 6}``); overrides the two keys above for those names.
+    days_to_ready: Mapping[str, float] = field(default_factory=dict, hash=False)
+    #: Days ahead the labour report forecasts harvest-ready fruit.
+    forecast_days: int = 7
+    #: Weight of the configured ripening times against the ripening seen between nights, in fruit-days
+    #: of observation (0: use only what was seen; large: use only the configured times).
+    ripening_prior_fruit_days: float = 50.0
+    #: Fruit on consecutive nights are taken to be the same fruit when this close along the row, metres.
+    ripening_match_tolerance_m: float = 0.05
 
     def __post_init__(self) -> None:
         src = "LabourConfig"
+        if not isinstance(self.days_to_ready, Mapping):
+            raise ConfigError(f"{src}: days_to_ready must be a table of quality = days, got {self.days_to_ready!r}")
+        days = {}
+        for name, value in self.days_to_ready.items():
+            if not isinstance(name, str) or isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"{src}: days_to_ready.{name} must be a number of days, got {value!r}")
+            _check_range(src, f"days_to_ready.{name}", float(value), 0.0, 365.0)
+            days[name] = float(value)
+        object.__setattr__(self, "days_to_ready", days)
+        _check_range(src, "forecast_days", self.forecast_days, 1, 60)
+        _check_range(src, "ripening_prior_fruit_days", self.ripening_prior_fruit_days, 0.0, 1e9)
+        _check_range(src, "ripening_match_tolerance_m", self.ripening_match_tolerance_m, 1e-6, 10.0)
         _check_range(src, "picking_rate_fruit_per_worker_hour", self.picking_rate_fruit_per_worker_hour, 1e-6, None)
         _check_range(src, "mean_fruit_mass_kg", self.mean_fruit_mass_kg, 1e-6, 10.0)
         _check_range(src, "shift_hours", self.shift_hours, 0.1, 24.0)

@@ -1,1 +1,21 @@
-"""pepperq.detect."""
+"""pepperq.detect: Parallel-FRCNN / MultiClass-FRCNN (torchvision), COCO import, training, inference.
+
+``load_detector`` and the torch-based parts are imported lazily, so that using the ground-truth
+oracle (``pepperq.detect.oracle``) does not import torch.
+"""
+
+from __future__ import annotations
+
+__all__ = ["load_detector", "TorchDetector", "GroundTruthDetector", "OracleNoise", "DEFAULT_MODEL_PATH"]
+
+
+def __getattr__(name: str):
+    if name in ("load_detector", "TorchDetector", "DEFAULT_MODEL_PATH"):
+        from pepperq.detect import inference
+
+        return getattr(inference, name)
+    if name in ("GroundTruthDetector", "OracleNoise"):
+        from pepperq.detect import oracle
+
+        return getattr(oracle, name)
+    raise AttributeError(f"module 'pepperq.detect' has no attribute {name!r}")

@@ -1,1 +1,16 @@
-"""pepperq.store."""
+"""pepperq.store: the track store (Parquet source of truth + DuckDB views from ``sql/*.sql``).
+
+Public API::
+
+    from pepperq.store import TrackStore
+    store = TrackStore("store/")
+    with store.open_slice(date, row, sub_region, run_id) as w:   # atomic per (date, row, sub-region)
+        w.write_detections(batch); w.write_table("tracks", t); w.write_table("counts", c); w.write_table("runs", r)
+    store.refresh_views()
+    store.query("SELECT row, sum(count) FROM counts WHERE date = ? GROUP BY row", ["2026-12-01"])
+"""
+
+from pepperq.store.schema import SCHEMA_VERSION
+from pepperq.store.track_store import SliceKey, SliceWriter, StoreError, TrackStore, new_run_id
+
+__all__ = ["SCHEMA_VERSION", "SliceKey", "SliceWriter", "StoreError", "TrackStore", "new_run_id"]

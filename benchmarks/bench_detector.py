@@ -1,0 +1,136 @@
+"""Detector throughput at 640x480: the shipped model vs torchvision's fasterrcnn_mobilenet_v3_large_320_fpn.
+
+Each (model, threads, batch) case runs in its own subprocess so peak memory (ru_maxrss) is per case.
+Writes benchmarks/results/detector.json. Usage:
+
+    .venv/bin/python benchmarks/bench_detector.py [--model M.safetensors] [--iters 30] [--threads 1 2]
+
+The torchvision baseline is untrained (weights=None): it returns up to 100 low-score boxes per frame,
+so its post-processing does the most work it can; the shipped model is trained.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "benchmarks" / "results" / "detector.json"
+
+
+def _frames(n: int):
+    """Realistic frames: simulator images if present, else a noisy synthetic scene."""
+    import cv2
+    import numpy as np
+
+    folder = Path("/work/train/sim/coco_eval_dense/images")
+    files = sorted(folder.glob("*.jpg"))[:n] if folder.is_dir() else []
+    imgs = [cv2.imread(str(f)) for f in files]
+    imgs = [i for i in imgs if i is not None and i.shape == (480, 640, 3)]
+    rng = np.random.default_rng(0)
+    while len(imgs) < n:
+        img = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+        imgs.append(cv2.GaussianBlur(img, (0, 0), 3))
+    return imgs
+
+
+def _child(kind: str, model_path: str | None, threads: int, batch: int, iters: int) -> dict:
+    import numpy as np
+    import torch
+
+    torch.set_flush_denormal(True)
+    torch.set_num_threads(threads)
+    frames = _frames(max(8, batch))
+    if kind == "pepperq":
+        from pepperq.detect.inference import load_detector
+
+        det = load_detector(model_path)
+        run = lambda imgs: det.detect_batch(imgs, list(range(len(imgs))))  # noqa: E731
+        name = f"pepperq {det.name} ({det.config.variant}, {det.config.backbone}, {det.config.min_size}px)"
+        params = sum(p.numel() for p in det.model.parameters())
+    else:
+        from torchvision.models.detection import fasterrcnn_mobilenet_v3_large_320_fpn
+
+        model = fasterrcnn_mobilenet_v3_large_320_fpn(weights=None, weights_backbone=None).eval()
+        model = model.to(memory_format=torch.channels_last)
+
+        def run(imgs):
+            ts = [torch.from_numpy(np.ascontiguousarray(i[:, :, ::-1])).permute(2, 0, 1).float().div_(255) for i in imgs]
+            with torch.inference_mode():
+                return model(ts)
+
+        name = "torchvision fasterrcnn_mobilenet_v3_large_320_fpn (weights=None)"
+        params = sum(p.numel() for p in model.parameters())
+    for k in range(3):
+        run([frames[(k + j) % len(frames)] for j in range(batch)])
+    t0 = time.perf_counter()
+    n = 0
+    for k in range(iters):
+        run([frames[(k * batch + j) % len(frames)] for j in range(batch)])
+        n += batch
+    dt = time.perf_counter() - t0
+    return {"model": name, "threads": threads, "batch": batch, "frames": n, "fps": n / dt,
+            "ms_per_frame": 1000 * dt / n, "params_m": params / 1e6,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model", default=None, help="pepperq model (default: the shipped one)")
+    ap.add_argument("--iters", type=int, default=30)
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 2, 4])
+    ap.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        kind, model, threads, batch, iters = args.child
+        print(json.dumps(_child(kind, None if model == "-" else model, int(threads), int(batch), int(iters))))
+        return 0
+    cases = []
+    for kind in ("pepperq", "torchvision"):
+        for threads in args.threads:
+            for batch in args.batches:
+                iters = max(3, args.iters // batch) if kind == "pepperq" else max(3, args.iters // (2 * batch))
+                cmd = [sys.executable, __file__, "--child", kind, args.model or "-", str(threads), str(batch), str(iters)]
+                res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+                if res.returncode != 0:
+                    print(res.stderr, file=sys.stderr)
+                    return 1
+                case = json.loads(res.stdout.strip().splitlines()[-1])
+                cases.append(case)
+                print(f"{case['model'][:60]:60s} threads={threads} batch={batch}: {case['fps']:.1f} fps, "
+                      f"peak RSS {case['peak_rss_mb']:.0f} MB")
+    summary = {}
+    for kind in ("pepperq", "torchvision"):
+        mine = [c for c in cases if c["model"].startswith(kind)]
+        b1 = max((c for c in mine if c["batch"] == 1), key=lambda c: c["fps"])
+        best = max(mine, key=lambda c: c["fps"])
+        summary[kind] = {"model": b1["model"], "fps_batch1": round(b1["fps"], 2), "threads_batch1": b1["threads"],
+                         "fps_best": round(best["fps"], 2), "best_batch": best["batch"], "best_threads": best["threads"],
+                         "peak_rss_mb": round(max(c["peak_rss_mb"] for c in mine), 1)}
+    doc = {
+        "benchmark": "detector throughput, 640x480 BGR frames, CPU",
+        "command": "python benchmarks/bench_detector.py " + " ".join(sys.argv[1:]),
+        "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+                    "load_avg_1m_at_start": os.getloadavg()[0]},
+        "target_fps": 15.0,
+        "summary": summary,
+        "cases": cases,
+    }
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    OUT.write_text(json.dumps(doc, indent=2))
+    print(json.dumps(summary, indent=2))
+    print(f"-> {OUT}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

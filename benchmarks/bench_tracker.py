@@ -1,0 +1,97 @@
+"""Tracker speed: the paper's tracker vs the `trackers` package (ByteTrack, SORT, OC-SORT), same detections.
+
+Synthetic boxes sliding across a 640x480 frame, ~30 detections per frame, with misses and jitter.
+Each tracker runs the whole sequence `--repeats` times; the best run is reported (per-frame time).
+The baselines get pre-built `supervision.Detections` (their native input), so conversion is not
+charged to them; the paper tracker's time includes `finish()` (building the Track objects).
+
+    .venv/bin/python benchmarks/bench_tracker.py            # writes benchmarks/results/tracker.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--frames", type=int, default=600)
+    parser.add_argument("--per-frame", type=int, default=30, help="target detections per frame")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "tracker.json")
+    args = parser.parse_args()
+
+    import supervision as sv
+    from trackers import ByteTrackTracker, OCSORTTracker, SORTTracker
+
+    from pepperq.config import TrackerConfig
+    from pepperq.track import PaperTracker
+    from pepperq.track.synthetic import synthetic_sequence
+
+    speed = 8.0
+    strip = args.frames * speed + 640
+    num_fruit = int(round(args.per_frame * strip / 640 * 1.12))  # ~12 % of boxes are cut by the edges / missed
+    seq = synthetic_sequence(num_frames=args.frames, num_fruit=num_fruit, speed_px=speed, box_size_px=(30, 50),
+                             miss_prob=0.05, jitter_px=1.0, seed=0)
+    dets = seq.detections
+    mean_n = float(np.mean([len(d) for d in dets]))
+    sv_dets = [sv.Detections(xyxy=d.xyxy.copy(), confidence=d.scores.copy()) for d in dets]
+
+    def run_paper(cfg: TrackerConfig):
+        t = PaperTracker(cfg, frame_size=(640, 480))
+        for d in dets:
+            t.update(d)
+        return len(t.finish())
+
+    def run_baseline(cls):
+        t = cls(frame_rate=15.0)
+        for d in sv_dets:
+            t.update(d)
+        return None
+
+    candidates = {
+        "paper": lambda: run_paper(TrackerConfig()),
+        "paper+motion": lambda: run_paper(TrackerConfig(motion_compensation=True)),
+        "paper+motion+relink": lambda: run_paper(TrackerConfig(motion_compensation=True, relink_max_gap_frames=60)),
+        "bytetrack": lambda: run_baseline(ByteTrackTracker),
+        "sort": lambda: run_baseline(SORTTracker),
+        "ocsort": lambda: run_baseline(OCSORTTracker),
+    }
+    results = {}
+    warnings.simplefilter("ignore")
+    for name, fn in candidates.items():
+        best = float("inf")
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - t0)
+        results[name] = {"seconds": best, "us_per_frame": 1e6 * best / args.frames}
+        print(f"{name:<22}{results[name]['us_per_frame']:>10.1f} us/frame")
+    speedup = results["bytetrack"]["seconds"] / results["paper"]["seconds"]
+    print(f"paper tracker is {speedup:.1f}x faster than trackers' ByteTrack ({mean_n:.1f} detections/frame)")
+    doc = {
+        "benchmark": "tracker",
+        "frames": args.frames,
+        "mean_detections_per_frame": mean_n,
+        "repeats": args.repeats,
+        "results": results,
+        "speedup_vs_bytetrack": speedup,
+        "speedup_vs_bytetrack_with_motion": results["bytetrack"]["seconds"] / results["paper+motion"]["seconds"],
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "note": "best of repeats; baselines fed pre-built supervision.Detections; shared 2-core machine",
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(doc, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,239 @@
+"""``pepperq train``, ``pepperq evaluate`` and ``pepperq detect``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+_IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+_VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm"}
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("train", help="train a Parallel- or MultiClass-FRCNN on a COCO detection export")
+    p.add_argument("--coco", required=True, help="COCO detection json (CVAT, Roboflow, Label Studio export)")
+    p.add_argument("--images", required=True, help="folder the json's file_names are relative to")
+    p.add_argument("--out", required=True, help="run directory (checkpoints, history, model.safetensors)")
+    p.add_argument("--variant", choices=("parallel", "multiclass"), default="parallel")
+    p.add_argument("--qualities", default="green,mixed,red", help="ordered quality class names, comma-separated")
+    p.add_argument("--category-map", default="", help="category=quality pairs, e.g. ripe=red,unripe=green")
+    p.add_argument("--backbone", default="convnet_fpn", help="see pepperq.detect.models.BACKBONES")
+    p.add_argument("--min-size", type=int, default=384, help="network input shorter side, px")
+    p.add_argument("--max-size", type=int, default=512, help="network input longer side cap, px")
+    p.add_argument("--epochs", type=int, default=16)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--warmup-iters", type=int, default=150)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--val-fraction", type=float, default=0.1, help="fraction of images held out for validation")
+    p.add_argument("--crop", type=int, default=256,
+                   help="train on random CROP px squares at network scale (faster on CPU); 0 = whole frames")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop and save after this wall time")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads (1 is fastest on a busy 2-core machine: oversubscribed OMP threads stall)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--init", default=None, help="initialise from a model file (fine-tuning)")
+    p.add_argument("--name", default=None, help="model name stored in the weights")
+    p.set_defaults(func=_train)
+
+    p = subparsers.add_parser("evaluate", help="the paper's detection + quality evaluation of a model on COCO data")
+    p.add_argument("--model", default=None, help="model .safetensors (default: the shipped model)")
+    p.add_argument("--coco", required=True)
+    p.add_argument("--images", required=True)
+    p.add_argument("--out", required=True, help="folder for results.json and PNG plots")
+    p.add_argument("--category-map", default="")
+    p.add_argument("--min-score", type=float, default=0.5, help="min fruit score for the quality confusion matrix")
+    p.add_argument("--threads", type=int, default=None)
+    p.set_defaults(func=_evaluate)
+
+    p = subparsers.add_parser("detect", help="run a model on images or a video; writes COCO results + drawn images")
+    p.add_argument("inputs", nargs="+", help="image files, folders of images, or a video file")
+    p.add_argument("--model", default=None, help="model .safetensors (default: the shipped model)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--min-score", type=float, default=0.5, help="draw/keep detections with score >= this")
+    p.add_argument("--no-draw", action="store_true", help="write the json only")
+    p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--threads", type=int, default=None)
+    p.set_defaults(func=_detect)
+
+
+def _qualities(text: str):
+    from pepperq.types import QualityClasses
+
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    return QualityClasses(names)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from pepperq.config import DetectorConfig
+    from pepperq.detect.data import load_coco, parse_category_map, split_samples
+    from pepperq.detect.train import TrainSettings, train_detector
+
+    qualities = _qualities(args.qualities)
+    cmap = parse_category_map(args.category_map)
+    samples, report = load_coco(args.coco, args.images, qualities, cmap)
+    print(f"import: {report.summary()}", file=sys.stderr)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "import_report.json").write_text(json.dumps(report.to_dict(), indent=2), encoding="utf-8")
+    train, val = split_samples(samples, args.val_fraction, args.seed)
+    config = DetectorConfig(
+        variant=args.variant, qualities=qualities.names, min_size=args.min_size, max_size=args.max_size,
+        backbone=args.backbone,
+    )
+    settings = TrainSettings(
+        epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, warmup_iters=args.warmup_iters, seed=args.seed,
+        max_minutes=args.max_minutes, num_threads=args.threads, crop_px=args.crop or None,
+    )
+    info = {
+        "name": args.name or f"{args.variant}_frcnn",
+        "command": "pepperq " + " ".join(sys.argv[1:]) if sys.argv and "pepperq" in sys.argv[0] else None,
+        "data": {"coco": str(args.coco), "images": str(args.images), "train_images": len(train),
+                 "val_images": len(val), "boxes_per_quality": report.boxes_per_quality,
+                 "ignored_categories": report.ignored_categories},
+    }
+    bar = tqdm(unit="step", dynamic_ncols=True, mininterval=2.0)
+
+    def on_step(step: int, total: int, losses: dict) -> None:
+        if bar.total != total:
+            bar.total = total
+        bar.n = step
+        bar.set_postfix({k.replace("loss_", ""): f"{v:.3f}" for k, v in losses.items()}, refresh=False)
+        bar.refresh()
+
+    t0 = time.monotonic()
+    result = train_detector(train, val, config, settings, out, resume=args.resume, init=args.init, info=info,
+                            on_step=on_step)
+    bar.close()
+    print(
+        f"trained {result.iterations} steps in {(time.monotonic() - t0) / 60:.1f} min; best val F1@0.4 "
+        f"{result.best_val_f1}; model {result.final_model}",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from pepperq.detect.data import load_coco, parse_category_map
+    from pepperq.detect.inference import load_detector
+    from pepperq.detect.train import evaluate_model
+    from pepperq.evaluate.detection import write_plots, write_results
+
+    det = load_detector(args.model, num_threads=args.threads)
+    samples, report = load_coco(args.coco, args.images, det.qualities, parse_category_map(args.category_map))
+    print(f"import: {report.summary()}", file=sys.stderr)
+    result = evaluate_model(det.model, det.config, samples, min_score=args.min_score)
+    result["model"] = {"name": det.name, "version": det.version, "variant": det.config.variant,
+                       "path": str(args.model or "default")}
+    result["data"] = {"coco": str(args.coco), "images": str(args.images), "import": report.to_dict()}
+    path = write_results(result, args.out)
+    write_plots(result, args.out, title=det.config.variant)
+    d = result["detection"]["0.4"]["f1_equal_pr"]
+    q = result["quality"]
+    acc = q["average_accuracy"]
+    print(
+        f"F1@0.4 (P=R) {100 * d['f1']:.1f}  best F1@0.4 {100 * result['detection']['0.4']['best_f1']['f1']:.1f}  "
+        f"quality avg acc {acc if acc is None else round(acc, 1)} % {q['accuracy_per_quality']}  -> {path}"
+    )
+    for qname, per in result.get("per_quality", {}).items():
+        print(f"  {qname}: F1@0.4 {100 * per['0.4']['f1_equal_pr']['f1']:.1f}")
+    juv = result["juvenile"]
+    if juv["num_juvenile"]:
+        print(f"  juvenile recall {juv['recall_juvenile']:.3f} ({juv['num_juvenile']} boxes)")
+    return 0
+
+
+def _iter_inputs(inputs: list[str]):
+    """Yield (name, BGR image) from image files, folders and videos."""
+    import cv2
+
+    for item in inputs:
+        p = Path(item)
+        if p.is_dir():
+            files = sorted(f for f in p.iterdir() if f.suffix.lower() in _IMAGE_SUFFIXES)
+            if not files:
+                raise ValueError(f"{p}: no images in folder")
+        elif p.is_file():
+            files = [p]
+        else:
+            raise FileNotFoundError(f"{p}: no such file or folder")
+        for f in files:
+            if f.suffix.lower() in _VIDEO_SUFFIXES:
+                cap = cv2.VideoCapture(str(f))
+                if not cap.isOpened():
+                    raise ValueError(f"{f}: cannot open video")
+                i = 0
+                while True:
+                    ok, frame = cap.read()
+                    if not ok:
+                        break
+                    yield f"{f.stem}_{i:06d}.jpg", frame
+                    i += 1
+                cap.release()
+                continue
+            img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+            if img is None:
+                log.warning("%s: unreadable image, skipped", f)
+                print(f"skipped unreadable image {f}", file=sys.stderr)
+                continue
+            yield f.name, img
+
+
+def _detect(args: argparse.Namespace) -> int:
+    import cv2
+
+    from pepperq.detect.inference import load_detector
+    from pepperq.types import xyxy_to_xywh
+
+    det = load_detector(args.model, num_threads=args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    colours = [(0, 200, 0), (0, 200, 255), (0, 0, 255), (255, 0, 0), (255, 0, 255), (255, 255, 0)]
+    images_doc, results = [], []
+    batch: list[tuple[str, object]] = []
+
+    def flush() -> None:
+        dets = det.detect_batch([b[1] for b in batch], list(range(len(batch))))
+        for (name, img), d in zip(batch, dets):
+            image_id = len(images_doc) + 1
+            images_doc.append({"id": image_id, "file_name": name, "width": img.shape[1], "height": img.shape[0]})
+            d = d.filter(args.min_score)
+            for box, s, q, probs in zip(xyxy_to_xywh(d.xyxy), d.scores, d.quality, d.quality_probs):
+                results.append({"image_id": image_id, "category_id": int(q) + 1,
+                                "bbox": [round(float(v), 2) for v in box], "score": round(float(s), 4),
+                                "quality": det.qualities.name(int(q)),
+                                "quality_probs": [round(float(v), 4) for v in probs]})
+            if not args.no_draw:
+                canvas = img.copy()
+                for box, s, q in zip(d.xyxy.astype(int), d.scores, d.quality):
+                    c = colours[int(q) % len(colours)]
+                    cv2.rectangle(canvas, tuple(box[:2]), tuple(box[2:]), c, 2)
+                    cv2.putText(canvas, f"{det.qualities.name(int(q))} {s:.2f}", (box[0], max(box[1] - 4, 10)),
+                                cv2.FONT_HERSHEY_SIMPLEX, 0.45, c, 1, cv2.LINE_AA)
+                cv2.imwrite(str(out / (Path(name).stem + "_det.jpg")), canvas)
+        batch.clear()
+
+    for name, img in _iter_inputs(args.inputs):
+        batch.append((name, img))
+        if len(batch) >= max(1, args.batch_size):
+            flush()
+    if batch:
+        flush()
+    doc = {
+        "model": {"name": det.name, "version": det.version},
+        "images": images_doc,
+        "categories": [{"id": i + 1, "name": n} for i, n in enumerate(det.qualities.names)],
+        "annotations": results,
+    }
+    (out / "detections.json").write_text(json.dumps(doc), encoding="utf-8")
+    (out / "results_coco.json").write_text(json.dumps(results), encoding="utf-8")
+    print(f"{len(results)} detections on {len(images_doc)} images -> {out}")
+    return 0

@@ -1,0 +1,508 @@
+"""COCO detection import (CVAT, Roboflow, Label Studio exports) and the training dataset.
+
+Quality comes from the category *name* through a mapping (e.g. ``ripe -> red``, or the identity
+when category names are already quality names). Categories that map to nothing (e.g. ``flower``)
+are ignored and counted. Bad input — a missing or unreadable image, a box of zero area or outside
+its image, an annotation naming an unknown image or category — is skipped with a message naming the
+file and the annotation, and every skip is counted in the :class:`ImportReport`; nothing is dropped
+silently.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from pepperq.types import QualityClasses
+
+__all__ = [
+    "CocoImportError",
+    "ImportReport",
+    "Sample",
+    "load_coco",
+    "parse_category_map",
+    "split_samples",
+    "DetectionDataset",
+    "AugmentSettings",
+    "sanitize_boxes",
+    "collate",
+]
+
+log = logging.getLogger(__name__)
+
+#: Each skip is logged at WARNING up to this many times per import; all are kept in the report.
+_MAX_LOGGED = 20
+
+
+class CocoImportError(ValueError):
+    """The COCO file itself cannot be used (missing, not JSON, missing sections, no usable images)."""
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One image with its fruit boxes.
+
+    Attributes:
+        path: image file.
+        image_id: the COCO image id.
+        width, height: image size in px (the file's real size).
+        xyxy: (N, 4) float32 boxes, px.
+        quality: (N,) int64 quality index per box.
+        juvenile: (N,) bool, from an annotation key (or CVAT attribute) ``juvenile`` when present.
+    """
+
+    path: Path
+    image_id: int
+    width: int
+    height: int
+    xyxy: np.ndarray
+    quality: np.ndarray
+    juvenile: np.ndarray
+
+
+@dataclass
+class ImportReport:
+    """What an import used and what it skipped, and why."""
+
+    images_total: int = 0
+    images_used: int = 0
+    annotations_total: int = 0
+    annotations_used: int = 0
+    annotations_clipped: int = 0
+    images_resized: int = 0
+    #: category name -> number of annotations ignored because it maps to no quality.
+    ignored_categories: dict[str, int] = field(default_factory=dict)
+    #: quality name -> number of boxes used.
+    boxes_per_quality: dict[str, int] = field(default_factory=dict)
+    skipped_images: list[str] = field(default_factory=list)
+    skipped_annotations: list[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        ignored = sum(self.ignored_categories.values())
+        return (
+            f"{self.images_used}/{self.images_total} images, {self.annotations_used}/{self.annotations_total} "
+            f"annotations used; skipped {len(self.skipped_images)} images and {len(self.skipped_annotations)} "
+            f"annotations; ignored {ignored} annotations of unmapped categories {self.ignored_categories}; "
+            f"clipped {self.annotations_clipped} boxes to their image; boxes per quality {self.boxes_per_quality}"
+        )
+
+    def to_dict(self) -> dict:
+        return {
+            "images_total": self.images_total,
+            "images_used": self.images_used,
+            "annotations_total": self.annotations_total,
+            "annotations_used": self.annotations_used,
+            "annotations_clipped": self.annotations_clipped,
+            "images_resized": self.images_resized,
+            "ignored_categories": dict(self.ignored_categories),
+            "boxes_per_quality": dict(self.boxes_per_quality),
+            "skipped_images": list(self.skipped_images),
+            "skipped_annotations": list(self.skipped_annotations),
+        }
+
+
+def parse_category_map(text: str | None) -> dict[str, str]:
+    """Parse ``"ripe=red,unripe=green"`` into ``{"ripe": "red", "unripe": "green"}``.
+
+    Raises:
+        ValueError: an item is not ``category=quality``.
+    """
+    out: dict[str, str] = {}
+    if not text:
+        return out
+    for item in text.split(","):
+        item = item.strip()
+        if not item:
+            continue
+        if item.count("=") != 1:
+            raise ValueError(f"category map item {item!r} must look like category=quality")
+        cat, q = (s.strip() for s in item.split("="))
+        if not cat or not q:
+            raise ValueError(f"category map item {item!r} must look like category=quality")
+        out[cat] = q
+    return out
+
+
+def _skip(report_list: list[str], message: str) -> None:
+    if len(report_list) < _MAX_LOGGED:
+        log.warning("%s", message)
+    elif len(report_list) == _MAX_LOGGED:
+        log.warning("further skip messages are not logged; see the import report")
+    report_list.append(message)
+
+
+def load_coco(
+    json_path: str | Path,
+    images_dir: str | Path,
+    qualities: QualityClasses,
+    category_map: Mapping[str, str] | None = None,
+    check_images: bool = True,
+) -> tuple[list[Sample], ImportReport]:
+    """Read a COCO detection file into :class:`Sample` s with quality labels.
+
+    Args:
+        json_path: the COCO json (``images``, ``annotations``, ``categories``).
+        images_dir: folder the images' ``file_name`` s are relative to.
+        qualities: the quality classes.
+        category_map: category name -> quality name. Categories not in the map whose name is a
+            quality name map to themselves; all others are ignored (and counted).
+        check_images: decode every image to detect unreadable files and real sizes (slower, safer).
+
+    Returns:
+        (samples, report): one sample per usable image (images with no fruit are kept as negatives).
+
+    Raises:
+        CocoImportError: the json is missing or malformed, the map names an unknown quality, or no
+            image is usable.
+    """
+    json_path, images_dir = Path(json_path), Path(images_dir)
+    try:
+        doc = json.loads(json_path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CocoImportError(f"{json_path}: COCO file not found") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CocoImportError(f"{json_path}: not valid JSON: {exc}") from None
+    if not isinstance(doc, dict):
+        raise CocoImportError(f"{json_path}: expected a JSON object with images/annotations/categories")
+    for key in ("images", "annotations", "categories"):
+        if not isinstance(doc.get(key), list):
+            raise CocoImportError(f"{json_path}: missing or non-list '{key}' section")
+    if not images_dir.is_dir():
+        raise CocoImportError(f"{images_dir}: image folder not found")
+
+    cmap = dict(category_map or {})
+    bad = sorted({q for q in cmap.values() if q not in qualities.names})
+    if bad:
+        raise CocoImportError(f"category map names unknown quality {bad}; expected some of {list(qualities.names)}")
+    cat_quality: dict[int, int | None] = {}
+    cat_name: dict[int, str] = {}
+    for c in doc["categories"]:
+        try:
+            cid, name = int(c["id"]), str(c["name"])
+        except (KeyError, TypeError, ValueError):
+            raise CocoImportError(f"{json_path}: malformed category {c!r}") from None
+        cat_name[cid] = name
+        q = cmap.get(name, name if name in qualities.names else None)
+        cat_quality[cid] = None if q is None else qualities.index(q)
+
+    report = ImportReport(images_total=len(doc["images"]), annotations_total=len(doc["annotations"]))
+    images: dict[int, dict] = {}
+    for im in doc["images"]:
+        try:
+            iid, fname = int(im["id"]), str(im["file_name"])
+            w, h = int(im.get("width", 0) or 0), int(im.get("height", 0) or 0)
+        except (KeyError, TypeError, ValueError):
+            _skip(report.skipped_images, f"{json_path}: malformed image entry {im!r}")
+            continue
+        if iid in images:
+            _skip(report.skipped_images, f"{json_path}: duplicate image id {iid} ({fname})")
+            continue
+        path = images_dir / fname
+        if not path.is_file():
+            # Roboflow and Label Studio sometimes keep a folder prefix in file_name; try the bare name.
+            alt = images_dir / Path(fname).name
+            if alt.is_file():
+                path = alt
+            else:
+                _skip(report.skipped_images, f"{path}: image file missing (image id {iid})")
+                continue
+        real_wh = (w, h)
+        if check_images:
+            arr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if arr is None:
+                _skip(report.skipped_images, f"{path}: image unreadable (image id {iid})")
+                continue
+            real_wh = (arr.shape[1], arr.shape[0])
+        if real_wh[0] <= 0 or real_wh[1] <= 0:
+            _skip(report.skipped_images, f"{path}: image size unknown (no width/height, image id {iid})")
+            continue
+        scale = (1.0, 1.0)
+        if w > 0 and h > 0 and (w, h) != real_wh:
+            report.images_resized += 1
+            log.warning("%s: json says %dx%d but the file is %dx%d; boxes are rescaled", path, w, h, *real_wh)
+            scale = (real_wh[0] / w, real_wh[1] / h)
+        images[iid] = {"path": path, "wh": real_wh, "scale": scale, "boxes": [], "quality": [], "juvenile": []}
+
+    ignored: Counter[str] = Counter()
+    per_quality: Counter[str] = Counter()
+    for ann in doc["annotations"]:
+        aid = ann.get("id", "?") if isinstance(ann, dict) else "?"
+        where = f"{json_path}: annotation {aid}"
+        try:
+            iid, cid = int(ann["image_id"]), int(ann["category_id"])
+            x, y, bw, bh = (float(v) for v in ann["bbox"])
+        except (KeyError, TypeError, ValueError):
+            _skip(report.skipped_annotations, f"{where}: malformed (needs image_id, category_id, bbox [x,y,w,h])")
+            continue
+        if cid not in cat_quality:
+            _skip(report.skipped_annotations, f"{where}: unknown category id {cid}")
+            continue
+        if cat_quality[cid] is None:
+            ignored[cat_name[cid]] += 1
+            continue
+        if iid not in images:
+            known = any(int(im.get("id", -1)) == iid for im in doc["images"] if isinstance(im, dict))
+            reason = "its image was skipped" if known else f"unknown image id {iid}"
+            _skip(report.skipped_annotations, f"{where}: {reason}")
+            continue
+        im = images[iid]
+        if not all(math.isfinite(v) for v in (x, y, bw, bh)) or bw <= 0 or bh <= 0:
+            _skip(report.skipped_annotations, f"{where} in {im['path'].name}: box {[x, y, bw, bh]} has zero area")
+            continue
+        sx, sy = im["scale"]
+        x1, y1, x2, y2 = x * sx, y * sy, (x + bw) * sx, (y + bh) * sy
+        w, h = im["wh"]
+        cx1, cy1, cx2, cy2 = max(x1, 0.0), max(y1, 0.0), min(x2, float(w)), min(y2, float(h))
+        if cx2 - cx1 < 1.0 or cy2 - cy1 < 1.0:
+            _skip(report.skipped_annotations, f"{where} in {im['path'].name}: box {[x, y, bw, bh]} is outside the {w}x{h} image")
+            continue
+        if (cx1, cy1, cx2, cy2) != (x1, y1, x2, y2):
+            report.annotations_clipped += 1
+        attrs = ann.get("attributes") if isinstance(ann.get("attributes"), dict) else {}
+        im["boxes"].append((cx1, cy1, cx2, cy2))
+        im["quality"].append(cat_quality[cid])
+        im["juvenile"].append(bool(ann.get("juvenile", attrs.get("juvenile", False))))
+        per_quality[qualities.name(cat_quality[cid])] += 1
+        report.annotations_used += 1
+
+    samples = [
+        Sample(
+            path=im["path"],
+            image_id=iid,
+            width=im["wh"][0],
+            height=im["wh"][1],
+            xyxy=np.asarray(im["boxes"], np.float32).reshape(-1, 4),
+            quality=np.asarray(im["quality"], np.int64),
+            juvenile=np.asarray(im["juvenile"], bool),
+        )
+        for iid, im in images.items()
+    ]
+    report.images_used = len(samples)
+    report.ignored_categories = dict(ignored)
+    report.boxes_per_quality = {q: per_quality.get(q, 0) for q in qualities.names}
+    if ignored:
+        log.info("ignored annotations of categories that map to no quality: %s", dict(ignored))
+    if not samples:
+        raise CocoImportError(f"{json_path}: no usable image ({len(report.skipped_images)} skipped)")
+    log.info("%s: %s", json_path, report.summary())
+    return samples, report
+
+
+def split_samples(samples: Sequence[Sample], val_fraction: float, seed: int) -> tuple[list[Sample], list[Sample]]:
+    """Split samples into (train, val) reproducibly; ``val_fraction`` 0 gives an empty val set.
+
+    Raises:
+        ValueError: ``val_fraction`` outside [0, 0.9].
+    """
+    if not 0.0 <= val_fraction <= 0.9:
+        raise ValueError(f"val_fraction must be in [0, 0.9], got {val_fraction}")
+    order = np.random.default_rng(seed).permutation(len(samples))
+    n_val = int(round(len(samples) * val_fraction))
+    if val_fraction > 0 and len(samples) > 1:
+        n_val = max(n_val, 1)
+    val = [samples[i] for i in sorted(order[:n_val])]
+    train = [samples[i] for i in sorted(order[n_val:])]
+    return train, val
+
+
+def sanitize_boxes(
+    xyxy: np.ndarray, quality: np.ndarray, original_area: np.ndarray, min_visible: float, min_side_px: float
+) -> np.ndarray:
+    """Boolean keep-mask over boxes after an augmentation cropped them.
+
+    The same mask must index boxes, labels *and* qualities (the trap a prototype hit: dropping boxes
+    but not qualities puts them out of step).
+
+    Args:
+        xyxy: (N, 4) boxes after cropping/clipping, px.
+        quality: (N,) quality labels (only its length is checked).
+        original_area: (N,) areas before the crop, px^2.
+        min_visible: keep a box whose remaining area is at least this fraction of the original.
+        min_side_px: and whose sides are at least this long.
+
+    Returns:
+        (N,) bool mask.
+    """
+    if len(quality) != len(xyxy) or len(original_area) != len(xyxy):
+        raise ValueError(f"boxes ({len(xyxy)}), qualities ({len(quality)}) and areas ({len(original_area)}) differ")
+    w = xyxy[:, 2] - xyxy[:, 0]
+    h = xyxy[:, 3] - xyxy[:, 1]
+    area = np.clip(w, 0, None) * np.clip(h, 0, None)
+    return (w >= min_side_px) & (h >= min_side_px) & (area >= min_visible * np.maximum(original_area, 1e-6))
+
+
+@dataclass(frozen=True)
+class AugmentSettings:
+    """Quality-safe augmentation: geometry and brightness/contrast only — no hue shift (colour *is* the quality).
+
+    Attributes:
+        hflip_prob: probability of a horizontal flip.
+        crop_prob: probability of a random crop (a scale jitter: the network input size is fixed,
+            so a crop of ``crop_scale`` of each side zooms in).
+        crop_scale: (min, max) kept fraction of each side.
+        zoom_out_prob: probability of shrinking the image onto a padded canvas (zoom out).
+        zoom_out_max: largest canvas/image side ratio.
+        brightness: max absolute brightness change (fraction of 255).
+        contrast: max relative contrast change.
+        min_visible: a cropped box is kept if at least this fraction of it remains.
+        scale_jitter: (min, max) extra scale factor in crop training (see :class:`DetectionDataset`).
+    """
+
+    hflip_prob: float = 0.5
+    crop_prob: float = 0.5
+    crop_scale: tuple[float, float] = (0.6, 1.0)
+    zoom_out_prob: float = 0.2
+    zoom_out_max: float = 1.5
+    brightness: float = 0.15
+    contrast: float = 0.25
+    min_visible: float = 0.5
+    scale_jitter: tuple[float, float] = (0.8, 1.25)
+
+
+class DetectionDataset(torch.utils.data.Dataset):
+    """Images and targets for torchvision detection models.
+
+    Item: ``(image, target)`` with image a float32 (3, H, W) RGB tensor in [0, 1] and target
+    ``{"boxes": (N, 4) float32, "labels": (N,) int64, "quality": (N,) int64}``. ``labels`` is 1 for
+    Parallel-FRCNN and quality + 1 for MultiClass-FRCNN.
+
+    Args:
+        samples: from :func:`load_coco`.
+        variant: "parallel" or "multiclass".
+        augment: settings, or ``None`` for none (validation).
+        seed: base seed; item ``i`` of epoch ``e`` draws from ``(seed, e, i)`` (set :attr:`epoch`).
+        crop_px: crop training: each item is the image scaled to the network's input scale
+            (shorter side ``network_min_size``, times a random ``scale_jitter``) and then a random
+            ``crop_px`` x ``crop_px`` window of it. The detector is fully convolutional, so a crop
+            costs a fraction of a full frame while fruit keep the scale they have at inference.
+            The model's transform must then not resize (see ``pepperq.detect.train``).
+        network_min_size: the model's ``min_size`` (px), used with ``crop_px``.
+    """
+
+    def __init__(
+        self,
+        samples: Sequence[Sample],
+        variant: str,
+        augment: AugmentSettings | None = None,
+        seed: int = 0,
+        crop_px: int | None = None,
+        network_min_size: int | None = None,
+    ):
+        if variant not in ("parallel", "multiclass"):
+            raise ValueError(f"variant must be 'parallel' or 'multiclass', got {variant!r}")
+        if crop_px is not None and (network_min_size is None or crop_px < 32):
+            raise ValueError(f"crop_px needs network_min_size and must be >= 32, got {crop_px}, {network_min_size}")
+        self.crop_px = crop_px
+        self.network_min_size = network_min_size
+        self.samples = list(samples)
+        self.variant = variant
+        self.augment = augment
+        self.seed = int(seed)
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def load_bgr(self, index: int) -> np.ndarray:
+        s = self.samples[index]
+        img = cv2.imread(str(s.path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise OSError(f"{s.path}: image unreadable")
+        if (img.shape[1], img.shape[0]) != (s.width, s.height):
+            img = cv2.resize(img, (s.width, s.height), interpolation=cv2.INTER_LINEAR)
+        return img
+
+    def __getitem__(self, index: int):
+        s = self.samples[index]
+        img = self.load_bgr(index)
+        xyxy, quality = s.xyxy.copy(), s.quality.copy()
+        if self.crop_px is not None:
+            rng = np.random.default_rng([self.seed, self.epoch, index])
+            img, xyxy, quality = _scale_crop(img, xyxy, quality, self.crop_px, self.network_min_size,
+                                             self.augment or AugmentSettings(scale_jitter=(1.0, 1.0)), rng)
+            if self.augment is not None:
+                img, xyxy, quality = _augment(img, xyxy, quality,
+                                              AugmentSettings(**{**self.augment.__dict__, "crop_prob": 0.0,
+                                                                 "zoom_out_prob": 0.0}), rng)
+        elif self.augment is not None:
+            rng = np.random.default_rng([self.seed, self.epoch, index])
+            img, xyxy, quality = _augment(img, xyxy, quality, self.augment, rng)
+        rgb = np.ascontiguousarray(img[:, :, ::-1])
+        tensor = torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
+        q = torch.from_numpy(quality.astype(np.int64))
+        labels = torch.ones_like(q) if self.variant == "parallel" else q + 1
+        return tensor, {"boxes": torch.from_numpy(xyxy.astype(np.float32)).reshape(-1, 4), "labels": labels, "quality": q}
+
+
+def _scale_crop(img, xyxy, quality, crop_px: int, min_size: int, a: AugmentSettings, rng: np.random.Generator):
+    """Scale to the network's input scale (x jitter), then take a random crop_px square (padded if smaller)."""
+    h, w = img.shape[:2]
+    scale = min_size / min(h, w) * rng.uniform(*a.scale_jitter)
+    nw, nh = max(1, int(round(w * scale))), max(1, int(round(h * scale)))
+    img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+    xyxy = xyxy * np.float32(scale)
+    area = (xyxy[:, 2] - xyxy[:, 0]) * (xyxy[:, 3] - xyxy[:, 1])
+    x0 = int(rng.integers(0, max(nw - crop_px, 0) + 1))
+    y0 = int(rng.integers(0, max(nh - crop_px, 0) + 1))
+    out = np.empty((crop_px, crop_px, 3), np.uint8)
+    out[:] = img.reshape(-1, 3).mean(axis=0).astype(np.uint8)
+    patch = img[y0 : y0 + crop_px, x0 : x0 + crop_px]
+    out[: patch.shape[0], : patch.shape[1]] = patch
+    xyxy = xyxy - np.array([x0, y0, x0, y0], np.float32)
+    lim_x, lim_y = min(crop_px, nw - x0), min(crop_px, nh - y0)
+    xyxy[:, [0, 2]] = np.clip(xyxy[:, [0, 2]], 0, lim_x)
+    xyxy[:, [1, 3]] = np.clip(xyxy[:, [1, 3]], 0, lim_y)
+    keep = sanitize_boxes(xyxy, quality, area, a.min_visible, 2.0)
+    return out, xyxy[keep], quality[keep]
+
+
+def _augment(img: np.ndarray, xyxy: np.ndarray, quality: np.ndarray, a: AugmentSettings, rng: np.random.Generator):
+    h, w = img.shape[:2]
+    if rng.random() < a.crop_prob and len(xyxy) >= 0:
+        fx, fy = rng.uniform(*a.crop_scale, size=2)
+        cw, ch = max(int(w * fx), 16), max(int(h * fy), 16)
+        x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
+        img = img[y0 : y0 + ch, x0 : x0 + cw]
+        area = (xyxy[:, 2] - xyxy[:, 0]) * (xyxy[:, 3] - xyxy[:, 1])
+        xyxy = xyxy - np.array([x0, y0, x0, y0], np.float32)
+        xyxy[:, [0, 2]] = np.clip(xyxy[:, [0, 2]], 0, cw)
+        xyxy[:, [1, 3]] = np.clip(xyxy[:, [1, 3]], 0, ch)
+        keep = sanitize_boxes(xyxy, quality, area, a.min_visible, 2.0)
+        xyxy, quality = xyxy[keep], quality[keep]
+        # Back to the original size, so the crop is a zoom-in (scale jitter) at the same input size.
+        img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
+        xyxy = xyxy * np.array([w / cw, h / ch, w / cw, h / ch], np.float32)
+    elif rng.random() < a.zoom_out_prob:
+        r = rng.uniform(1.0, a.zoom_out_max)
+        nw, nh = int(w / r), int(h / r)
+        small = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
+        canvas = np.empty_like(img)
+        canvas[:] = img.reshape(-1, 3).mean(axis=0).astype(np.uint8)
+        x0, y0 = int(rng.integers(0, w - nw + 1)), int(rng.integers(0, h - nh + 1))
+        canvas[y0 : y0 + nh, x0 : x0 + nw] = small
+        img = canvas
+        xyxy = xyxy * np.array([nw / w, nh / h, nw / w, nh / h], np.float32) + np.array([x0, y0, x0, y0], np.float32)
+    if rng.random() < a.hflip_prob:
+        img = img[:, ::-1]
+        xyxy = np.stack([w - xyxy[:, 2], xyxy[:, 1], w - xyxy[:, 0], xyxy[:, 3]], axis=1).astype(np.float32)
+    if a.brightness > 0 or a.contrast > 0:
+        c = 1.0 + rng.uniform(-a.contrast, a.contrast)
+        b = rng.uniform(-a.brightness, a.brightness) * 255.0
+        mean = img.mean()
+        img = np.clip((img.astype(np.float32) - mean) * c + mean + b, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(img), xyxy.astype(np.float32).reshape(-1, 4), quality
+
+
+def collate(batch):
+    """Detection collate: lists of images and targets (sizes may differ)."""
+    images, targets = zip(*batch)
+    return list(images), list(targets)

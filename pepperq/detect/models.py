@@ -1,0 +1,261 @@
+"""Parallel-FRCNN and MultiClass-FRCNN on torchvision's Faster R-CNN (the paper's two networks).
+
+*Parallel-FRCNN* keeps the stock fruit/background classifier and box regressor and adds a quality
+layer beside them on the same box-head features (paper Fig. 2b). Its loss is the detection loss plus
+a cross-entropy quality loss on regions that contain fruit only (L = L_d + L_q); at inference the
+quality layer runs only on regions kept as fruit: the final boxes are re-pooled through the same
+RoI pool and box head, as torchvision's mask branch does, and each result carries ``quality_probs``.
+
+*MultiClass-FRCNN* is the stock detector with N + 1 classes (background + one per quality, paper
+Fig. 2a). A detection *is* a (box, class) pair there, so its ``quality_probs`` is the one-hot of its
+label (documented choice: the same box may also appear under another class as a separate detection).
+
+Backbone (chosen for training from scratch on a 2-core CPU, and for speed): MobileNetV3 with
+trainable BatchNorm (FrozenBN without pre-training cannot learn its statistics), an FPN with
+reduced channels on strides 8/16/32 (+ max-pool level), a 256-feature two-layer box head and
+reduced RPN top-n. Stride 8 keeps juvenile fruit (15-35 px in 640x480, 8-18 px at 320 px input)
+inside the anchor range. See :data:`BACKBONES`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from functools import partial
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torchvision.models import mobilenet_v3_large, mobilenet_v3_small
+from torchvision.models.detection import FasterRCNN
+from torchvision.models.detection.anchor_utils import AnchorGenerator
+from torchvision.models.detection.backbone_utils import BackboneWithFPN
+from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
+from torchvision.models.detection.roi_heads import RoIHeads, fastrcnn_loss
+from torchvision.ops import MultiScaleRoIAlign
+from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
+
+from pepperq.config import DetectorConfig
+
+__all__ = ["BACKBONES", "BackboneSpec", "QualityRoIHeads", "build_model", "quality_loss"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BackboneSpec:
+    """How one named backbone is built.
+
+    Attributes:
+        arch: "mobilenet_v3_small" or "mobilenet_v3_large".
+        width_mult: MobileNet width multiplier.
+        stages: indices (into the strided stages) of the feature maps fed to the FPN.
+        fpn_channels: FPN output channels (torchvision uses 256; fewer is much faster on CPU).
+        representation_size: box-head MLP width.
+        anchor_sizes: one anchor size per FPN level (incl. the max-pool level), px at network input.
+    """
+
+    arch: str
+    width_mult: float
+    stages: tuple[int, ...]
+    fpn_channels: int
+    representation_size: int
+    anchor_sizes: tuple[int, ...]
+
+
+#: Named backbones. Fruit at 320 px input (scale 0.5 of 640x480): 20-55 px, juvenile 8-18 px.
+BACKBONES: dict[str, BackboneSpec] = {
+    "mobilenet_v3_small_fpn": BackboneSpec("mobilenet_v3_small", 1.0, (2, 3, 4), 96, 256, (16, 32, 64, 128)),
+    "mobilenet_v3_large_fpn": BackboneSpec("mobilenet_v3_large", 1.0, (3, 4, 5), 128, 256, (16, 32, 64, 128)),
+    # Plain residual convnet, strides 2..32; stages 2, 3, 4 are strides 8, 16, 32.
+    "convnet_fpn": BackboneSpec("convnet:16,32,64,96,128:0,1,1,1,1", 1.0, (2, 3, 4), 64, 256, (16, 32, 64, 128)),
+    "convnet_small_fpn": BackboneSpec("convnet:16,24,48,64,96:0,1,1,1,0", 1.0, (2, 3, 4), 64, 256, (16, 32, 64, 128)),
+    # Used by the tests: a few ms per image.
+    "tiny_fpn": BackboneSpec("convnet:8,16,24,32,32:0,0,0,0,0", 1.0, (2, 3, 4), 16, 64, (16, 32, 64, 128)),
+}
+
+
+class _ConvStage(nn.Sequential):
+    """A stride-2 3x3 conv followed by ``depth`` residual 3x3 blocks (plain convs train fast on CPU)."""
+
+    def __init__(self, cin: int, cout: int, depth: int) -> None:
+        layers: list[nn.Module] = [nn.Conv2d(cin, cout, 3, 2, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
+        layers += [_Residual(cout) for _ in range(depth)]
+        super().__init__(*layers)
+        self.out_channels = cout
+
+
+class _Residual(nn.Module):
+    def __init__(self, c: int) -> None:
+        super().__init__()
+        self.body = nn.Sequential(
+            nn.Conv2d(c, c, 3, 1, 1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True),
+            nn.Conv2d(c, c, 3, 1, 1, bias=False), nn.BatchNorm2d(c),
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.relu(x + self.body(x))
+
+
+def _convnet_features(channels: tuple[int, ...], depths: tuple[int, ...]) -> nn.Sequential:
+    stages, cin = [], 3
+    for c, d in zip(channels, depths):
+        stages.append(_ConvStage(cin, c, d))
+        cin = c
+    return nn.Sequential(*stages)
+
+
+def _backbone(spec: BackboneSpec) -> BackboneWithFPN:
+    if spec.arch.startswith("convnet"):
+        # arch "convnet:16,32,48,96,128:0,1,1,1,1" -> channels and residual blocks per stride-2 stage.
+        _, chans, depths = spec.arch.split(":")
+        channels = tuple(int(c) for c in chans.split(","))
+        features = _convnet_features(channels, tuple(int(d) for d in depths.split(",")))
+        return_layers = {str(s): str(i) for i, s in enumerate(spec.stages)}
+        return BackboneWithFPN(
+            features, return_layers, [channels[s] for s in spec.stages], spec.fpn_channels,
+            extra_blocks=LastLevelMaxPool(),
+        )
+    ctor = {"mobilenet_v3_small": mobilenet_v3_small, "mobilenet_v3_large": mobilenet_v3_large}[spec.arch]
+    features = ctor(weights=None, width_mult=spec.width_mult, norm_layer=partial(nn.BatchNorm2d, momentum=0.03)).features
+    # Strided stages, as torchvision's _mobilenet_extractor finds them: C0, the blocks marked _is_cn, and the last.
+    stage_indices = [0] + [i for i, b in enumerate(features) if getattr(b, "_is_cn", False)] + [len(features) - 1]
+    return_layers = {f"{stage_indices[s]}": str(i) for i, s in enumerate(spec.stages)}
+    in_channels = [features[stage_indices[s]].out_channels for s in spec.stages]
+    return BackboneWithFPN(
+        features, return_layers, in_channels, spec.fpn_channels, extra_blocks=LastLevelMaxPool()
+    )
+
+
+def quality_loss(quality_logits: Tensor, quality_targets: Tensor, labels: Tensor) -> Tensor:
+    """Cross-entropy on the quality layer over fruit regions only (paper: L_q "only if the region contains the crop").
+
+    Args:
+        quality_logits: (R, K) logits for the R sampled regions.
+        quality_targets: (R,) int64 quality of each region's matched ground-truth box (ignored for background).
+        labels: (R,) int64 region labels, 0 = background.
+
+    Returns:
+        A scalar; ``quality_logits.sum() * 0`` (still connected to the graph) when no region is fruit.
+    """
+    positive = labels > 0
+    if not bool(positive.any()):
+        return quality_logits.sum() * 0.0
+    return F.cross_entropy(quality_logits[positive], quality_targets[positive])
+
+
+class QualityRoIHeads(RoIHeads):
+    """torchvision's RoIHeads plus a parallel quality layer on the box-head features.
+
+    Targets carry ``quality`` (int64 per box, index into the quality classes). Results carry
+    ``quality_probs`` (D, K), row-aligned with ``boxes``.
+    """
+
+    def __init__(self, *args: Any, quality_predictor: nn.Module, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.quality_predictor = quality_predictor
+
+    def forward(self, features, proposals, image_shapes, targets=None):  # noqa: D401 - torchvision signature
+        if self.training:
+            if targets is None:
+                raise ValueError("targets are required in training mode")
+            for t in targets:
+                if "quality" not in t:
+                    raise ValueError("each target needs a 'quality' tensor for Parallel-FRCNN")
+            proposals, matched_idxs, labels, regression_targets = self.select_training_samples(proposals, targets)
+            box_features = self.box_head(self.box_roi_pool(features, proposals, image_shapes))
+            class_logits, box_regression = self.box_predictor(box_features)
+            quality_logits = self.quality_predictor(box_features)
+            loss_classifier, loss_box_reg = fastrcnn_loss(class_logits, box_regression, labels, regression_targets)
+            q_targets = []
+            for t, idx in zip(targets, matched_idxs):
+                q = t["quality"].to(torch.int64)
+                if q.numel() == 0:
+                    # A fruitless image: matched_idxs are all 0 (torchvision pads empty gt the same way).
+                    q = torch.zeros((1,), dtype=torch.int64, device=idx.device)
+                q_targets.append(q[idx])
+            loss_q = quality_loss(quality_logits, torch.cat(q_targets), torch.cat(labels))
+            losses = {"loss_classifier": loss_classifier, "loss_box_reg": loss_box_reg, "loss_quality": loss_q}
+            return [], losses
+
+        box_features = self.box_head(self.box_roi_pool(features, proposals, image_shapes))
+        class_logits, box_regression = self.box_predictor(box_features)
+        boxes, scores, labels = self.postprocess_detections(class_logits, box_regression, proposals, image_shapes)
+        k = self.quality_predictor.out_features
+        result = [{"boxes": b, "labels": lab, "scores": s} for b, s, lab in zip(boxes, scores, labels)]
+        if sum(b.shape[0] for b in boxes) == 0:
+            for r in result:
+                r["quality_probs"] = torch.zeros((0, k), device=class_logits.device)
+            return result, {}
+        # Quality is evaluated only on regions kept as fruit: re-pool the final boxes.
+        kept = self.box_head(self.box_roi_pool(features, boxes, image_shapes))
+        probs = F.softmax(self.quality_predictor(kept), dim=-1).split([b.shape[0] for b in boxes])
+        for r, p in zip(result, probs):
+            r["quality_probs"] = p
+        return result, {}
+
+
+def build_model(config: DetectorConfig) -> FasterRCNN:
+    """Build an untrained Parallel- or MultiClass-FRCNN (no downloads: every part from scratch).
+
+    Args:
+        config: variant, quality classes, input size, thresholds and backbone name.
+
+    Returns:
+        A torchvision ``FasterRCNN``. Inputs: lists of float (3, H, W) RGB tensors in [0, 1].
+        Parallel: 2 classes; training targets need ``boxes``, ``labels`` (1) and ``quality``.
+        MultiClass: K + 1 classes; training targets need ``labels`` = quality + 1.
+
+    Raises:
+        ValueError: an unknown backbone name.
+    """
+    if config.backbone not in BACKBONES:
+        raise ValueError(f"unknown backbone {config.backbone!r}; expected one of {sorted(BACKBONES)}")
+    spec = BACKBONES[config.backbone]
+    backbone = _backbone(spec)
+    levels = len(spec.stages) + 1
+    if len(spec.anchor_sizes) != levels:
+        raise ValueError(f"backbone {config.backbone}: {levels} FPN levels but {len(spec.anchor_sizes)} anchor sizes")
+    anchors = AnchorGenerator(tuple((s,) for s in spec.anchor_sizes), ((0.5, 1.0, 2.0),) * levels)
+    featmap_names = [str(i) for i in range(len(spec.stages))]
+    roi_pool = MultiScaleRoIAlign(featmap_names=featmap_names, output_size=7, sampling_ratio=1)
+    rep = spec.representation_size
+    box_head = TwoMLPHead(spec.fpn_channels * 7 * 7, rep)
+    k = len(config.qualities)
+    num_classes = 2 if config.variant == "parallel" else k + 1
+    model = FasterRCNN(
+        backbone,
+        num_classes=None,
+        min_size=config.min_size,
+        max_size=config.max_size,
+        rpn_anchor_generator=anchors,
+        rpn_pre_nms_top_n_train=600,
+        rpn_post_nms_top_n_train=300,
+        rpn_pre_nms_top_n_test=300,
+        rpn_post_nms_top_n_test=150,
+        rpn_batch_size_per_image=256,
+        box_roi_pool=roi_pool,
+        box_head=box_head,
+        box_predictor=FastRCNNPredictor(rep, num_classes),
+        box_score_thresh=config.score_threshold,
+        box_detections_per_img=config.detections_per_img,
+        box_batch_size_per_image=128,
+    )
+    if config.variant == "parallel":
+        old = model.roi_heads
+        model.roi_heads = QualityRoIHeads(
+            old.box_roi_pool,
+            old.box_head,
+            old.box_predictor,
+            fg_iou_thresh=0.5,
+            bg_iou_thresh=0.5,
+            batch_size_per_image=128,
+            positive_fraction=0.25,
+            bbox_reg_weights=None,
+            score_thresh=config.score_threshold,
+            nms_thresh=0.5,
+            detections_per_img=config.detections_per_img,
+            quality_predictor=nn.Linear(rep, k),
+        )
+    return model

@@ -1,0 +1,329 @@
+"""Training Parallel-FRCNN / MultiClass-FRCNN from scratch (CPU), with validation, checkpoints and resume.
+
+A run directory holds::
+
+    last.safetensors    weights + config after the latest checkpoint (fp32)
+    best.safetensors    weights with the best validation F1 at IoU 0.4 (fp32)
+    model.safetensors   the final weights (fp16; what is shipped)
+    state.pt            optimiser/scheduler/progress, loaded with ``torch.load(weights_only=True)``
+                        (tensors and plain containers only: no pickled code runs)
+    history.jsonl       one JSON line per logged step and per validation
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import torch
+
+from pepperq.config import DetectorConfig
+from pepperq.detect.data import AugmentSettings, DetectionDataset, Sample, collate
+from pepperq.detect.inference import outputs_to_detections
+from pepperq.detect.models import build_model
+from pepperq.detect.weights import load_weights, save_weights
+from pepperq.evaluate.detection import FrameTruth, evaluate_detections
+from pepperq.types import QualityClasses
+
+__all__ = ["TrainSettings", "TrainResult", "train_detector", "evaluate_model", "predict_samples"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Optimisation settings (AdamW, linear warm-up then cosine decay over the steps or the time budget).
+
+    Attributes:
+        epochs: passes over the training set.
+        batch_size: images per step.
+        lr: peak learning rate.
+        weight_decay: AdamW weight decay.
+        warmup_iters: linear warm-up steps from lr/100.
+        grad_clip: max gradient norm.
+        seed: seeds torch, numpy, python and the per-item augmentation.
+        max_minutes: stop (and save) after this wall time; ``None`` = no limit.
+        checkpoint_every_iters: write ``last.safetensors`` + ``state.pt`` this often.
+        val_every_epochs: validate every N epochs (and at the end).
+        max_val_images: validate on at most this many images (speed).
+        num_threads: torch threads (``None`` = torch default).
+        augment: augmentation settings.
+        crop_px: train on random crop_px squares at the network's input scale (``None``: whole
+            frames). A 256 px crop costs about a third of a 512x384 frame.
+    """
+
+    epochs: int = 12
+    batch_size: int = 4
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup_iters: int = 200
+    grad_clip: float = 10.0
+    seed: int = 0
+    max_minutes: float | None = None
+    checkpoint_every_iters: int = 200
+    val_every_epochs: int = 1
+    max_val_images: int = 150
+    num_threads: int | None = None
+    augment: AugmentSettings = field(default_factory=AugmentSettings)
+    crop_px: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+
+
+@dataclass
+class TrainResult:
+    """What a run produced."""
+
+    run_dir: Path
+    final_model: Path
+    best_model: Path | None
+    iterations: int
+    epochs_done: int
+    wall_s: float
+    best_val_f1: float | None
+    history: list[dict]
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+
+
+def _lr_factor(step: int, total: int, warmup: int, time_progress: float = 0.0) -> float:
+    """Linear warm-up, then cosine decay to 2 % over the steps — or over the time budget, whichever is further."""
+    if step < warmup:
+        return 0.01 + 0.99 * step / max(1, warmup)
+    progress = max((step - warmup) / max(1, total - warmup), time_progress)
+    return 0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def predict_samples(model: torch.nn.Module, config: DetectorConfig, samples: Sequence[Sample], batch_size: int = 4):
+    """Run ``model`` (eval mode) over samples. Returns a list of Detections in order."""
+    ds = DetectionDataset(samples, config.variant, augment=None)
+    model.eval()
+    out = []
+    with torch.inference_mode():
+        for start in range(0, len(ds), batch_size):
+            images = [ds[i][0] for i in range(start, min(len(ds), start + batch_size))]
+            out.extend(outputs_to_detections(o, config) for o in model(images))
+    return out
+
+
+def evaluate_model(model, config: DetectorConfig, samples: Sequence[Sample], **kwargs) -> dict:
+    """:func:`pepperq.evaluate.detection.evaluate_detections` of ``model`` on ``samples``."""
+    preds = predict_samples(model, config, samples)
+    truths = [FrameTruth(s.xyxy, s.quality, s.juvenile) for s in samples]
+    kwargs.setdefault("per_quality", config.variant == "multiclass")
+    return evaluate_detections(preds, truths, QualityClasses(config.qualities), **kwargs)
+
+
+def _val_summary(result: dict) -> dict:
+    d = result["detection"]["0.4"]
+    q = result["quality"]
+    s = {"val_f1_04": d["f1_equal_pr"]["f1"], "val_best_f1_04": d["best_f1"]["f1"],
+         "val_quality_acc": q["average_accuracy"], "val_quality_per_class": q["accuracy_per_quality"]}
+    if "per_quality" in result:
+        s["val_f1_04_per_quality"] = {k: v["0.4"]["f1_equal_pr"]["f1"] for k, v in result["per_quality"].items()}
+    return s
+
+
+def _set_transform_size(model, crop_px: int | None, config: DetectorConfig) -> None:
+    """Crop training feeds images already at network scale: make the R-CNN transform leave them alone."""
+    if crop_px is None:
+        model.transform.min_size, model.transform.max_size = (config.min_size,), config.max_size
+    else:
+        model.transform.min_size, model.transform.max_size = (crop_px,), crop_px
+
+
+def _init_from(model: torch.nn.Module, path: Path) -> int:
+    state, _, _ = load_weights(path)
+    own = model.state_dict()
+    usable = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    model.load_state_dict(usable, strict=False)
+    log.info("initialised %d/%d tensors from %s", len(usable), len(own), path)
+    return len(usable)
+
+
+def train_detector(
+    train_samples: Sequence[Sample],
+    val_samples: Sequence[Sample],
+    config: DetectorConfig,
+    settings: TrainSettings,
+    run_dir: str | Path,
+    resume: bool = False,
+    init: str | Path | None = None,
+    info: Mapping[str, Any] | None = None,
+    on_step: Callable[[int, int, dict], None] | None = None,
+) -> TrainResult:
+    """Train a detector and write its run directory.
+
+    Args:
+        train_samples, val_samples: from :func:`pepperq.detect.data.load_coco` (+ split).
+        config: model config (variant, qualities, sizes, backbone).
+        settings: optimisation settings.
+        run_dir: output folder.
+        resume: continue from ``run_dir/last.safetensors`` + ``state.pt``.
+        init: initialise matching tensors from another model file (fine-tuning).
+        info: extra metadata stored in the saved models (data description, command).
+        on_step: called after every step with (step, total_steps, losses) — the CLI's progress bar.
+
+    Returns:
+        A :class:`TrainResult`.
+
+    Raises:
+        ValueError: no training samples; resume asked but nothing to resume, or config mismatch.
+    """
+    if not train_samples:
+        raise ValueError("no training images")
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_flush_denormal(True)
+    if settings.num_threads:
+        torch.set_num_threads(settings.num_threads)
+    _seed_everything(settings.seed)
+
+    model = build_model(config)
+    params = [p for p in model.parameters() if p.requires_grad]
+    decay = [p for p in params if p.ndim > 1]
+    no_decay = [p for p in params if p.ndim <= 1]
+    optimizer = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": settings.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=settings.lr,
+    )
+    dataset = DetectionDataset(train_samples, config.variant, settings.augment, seed=settings.seed,
+                               crop_px=settings.crop_px, network_min_size=config.min_size)
+    steps_per_epoch = math.ceil(len(dataset) / settings.batch_size)
+    total_steps = steps_per_epoch * settings.epochs
+    step, start_epoch, start_batch = 0, 0, 0
+    elapsed_before = 0.0  # wall time of earlier sessions of a resumed run, s
+    best_f1: float | None = None
+    history: list[dict] = []
+    state_path = run_dir / "state.pt"
+    last_path = run_dir / "last.safetensors"
+    best_path = run_dir / "best.safetensors"
+    meta = {"name": info.get("name") if info else None, **dict(info or {}),
+            "train_settings": {k: (asdict(v) if hasattr(v, "__dataclass_fields__") else v)
+                               for k, v in asdict(settings).items()}}
+
+    if resume:
+        if not (last_path.is_file() and state_path.is_file()):
+            raise ValueError(f"{run_dir}: nothing to resume (need last.safetensors and state.pt)")
+        state, saved_cfg, _ = load_weights(last_path)
+        if saved_cfg != config:
+            raise ValueError(f"{last_path}: saved config {saved_cfg} differs from the requested {config}")
+        model.load_state_dict(state)
+        st = torch.load(state_path, weights_only=True)
+        optimizer.load_state_dict(st["optimizer"])
+        elapsed_before = float(st["elapsed_s"])
+        step, start_epoch, start_batch = int(st["step"]), int(st["epoch"]), int(st["batch_in_epoch"])
+        best_f1 = None if float(st["best_f1"]) < 0 else float(st["best_f1"])
+        torch.set_rng_state(st["torch_rng"])
+        log.info("resumed %s at epoch %d batch %d (step %d)", run_dir, start_epoch, start_batch, step)
+    elif init is not None:
+        _init_from(model, Path(init))
+
+    hist_fh = open(run_dir / "history.jsonl", "a", encoding="utf-8")
+
+    def _log(entry: dict) -> None:
+        history.append(entry)
+        hist_fh.write(json.dumps(entry) + "\n")
+        hist_fh.flush()
+
+    def _checkpoint(epoch: int, batch_in_epoch: int) -> None:
+        save_weights(last_path, model.state_dict(), config, meta)
+        tmp = state_path.with_suffix(".tmp")
+        torch.save(
+            {
+                "optimizer": optimizer.state_dict(),
+                "elapsed_s": elapsed_before + time.monotonic() - t0,
+                "step": step,
+                "epoch": epoch,
+                "batch_in_epoch": batch_in_epoch,
+                "best_f1": -1.0 if best_f1 is None else best_f1,
+                "torch_rng": torch.get_rng_state(),
+            },
+            tmp,
+        )
+        tmp.replace(state_path)
+
+    def _validate(epoch: int) -> None:
+        nonlocal best_f1
+        if not val_samples:
+            return
+        sub = list(val_samples)[: settings.max_val_images]
+        _set_transform_size(model, None, config)
+        summary = _val_summary(evaluate_model(model, config, sub))
+        _set_transform_size(model, settings.crop_px, config)
+        model.train()
+        _log({"type": "val", "epoch": epoch, "step": step, **summary})
+        log.info("epoch %d val: F1@0.4 %.3f, quality acc %s", epoch, summary["val_f1_04"], summary["val_quality_acc"])
+        if best_f1 is None or summary["val_f1_04"] > best_f1:
+            best_f1 = summary["val_f1_04"]
+            save_weights(best_path, model.state_dict(), config, {**meta, "val": summary, "step": step})
+
+    _set_transform_size(model, settings.crop_px, config)
+    t0 = time.monotonic()
+    budget_s = None if settings.max_minutes is None else 60.0 * settings.max_minutes
+    model.train()
+    stopped = False
+    epoch = start_epoch
+    for epoch in range(start_epoch, settings.epochs):
+        dataset.epoch = epoch
+        order = np.random.default_rng([settings.seed, epoch]).permutation(len(dataset))
+        first = start_batch if epoch == start_epoch else 0
+        for b in range(first, steps_per_epoch):
+            idx = order[b * settings.batch_size : (b + 1) * settings.batch_size]
+            images, targets = collate([dataset[int(i)] for i in idx])
+            losses = model(images, targets)
+            loss = sum(losses.values())
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"loss is {loss.item()} at step {step}: {({k: v.item() for k, v in losses.items()})}")
+            elapsed = elapsed_before + time.monotonic() - t0
+            lr = settings.lr * _lr_factor(step, total_steps, settings.warmup_iters,
+                                          0.0 if budget_s is None else elapsed / budget_s)
+            for g in optimizer.param_groups:
+                g["lr"] = lr
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, settings.grad_clip)
+            optimizer.step()
+            step += 1
+            vals = {k: float(v.detach()) for k, v in losses.items()}
+            vals["loss"] = float(loss.detach())
+            if on_step is not None:
+                on_step(step, total_steps, vals)
+            if step % 20 == 0:
+                _log({"type": "train", "epoch": epoch, "step": step, "lr": lr,
+                      "elapsed_s": round(time.monotonic() - t0, 1), **vals})
+            if step % settings.checkpoint_every_iters == 0:
+                _checkpoint(epoch, b + 1)
+            if budget_s is not None and elapsed_before + time.monotonic() - t0 > budget_s:
+                log.warning("time limit of %.1f min reached at step %d; stopping", settings.max_minutes, step)
+                _checkpoint(epoch, b + 1)
+                stopped = True
+                break
+        if stopped:
+            break
+        _checkpoint(epoch + 1, 0)
+        if (epoch + 1) % settings.val_every_epochs == 0 and epoch + 1 < settings.epochs:
+            _validate(epoch + 1)
+    _validate(epoch + (0 if stopped else 1))
+    _set_transform_size(model, None, config)
+    final = save_weights(run_dir / "model.safetensors", model.state_dict(), config, {**meta, "step": step}, half=True)
+    hist_fh.close()
+    wall = elapsed_before + time.monotonic() - t0
+    log.info("training finished: %d steps in %.1f min", step, wall / 60)
+    return TrainResult(run_dir, final, best_path if best_path.is_file() else None, step,
+                       epoch + (0 if stopped else 1), wall, best_f1, history)

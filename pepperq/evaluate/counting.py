@@ -1,0 +1,609 @@
+"""Count evaluation as the paper did it: estimated vs ground-truth counts per quality, per sub-region,
+per day and combined, with percent errors (the paper's Table of tracking results); tracker tuning
+by grid search on a train split; frame-rate sweeps and tracker comparisons.
+
+The library takes per-sub-region detection sequences from any source: the ground-truth oracle
+(:func:`gt_detections`), degraded ground truth as a detector stand-in (:func:`degrade_detections`),
+or a real detector's saved detections — wrap each as a :class:`SubRegionSequence`.
+
+Which ground-truth count: the simulator's ``counts.json`` (``GroundTruth.counts``, the fruit in
+``counted_ids`` under its visibility rule ``GroundTruth.rule``); the GT total is the sum of the
+per-quality counts. Percent error is ``100 * |estimated - gt| / gt`` (``None`` when gt = 0 and the
+estimate is not 0; 0 when both are 0); the signed error is kept beside it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import itertools
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
+
+import numpy as np
+
+from pepperq.capture.ground_truth import GroundTruth, load_ground_truth
+from pepperq.capture.manifest import CaptureError, Manifest, SubRegionRef, find_sub_regions, iter_dates, load_manifest
+from pepperq.config import TrackerConfig
+from pepperq.track.baselines import make_tracker
+from pepperq.track.boxes import centres_x
+from pepperq.track.paper import Track, count_by_quality
+from pepperq.types import Detections, QualityClasses
+
+__all__ = [
+    "CountRow",
+    "CountTable",
+    "DetectionNoise",
+    "SubRegionSequence",
+    "count_error_objective",
+    "degrade_detections",
+    "evaluate_counts",
+    "gt_detections",
+    "load_sequences",
+    "load_sub_regions",
+    "percent_error",
+    "run_tracker",
+    "scene_shift_from_gt",
+    "select_sequences",
+    "tune_tracker",
+]
+
+log = logging.getLogger(__name__)
+
+#: An image source for motion compensation: a factory giving ``(frame_index, BGR image)`` in order.
+ImageFactory = Callable[[], Iterable[tuple[int, np.ndarray]]]
+
+
+@dataclass(frozen=True)
+class SubRegionSequence:
+    """One sub-region's detections beside its ground truth.
+
+    Attributes:
+        ref: where it is (date, row, sub-region).
+        manifest: its manifest (frame size, direction, frame rate).
+        ground_truth: its ground truth.
+        detections: one :class:`Detections` per frame, frame 0 first.
+        images: optional factory of ``(frame_index, image)`` pairs; used only by motion compensation.
+    """
+
+    ref: SubRegionRef
+    manifest: Manifest
+    ground_truth: GroundTruth
+    detections: Sequence[Detections]
+    images: ImageFactory | None = None
+
+
+@dataclass(frozen=True)
+class DetectionNoise:
+    """How :func:`degrade_detections` turns ground-truth boxes into a detector stand-in.
+
+    Attributes:
+        jitter_frac: std-dev of each box edge's noise, as a fraction of the box width / height.
+        drop_prob: chance a true box is missed in a frame.
+        false_positives_per_frame: mean (Poisson) number of spurious boxes per frame.
+        fp_score_range: their fruit scores, uniform (some fall under the tracker's min_score).
+        fp_mean_frames: mean number of consecutive frames a false positive persists.
+        score_range: fruit scores of true detections, uniform.
+        quality_flip_prob: chance a detection's quality is a random other class.
+        quality_confidence: probability mass on the reported class (the rest spread evenly).
+    """
+
+    jitter_frac: float = 0.04
+    drop_prob: float = 0.1
+    false_positives_per_frame: float = 0.1
+    fp_score_range: tuple[float, float] = (0.3, 0.75)
+    fp_mean_frames: float = 3.0
+    score_range: tuple[float, float] = (0.6, 1.0)
+    quality_flip_prob: float = 0.1
+    quality_confidence: float = 0.8
+
+
+def _frame_count(gt: GroundTruth, manifest: Manifest) -> int:
+    if manifest.num_frames is not None:
+        return int(manifest.num_frames)
+    return int(gt.frame.max()) + 1 if gt.frame.size else 0
+
+
+def _quality_indices(names: np.ndarray, qualities: QualityClasses, where: str) -> np.ndarray:
+    uniq, inv = np.unique(names.astype(str), return_inverse=True)
+    try:
+        lut = np.array([qualities.index(u) for u in uniq], np.int64)
+    except KeyError as exc:
+        raise CaptureError(f"{where}: ground truth has {exc.args[0]}") from None
+    return lut[inv] if uniq.size else np.zeros(0, np.int64)
+
+
+def gt_detections(
+    gt: GroundTruth, manifest: Manifest, qualities: QualityClasses, min_visible_fraction: float = 0.0,
+    where: str = "ground truth",
+) -> list[Detections]:
+    """Ground-truth boxes as detections (score 1, one-hot quality), one per frame.
+
+    Args:
+        gt: the sub-region's ground truth.
+        manifest: its manifest (for the number of frames).
+        qualities: the quality classes (GT names are mapped to their indices).
+        min_visible_fraction: drop boxes of fruit less visible than this.
+        where: names the source in errors.
+
+    Returns:
+        list of ``num_frames`` :class:`Detections` (empty for frames without fruit).
+
+    Raises:
+        CaptureError: a GT quality name is not one of ``qualities``.
+    """
+    n = _frame_count(gt, manifest)
+    q = _quality_indices(gt.quality, qualities, where)
+    keep = gt.visible_fraction >= min_visible_fraction
+    frame, xyxy, q = gt.frame[keep], gt.xyxy[keep], q[keep]
+    bounds = np.searchsorted(frame, np.arange(n + 1))
+    k = len(qualities)
+    return [Detections.from_labels(xyxy[bounds[f]:bounds[f + 1]], q[bounds[f]:bounds[f + 1]], k) for f in range(n)]
+
+
+def degrade_detections(
+    dets: Sequence[Detections],
+    frame_size: tuple[int, int],
+    noise: DetectionNoise = DetectionNoise(),
+    seed: int = 0,
+    scene_shift_px: float = 0.0,
+) -> list[Detections]:
+    """A detector stand-in: jittered, dropped, spurious and mis-graded copies of clean detections.
+
+    False positives behave like a detector firing on a leaf: each appears at a random place, lives
+    for 1 + Geometric(1 / fp_mean_frames) frames and moves with the scene (``scene_shift_px`` per
+    frame, with the same jitter as true boxes).
+
+    Args:
+        dets: clean per-frame detections (e.g. :func:`gt_detections`).
+        frame_size: (width, height) px; boxes are clipped to it.
+        noise: the degradation.
+        seed: random seed (deterministic output).
+        scene_shift_px: apparent horizontal motion per frame, px (negative for right_to_left).
+
+    Returns:
+        list of per-frame :class:`Detections`, same length.
+    """
+    rng = np.random.default_rng(seed)
+    w, h = frame_size
+    out = []
+    all_sizes = np.concatenate([d.xyxy[:, 2:] - d.xyxy[:, :2] for d in dets]) if dets else np.zeros((0, 2))
+    typical = np.median(all_sizes, axis=0) if all_sizes.size else np.array([40.0, 40.0])
+    k = dets[0].num_qualities if dets else 1
+    fp_boxes = np.zeros((0, 4))
+    fp_life = np.zeros(0, np.int64)
+    fp_q = np.zeros(0, np.int64)
+    fp_s = np.zeros(0)
+    for d in dets:
+        keep = rng.random(len(d)) >= noise.drop_prob
+        b = d.xyxy[keep].astype(np.float64)
+        wh = b[:, 2:] - b[:, :2]
+        b = b + rng.normal(0.0, noise.jitter_frac, size=b.shape) * np.concatenate([wh, wh], axis=1)
+        q = d.quality[keep]
+        # Persistent false positives: age the living ones, then spawn new ones.
+        fp_boxes = fp_boxes + np.array([scene_shift_px, 0.0, scene_shift_px, 0.0])
+        alive = (fp_life > 0) & (fp_boxes[:, 2] > 0) & (fp_boxes[:, 0] < w)
+        fp_boxes, fp_life, fp_q, fp_s = fp_boxes[alive], fp_life[alive], fp_q[alive], fp_s[alive]
+        n_new = int(rng.poisson(noise.false_positives_per_frame)) if noise.false_positives_per_frame > 0 else 0
+        new_wh = typical * rng.uniform(0.6, 1.4, size=(n_new, 2))
+        new_xy = rng.uniform(0, 1, size=(n_new, 2)) * np.maximum(np.array([w, h]) - new_wh, 1)
+        fp_boxes = np.concatenate([fp_boxes, np.concatenate([new_xy, new_xy + new_wh], axis=1)])
+        fp_life = np.concatenate([fp_life, rng.geometric(1.0 / noise.fp_mean_frames, size=n_new)])
+        fp_q = np.concatenate([fp_q, rng.integers(0, k, size=n_new)])
+        fp_s = np.concatenate([fp_s, rng.uniform(*noise.fp_score_range, size=n_new)])
+        fwh = fp_boxes[:, 2:] - fp_boxes[:, :2]
+        fb = fp_boxes + rng.normal(0.0, noise.jitter_frac, size=fp_boxes.shape) * np.concatenate([fwh, fwh], axis=1)
+        fp_life = fp_life - 1
+        b = np.concatenate([b, fb])
+        q = np.concatenate([q, fp_q])
+        if k > 1:
+            flip = rng.random(q.size) < noise.quality_flip_prob
+            q[flip] = (q[flip] + rng.integers(1, k, size=int(flip.sum()))) % k
+            probs = np.full((q.size, k), (1.0 - noise.quality_confidence) / (k - 1), np.float32)
+            probs[np.arange(q.size), q] = noise.quality_confidence
+        else:
+            probs = np.ones((q.size, 1), np.float32)
+        scores = np.concatenate([rng.uniform(*noise.score_range, size=int(keep.sum())), fp_s]).astype(np.float32)
+        b[:, [0, 2]] = np.clip(b[:, [0, 2]], 0, w)
+        b[:, [1, 3]] = np.clip(b[:, [1, 3]], 0, h)
+        b[:, 2:] = np.maximum(b[:, 2:], b[:, :2])
+        out.append(Detections(b.astype(np.float32), scores, probs))
+    return out
+
+
+def scene_shift_from_gt(gt: GroundTruth) -> float:
+    """Median horizontal displacement per frame of the ground-truth fruit boxes, px (signed)."""
+    if gt.frame.size < 2:
+        return 0.0
+    order = np.lexsort((gt.frame, gt.fruit_id))
+    fid, frame = gt.fruit_id[order], gt.frame[order]
+    cx = 0.5 * (gt.xyxy[order, 0] + gt.xyxy[order, 2])
+    same = (fid[1:] == fid[:-1]) & (frame[1:] == frame[:-1] + 1)
+    if not same.any():
+        return 0.0
+    return float(np.median((cx[1:] - cx[:-1])[same]))
+
+
+def load_sub_regions(captures: str | Path, dates: Sequence[str] | None = None) -> list[tuple[SubRegionRef, Manifest, GroundTruth]]:
+    """Every sub-region with ground truth under ``captures`` (optionally only some dates).
+
+    Sub-regions without ground truth are skipped with a warning.
+
+    Raises:
+        CaptureError: a manifest or ground-truth file is invalid (the message names it), or no
+            sub-region with ground truth was found.
+    """
+    captures = Path(captures)
+    if not captures.is_dir():
+        raise CaptureError(f"{captures}: captures folder not found")
+    days = [dt.date.fromisoformat(d) for d in dates] if dates else list(iter_dates(captures))
+    out = []
+    for day in days:
+        report = find_sub_regions(captures, day)
+        for path, reason in report.refused:
+            log.warning("skipped %s: %s", path, reason)
+        for ref in report.found:
+            manifest = load_manifest(ref.path)
+            gt = load_ground_truth(ref.path, manifest)
+            if gt is None:
+                log.warning("%s: no ground truth; skipped", ref.path)
+                continue
+            out.append((ref, manifest, gt))
+    if not out:
+        raise CaptureError(f"{captures}: no sub-region with ground truth found")
+    return out
+
+
+def _image_factory(ref: SubRegionRef, manifest: Manifest) -> ImageFactory:
+    def frames() -> Iterator[tuple[int, np.ndarray]]:
+        from pepperq.capture.sources import open_frames
+
+        for frame in open_frames(ref.path, manifest):
+            yield frame.index, frame.image
+
+    return frames
+
+
+def load_sequences(
+    captures: str | Path,
+    qualities: QualityClasses,
+    detections: str = "gt",
+    dates: Sequence[str] | None = None,
+    noise: DetectionNoise = DetectionNoise(),
+    seed: int = 0,
+    with_images: bool = False,
+    min_visible_fraction: float = 0.3,
+) -> list[SubRegionSequence]:
+    """Sub-region sequences with detections from the ground-truth oracle or its degraded copy.
+
+    Args:
+        captures: the captures folder.
+        qualities: the quality classes.
+        detections: ``"gt"`` (ground-truth boxes) or ``"gt-noisy"`` (:func:`degrade_detections`).
+        dates: only these ``YYYY-MM-DD`` dates (default: all).
+        noise: the degradation for ``"gt-noisy"``.
+        seed: base seed for the degradation (each sub-region gets its own stream).
+        with_images: attach an image factory (needed for image-based motion compensation).
+        min_visible_fraction: ground-truth boxes of fruit less visible than this are not turned
+            into detections (default 0.3, the simulator's counting rule: a fruit never that visible
+            is not counted, and a detector is not expected to find it).
+
+    Raises:
+        ValueError: unknown ``detections`` source.
+    """
+    if detections not in ("gt", "gt-noisy"):
+        raise ValueError(f"detections must be 'gt' or 'gt-noisy', got {detections!r}")
+    out = []
+    for i, (ref, manifest, gt) in enumerate(load_sub_regions(captures, dates)):
+        dets = gt_detections(gt, manifest, qualities, min_visible_fraction, where=str(ref.path))
+        if detections == "gt-noisy":
+            dets = degrade_detections(dets, manifest.frame_size, noise, seed=seed * 1_000_003 + i,
+                                      scene_shift_px=scene_shift_from_gt(gt))
+        out.append(SubRegionSequence(ref, manifest, gt, dets, _image_factory(ref, manifest) if with_images else None))
+    return out
+
+
+def run_tracker(
+    seq: SubRegionSequence, cfg: TrackerConfig, qualities: QualityClasses, tracker: str = "paper", frame_step: int = 1,
+) -> list[Track]:
+    """Track one sub-region, optionally at a reduced frame rate.
+
+    Args:
+        seq: the sequence.
+        cfg: tracker configuration.
+        qualities: the quality classes (K).
+        tracker: ``"paper"`` or a baseline name (``sort``, ``bytetrack``, ``ocsort``).
+        frame_step: keep every ``frame_step``-th frame (1 = full rate, 4 = a quarter of it).
+
+    Returns:
+        the tracks; their frame indices count the *kept* frames (frame f is original f * step).
+    """
+    if frame_step < 1:
+        raise ValueError(f"frame_step must be >= 1, got {frame_step}")
+    t = make_tracker(tracker, cfg, seq.manifest.frame_size, seq.manifest.direction, len(qualities),
+                     frame_rate_hz=seq.manifest.frame_rate_hz / frame_step)
+    use_images = tracker == "paper" and cfg.motion_compensation and seq.images is not None
+    it = iter(seq.images()) if use_images else None
+    pending: tuple[int, np.ndarray] | None = None
+    for f in range(0, len(seq.detections), frame_step):
+        image = None
+        if it is not None:
+            # Advance the image stream to frame f (frames may have been skipped as corrupt).
+            while pending is None or pending[0] < f:
+                pending = next(it, (10**12, None))
+            if pending[0] == f:
+                image = pending[1]
+        t.update(seq.detections[f], image)
+    return t.finish()
+
+
+def percent_error(estimated: int, gt: int) -> float | None:
+    """``100 * |estimated - gt| / gt``; 0 when both are 0; ``None`` when only gt is 0."""
+    if gt == 0:
+        return 0.0 if estimated == 0 else None
+    return 100.0 * abs(estimated - gt) / gt
+
+
+@dataclass(frozen=True)
+class CountRow:
+    """Estimated vs ground-truth counts of one group (a sub-region, a day, or all combined)."""
+
+    level: str  # "sub_region" | "day" | "combined"
+    key: str  # "2026-12-01/row-01/sub-01", "2026-12-01" or "combined"
+    estimated: dict[str, int]
+    ground_truth: dict[str, int]
+
+    @property
+    def error_pct(self) -> dict[str, float | None]:
+        return {k: percent_error(self.estimated[k], self.ground_truth[k]) for k in self.estimated}
+
+    @property
+    def signed_error(self) -> dict[str, int]:
+        return {k: self.estimated[k] - self.ground_truth[k] for k in self.estimated}
+
+    def to_json(self) -> dict[str, Any]:
+        return {"level": self.level, "key": self.key, "estimated": self.estimated, "ground_truth": self.ground_truth,
+                "error_pct": self.error_pct, "signed_error": self.signed_error}
+
+
+@dataclass(frozen=True)
+class CountTable:
+    """The tracking-results table, with the settings that produced it."""
+
+    qualities: tuple[str, ...]
+    rows: tuple[CountRow, ...]
+    settings: dict[str, Any] = field(default_factory=dict)
+    mot: dict[str, dict[str, float]] | None = None
+
+    @property
+    def combined(self) -> CountRow:
+        return next(r for r in self.rows if r.level == "combined")
+
+    def summary(self) -> dict[str, Any]:
+        """Headline figures: combined total / per-quality % error, worst quality, per-sub-region mean |error|."""
+        comb = self.combined
+        subs = [r for r in self.rows if r.level == "sub_region"]
+        sub_err = [r.error_pct["total"] for r in subs if r.error_pct["total"] is not None]
+        q_err = [comb.error_pct[q] for q in self.qualities]
+        out = {
+            "total_error_pct": comb.error_pct["total"],
+            "quality_error_pct": dict(zip(self.qualities, q_err)),
+            "max_quality_error_pct": None if any(e is None for e in q_err) else max(q_err, default=0.0),
+            "mean_abs_sub_region_total_error_pct": float(np.mean(sub_err)) if sub_err else None,
+            "estimated_total": comb.estimated["total"],
+            "gt_total": comb.ground_truth["total"],
+        }
+        if self.mot and "COMBINED" in self.mot:
+            out["HOTA"] = self.mot["COMBINED"]["HOTA"]
+            out["MOTA"] = self.mot["COMBINED"]["MOTA"]
+            out["IDF1"] = self.mot["COMBINED"]["IDF1"]
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        return {"qualities": list(self.qualities), "settings": self.settings, "summary": self.summary(),
+                "rows": [r.to_json() for r in self.rows], "mot": self.mot}
+
+    def to_text(self, levels: Sequence[str] = ("sub_region", "day", "combined")) -> str:
+        """The table as the paper lays it out: Estimated / GT / Percent error lines per group."""
+        cols = list(self.qualities) + ["total"]
+        width = max([len(r.key) for r in self.rows] + [10]) + 14
+        head = f"{'group':<{width}}" + "".join(f"{c:>9}" for c in cols)
+        lines = [head, "-" * len(head)]
+
+        def fmt_err(v: float | None) -> str:
+            return "n/a" if v is None else f"{v:.1f}%"
+
+        for r in self.rows:
+            if r.level not in levels:
+                continue
+            lines.append(f"{r.key + ' (Estimated)':<{width}}" + "".join(f"{r.estimated[c]:>9d}" for c in cols))
+            lines.append(f"{r.key + ' (GT)':<{width}}" + "".join(f"{r.ground_truth[c]:>9d}" for c in cols))
+            err = r.error_pct
+            lines.append(f"{r.key + ' (% error)':<{width}}" + "".join(f"{fmt_err(err[c]):>9}" for c in cols))
+            lines.append("")
+        return "\n".join(lines).rstrip() + "\n"
+
+
+def _gt_counts(gt: GroundTruth, qualities: QualityClasses, where: str) -> dict[str, int]:
+    unknown = sorted(set(gt.counts) - set(qualities.names))
+    if unknown:
+        raise CaptureError(f"{where}: ground-truth counts name unknown qualities {unknown}")
+    counts = {q: int(gt.counts.get(q, 0)) for q in qualities.names}
+    counts["total"] = sum(counts.values())
+    return counts
+
+
+def _add(a: dict[str, int], b: dict[str, int]) -> dict[str, int]:
+    return {k: a.get(k, 0) + b[k] for k in b}
+
+
+def _mot_rows(seq: SubRegionSequence, tracks: Sequence[Track], cfg: TrackerConfig, frame_step: int):
+    """GT and tracker MOT rows restricted to the counting region (outside Z_start and Z_stop)."""
+    from pepperq.evaluate.mot import gt_to_mot, tracks_to_mot
+
+    gt_rows = gt_to_mot(seq.ground_truth)
+    gt_rows = gt_rows[(gt_rows[:, 0] - 1) % frame_step == 0]
+    gt_rows[:, 0] = (gt_rows[:, 0] - 1) // frame_step + 1
+    trk_rows = tracks_to_mot(tracks)
+    width = float(seq.manifest.frame_size[0])
+    lo = cfg.stop_zone_frac if seq.manifest.direction == "right_to_left" else cfg.start_zone_frac
+    hi = 1.0 - (cfg.start_zone_frac if seq.manifest.direction == "right_to_left" else cfg.stop_zone_frac)
+
+    def inside(rows: np.ndarray) -> np.ndarray:
+        cx = centres_x(np.column_stack([rows[:, 2:4], rows[:, 2:4] + rows[:, 4:6]]))
+        return (cx > lo * width) & (cx < hi * width)
+
+    return gt_rows[inside(gt_rows)], trk_rows[inside(trk_rows)]
+
+
+def evaluate_counts(
+    sequences: Sequence[SubRegionSequence],
+    cfg: TrackerConfig,
+    qualities: QualityClasses,
+    tracker: str = "paper",
+    frame_step: int = 1,
+    with_mot: bool = False,
+    settings: Mapping[str, Any] | None = None,
+) -> CountTable:
+    """Track every sub-region and tabulate estimated vs ground-truth counts.
+
+    Args:
+        sequences: the sub-regions (any detection source).
+        cfg: tracker configuration.
+        qualities: the quality classes.
+        tracker: ``"paper"`` or a baseline name.
+        frame_step: evaluate at 1/frame_step of the frame rate.
+        with_mot: also compute HOTA / MOTA / IDF1 per sub-region and combined, on the counting
+            region (box centres outside Z_start and Z_stop, for ground truth and tracks alike).
+        settings: recorded in the table (e.g. the detection source).
+
+    Returns:
+        CountTable with one row per sub-region (sorted), per day and one combined row.
+    """
+    if not sequences:
+        raise ValueError("evaluate_counts needs at least one sub-region sequence")
+    sub_rows: list[CountRow] = []
+    per_day: dict[str, tuple[dict, dict]] = {}
+    total: tuple[dict, dict] = ({}, {})
+    mot_in: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    tracking_s = 0.0
+    frames = 0
+    for seq in sorted(sequences, key=lambda s: s.ref.key):
+        t0 = time.perf_counter()
+        tracks = run_tracker(seq, cfg, qualities, tracker=tracker, frame_step=frame_step)
+        tracking_s += time.perf_counter() - t0
+        frames += len(range(0, len(seq.detections), frame_step))
+        est = count_by_quality(tracks, qualities)
+        gt = _gt_counts(seq.ground_truth, qualities, str(seq.ref.path))
+        sub_rows.append(CountRow("sub_region", seq.ref.key, est, gt))
+        day = seq.ref.date.isoformat()
+        e0, g0 = per_day.get(day, ({}, {}))
+        per_day[day] = (_add(e0, est), _add(g0, gt))
+        total = (_add(total[0], est), _add(total[1], gt))
+        if with_mot:
+            mot_in[seq.ref.key] = _mot_rows(seq, tracks, cfg, frame_step)
+        log.debug("%s: estimated %s, gt %s", seq.ref.key, est, gt)
+    rows = sub_rows + [CountRow("day", d, e, g) for d, (e, g) in sorted(per_day.items())]
+    rows.append(CountRow("combined", "combined", *total))
+    mot = None
+    if with_mot:
+        from pepperq.evaluate.mot import mot_metrics
+
+        mot = mot_metrics(mot_in)
+        if len(mot_in) == 1:
+            mot["COMBINED"] = next(iter(mot.values()))
+    s = {"tracker": tracker, "frame_step": frame_step, "tracker_config": dataclasses.asdict(cfg),
+         "frames": frames, "tracking_s": tracking_s}
+    s.update(settings or {})
+    return CountTable(tuple(qualities.names), tuple(rows), s, mot)
+
+
+def count_error_objective(table: CountTable) -> tuple[float, float]:
+    """The tuning objective (lower is better): (sum over sub-regions of |total error|, sum of
+    per-quality |errors|) — the first is minimised, the second breaks ties."""
+    subs = [r for r in table.rows if r.level == "sub_region"]
+    total = float(sum(abs(r.signed_error["total"]) for r in subs))
+    per_q = float(sum(abs(r.signed_error[q]) for r in subs for q in table.qualities))
+    return total, per_q
+
+
+#: The default tuning grid (the paper tuned gamma_dt, gamma_merge, gamma_bndry; zones were set empirically).
+DEFAULT_GRID: dict[str, tuple[float, ...]] = {
+    "min_match_iou": (0.1, 0.2, 0.3, 0.4, 0.5),
+    "merge_iou": (0.2, 0.3, 0.4, 0.5, 0.6),
+    "boundary_containment": (0.3, 0.5, 0.7, 0.9),
+    "start_zone_frac": (0.1, 0.2),
+    "stop_zone_frac": (0.1, 0.15),
+}
+
+
+def tune_tracker(
+    train: Sequence[SubRegionSequence],
+    base: TrackerConfig,
+    qualities: QualityClasses,
+    grid: Mapping[str, Sequence[float]] = DEFAULT_GRID,
+) -> tuple[TrackerConfig, list[dict[str, Any]]]:
+    """Grid search of tracker thresholds on the train split, minimising count error.
+
+    Args:
+        train: the train sub-regions (never the eval split).
+        base: the configuration whose other fields are kept.
+        qualities: the quality classes.
+        grid: field name -> values to try (every combination).
+
+    Returns:
+        (best configuration, one result per grid point sorted best first: params, objective, summary).
+
+    Raises:
+        ValueError: empty train split, or a grid key that is not a TrackerConfig field.
+    """
+    if not train:
+        raise ValueError("tune_tracker needs at least one train sub-region")
+    names = list(grid)
+    valid = {f.name for f in dataclasses.fields(TrackerConfig)}
+    bad = sorted(set(names) - valid)
+    if bad:
+        raise ValueError(f"grid keys {bad} are not TrackerConfig fields")
+    results = []
+    for values in itertools.product(*(grid[n] for n in names)):
+        params = dict(zip(names, values))
+        cfg = dataclasses.replace(base, **params)
+        table = evaluate_counts(train, cfg, qualities)
+        results.append({"params": params, "objective": count_error_objective(table), "summary": table.summary()})
+    # Ties keep grid order after the paper's values sort first (stable sort, paper defaults win ties).
+    paper = {n: getattr(TrackerConfig(), n) for n in names}
+    results.sort(key=lambda r: (r["objective"], r["params"] != paper))
+    best = dataclasses.replace(base, **results[0]["params"])
+    log.info("tuning: best %s objective %s over %d points", results[0]["params"], results[0]["objective"], len(results))
+    return best, results
+
+
+def select_sequences(sequences: Sequence[SubRegionSequence], selectors: Sequence[str] | None) -> list[SubRegionSequence]:
+    """The sequences a split names.
+
+    Args:
+        sequences: all sub-regions.
+        selectors: each a date (``2026-12-10``), a row name (``row-01``), or a key prefix
+            (``2026-12-10/row-01`` or ``2026-12-10/row-01/sub-02``); ``None`` or empty selects all.
+
+    Returns:
+        the matching sequences, in their original order.
+
+    Raises:
+        ValueError: a selector matches no sequence (a typo would otherwise silently shrink a split).
+    """
+    if not selectors:
+        return list(sequences)
+    out = []
+    for seq in sequences:
+        key = seq.ref.key
+        if any(sel == seq.ref.row or sel == key or key.startswith(sel.rstrip("/") + "/") for sel in selectors):
+            out.append(seq)
+    for sel in selectors:
+        if not any(sel == q.ref.row or sel == q.ref.key or q.ref.key.startswith(sel.rstrip("/") + "/")
+                   for q in sequences):
+            raise ValueError(f"split selector {sel!r} matches no sub-region (have e.g. {sequences[0].ref.key!r})")
+    return out

@@ -1,0 +1,612 @@
+"""The per-sub-region pipeline: frames -> detector -> tracker -> track store, plus the night's plan and summary.
+
+Everything heavy lives here so orchestration (``flows/``) stays thin: a flow task calls one of
+:func:`plan_night`, :func:`run_sub_region`, :func:`refresh_store` or :func:`summarise_night`
+with paths, ids and counts, and gets back a small JSON-able dict. pepperq never imports Prefect.
+
+Memory is bounded in the sequence length: frames are decoded in batches, detections are streamed
+to Parquet in row groups, and only the tracker's compact per-track log grows with the run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import functools
+import json
+import logging
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Callable, Iterable, Protocol, Sequence
+
+import numpy as np
+import pyarrow as pa
+
+from pepperq.capture.manifest import CaptureError, Manifest, SubRegionRef, find_sub_regions, load_manifest, parse_date
+from pepperq.capture.sources import batched, open_frames
+from pepperq.config import TrackerConfig, from_mapping
+from pepperq.store.schema import COUNTS, DETECTIONS, RUNS, SCHEMA_VERSION, TRACKS
+from pepperq.store.track_store import StoreError, TrackStore, host_name, new_run_id
+from pepperq.types import Detections, FrameDetector, QualityClasses
+
+__all__ = [
+    "DetectorFactory",
+    "ORACLE_MODEL",
+    "make_detector_factory",
+    "plan_night",
+    "process_sub_region",
+    "refresh_store",
+    "run_sub_region",
+    "summarise_night",
+    "tracks_table",
+]
+
+log = logging.getLogger(__name__)
+
+#: ``model`` value selecting the ground-truth oracle (needs ground truth beside each capture).
+ORACLE_MODEL = "oracle"
+#: The oracle reports a fruit only when at least this fraction of it is visible: the simulator's counting
+#: rule uses 0.3 (``pepperq.simulate.COUNT_MIN_VISIBLE_FRACTION``); slivers seen through leaves otherwise
+#: break into many short tracks (3x over-count on a dense night).
+ORACLE_MIN_VISIBLE_FRACTION = 0.3
+#: Detection rows buffered before a Parquet row group is written.
+DETECTION_FLUSH_ROWS = 65536
+#: At most this many skipped frames are listed one by one in the run record (all are counted).
+MAX_LISTED_SKIPS = 1000
+
+ProgressFn = Callable[[int, "int | None"], None]
+
+
+class DetectorFactory(Protocol):
+    """Builds the detector for one sub-region (a model is shared; the oracle reads that capture's truth)."""
+
+    def __call__(self, folder: Path, manifest: Manifest) -> FrameDetector: ...
+
+
+# --------------------------------------------------------------------------------------------- detectors
+@functools.lru_cache(maxsize=4)
+def _load_model(model: str | None, num_threads: int | None = None) -> FrameDetector:
+    # torch lives in pepperq.detect; import it only when a model is used.
+    try:
+        from pepperq.detect import load_detector
+    except ImportError:
+        from pepperq.detect.inference import load_detector
+    return load_detector(model, num_threads=num_threads)
+
+
+def _oracle(folder: Path, manifest: Manifest) -> FrameDetector:
+    from pepperq.capture.ground_truth import load_ground_truth
+    from pepperq.detect.oracle import GroundTruthDetector
+
+    gt = load_ground_truth(folder, manifest)
+    if gt is None:
+        raise CaptureError(f"{folder / 'manifest.json'}: model 'oracle' needs ground truth, the manifest has none")
+    qualities = QualityClasses(manifest.qualities) if manifest.qualities else QualityClasses()
+    return GroundTruthDetector(gt, qualities, min_visible_fraction=ORACLE_MIN_VISIBLE_FRACTION)
+
+
+def make_detector_factory(model: str | None, num_threads: int | None = None) -> DetectorFactory:
+    """The detector factory for a flow's ``model`` parameter.
+
+    Args:
+        model: ``"oracle"`` (ground truth beside each capture), a path to trained weights, or
+            ``None`` for the shipped default model (``pepperq.detect.load_detector(None)``).
+            A model is loaded once per process and shared by its sub-regions.
+        num_threads: torch intra-op threads of a model (``None``: torch's default).
+    """
+    if model == ORACLE_MODEL:
+        return _oracle
+    return lambda folder, manifest: _load_model(model, num_threads)
+
+
+# --------------------------------------------------------------------------------------------- tables
+def _detections_batch(run_id: str, frames: Sequence[int], dets: Sequence[Detections],
+                      ids: Sequence[np.ndarray]) -> dict[str, np.ndarray] | None:
+    sizes = np.array([len(d) for d in dets], np.int64)
+    n = int(sizes.sum())
+    if n == 0:
+        return None
+    xyxy = np.concatenate([d.xyxy for d in dets])
+    probs = np.concatenate([d.quality_probs for d in dets])
+    return {
+        "frame": np.repeat(np.asarray(frames, np.int32), sizes),
+        "det_index": np.concatenate([np.arange(s, dtype=np.int32) for s in sizes]),
+        "track_id": np.concatenate([np.asarray(i, np.int64) for i in ids]),
+        "xyxy": xyxy,
+        "score": np.concatenate([d.scores for d in dets]),
+        "quality": probs.argmax(axis=1).astype(np.int16),
+        "probs": probs,
+    }
+
+
+def _detections_table(run_id: str, parts: list[dict[str, np.ndarray]]) -> pa.Table:
+    if not parts:
+        return DETECTIONS.empty_table()
+    col = lambda k: np.concatenate([p[k] for p in parts])  # noqa: E731
+    xyxy, probs = col("xyxy"), col("probs")
+    n, k = probs.shape
+    return pa.table(
+        {
+            "run_id": pa.array([run_id] * n, pa.string()),
+            "frame": col("frame"),
+            "det_index": col("det_index"),
+            "track_id": col("track_id"),
+            "x1": xyxy[:, 0], "y1": xyxy[:, 1], "x2": xyxy[:, 2], "y2": xyxy[:, 3],
+            "score": col("score"),
+            "quality": col("quality"),
+            "quality_probs": pa.FixedSizeListArray.from_arrays(pa.array(probs.reshape(-1), pa.float32()), k)
+            .cast(pa.list_(pa.float32())),
+        },
+        schema=DETECTIONS,
+    )
+
+
+def tracks_table(tracks: Sequence, qualities: QualityClasses, run_id: str, manifest: Manifest,
+                 num_frames: int, min_detections: int = 1) -> pa.Table:
+    """One row per track (schema :data:`pepperq.store.schema.TRACKS`).
+
+    ``position_m`` is the row offset plus the frame in which the box centre is closest to the image
+    centre times metres per frame (``length_m / num_frames``; the manifest has no speed). It is
+    accurate to about half the camera's field of view, and NULL when the manifest lacks
+    ``row_offset_m`` or ``length_m``.
+
+    Args:
+        tracks: :class:`pepperq.track.Track` objects.
+        qualities: the quality classes (names of ``quality``).
+        run_id: the attempt id put on every row.
+        manifest: the sub-region's manifest (frame size, row offset, length).
+        num_frames: frames in the sequence (for metres per frame).
+        min_detections: tracks with fewer detected frames are stored but not ``counted``.
+    """
+    k = len(qualities)
+    cx_mid = manifest.frame_size[0] / 2.0
+    m_per_frame = None
+    if manifest.row_offset_m is not None and manifest.length_m is not None and num_frames > 0:
+        m_per_frame = manifest.length_m / num_frames
+    rows: dict[str, list] = {name: [] for name in TRACKS.names}
+    for t in tracks:
+        det = np.asarray(t.detected, bool)
+        boxes = np.asarray(t.xyxy, np.float32)
+        seen = boxes[det] if det.any() else boxes
+        cx = (seen[:, 0] + seen[:, 2]) / 2.0
+        cy = (seen[:, 1] + seen[:, 3]) / 2.0
+        wh = seen[:, 2:] - seen[:, :2]
+        scores = np.asarray(t.scores, np.float32)[det] if det.any() else np.zeros(1, np.float32)
+        frames_seen = np.asarray(t.frames)[det] if det.any() else np.asarray(t.frames)
+        if m_per_frame is not None:
+            centre_frame = int(frames_seen[int(np.argmin(np.abs(cx - cx_mid)))])
+            position = float(manifest.row_offset_m + centre_frame * m_per_frame)
+        else:
+            position = None
+        votes = np.asarray(t.quality_votes, np.int64).reshape(-1)
+        if votes.shape != (k,):
+            raise ValueError(f"track {t.track_id}: quality_votes must be ({k},), got {votes.shape}")
+        values = {
+            "run_id": run_id,
+            "track_id": int(t.track_id),
+            "first_frame": int(t.first_frame),
+            "last_frame": int(t.last_frame),
+            "num_frames": int(t.last_frame - t.first_frame + 1),
+            "num_detections": int(det.sum()),
+            "counted": bool(getattr(t, "counted", True) and det.sum() >= min_detections),
+            "first_cx_px": float(cx[0]), "first_cy_px": float(cy[0]),
+            "last_cx_px": float(cx[-1]), "last_cy_px": float(cy[-1]),
+            "mean_width_px": float(wh[:, 0].mean()), "mean_height_px": float(wh[:, 1].mean()),
+            "max_width_px": float(wh[:, 0].max()), "max_height_px": float(wh[:, 1].max()),
+            "mean_score": float(scores.mean()), "max_score": float(scores.max()),
+            "quality_votes": votes.tolist(),
+            "quality": int(t.quality),
+            "quality_name": qualities.name(int(t.quality)),
+            "position_m": position,
+        }
+        for name, v in values.items():
+            rows[name].append(v)
+    return pa.table(rows, schema=TRACKS)
+
+
+def _counts_table(counts: dict[str, int], qualities: QualityClasses, run_id: str) -> pa.Table:
+    return pa.table(
+        {
+            "run_id": [run_id] * len(qualities),
+            "quality": list(range(len(qualities))),
+            "quality_name": list(qualities.names),
+            "count": [int(counts.get(n, 0)) for n in qualities.names],
+        },
+        schema=COUNTS,
+    )
+
+
+def _run_record(values: dict[str, Any]) -> pa.Table:
+    row = {name: [values.get(name)] for name in RUNS.names}
+    return pa.table(row, schema=RUNS)
+
+
+def _pepperq_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("pepperq")
+    except Exception:  # noqa: BLE001 - metadata missing in a source checkout
+        return "unknown"
+
+
+def _utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.timezone.utc)
+
+
+# --------------------------------------------------------------------------------------------- one sub-region
+def process_sub_region(
+    ref: SubRegionRef,
+    detector: FrameDetector | DetectorFactory,
+    tracker_cfg: TrackerConfig,
+    store: TrackStore,
+    batch_size: int = 8,
+    *,
+    night_run_id: str | None = None,
+    run_id: str | None = None,
+    progress: ProgressFn | None = None,
+    min_detections: int = 1,
+    publish: bool = True,
+) -> dict[str, Any]:
+    """Detect, track and count one sub-region and replace its slice in the store atomically.
+
+    On any error the attempt is recorded in the store's ``attempts`` (status ``failed``, with
+    the error) and the error is re-raised; the previously published slice stays intact.
+
+    Args:
+        ref: the sub-region (``<captures>/<date>/<row>/<sub_region>``).
+        detector: a :class:`~pepperq.types.FrameDetector`, or a factory ``(folder, manifest) -> detector``.
+        tracker_cfg: the tracker's parameters (recorded in the run record).
+        store: the track store.
+        batch_size: frames per ``detect_batch`` call (>= 1).
+        night_run_id: the nightly run this attempt belongs to (recorded; groups ``night_runs``).
+        run_id: this attempt's id (default: a new one).
+        progress: called as ``progress(frames_done, frames_expected_or_None)`` after every batch.
+        min_detections: tracks detected in fewer frames are stored but not counted.
+        publish: re-publish the night for the SQL views at the end (a flow leaves it to its
+            refresh step, once for the whole night).
+
+    Returns:
+        ``{"key", "run_id", "status": "ok", "frames_read", "frames_skipped", "frames_missing",
+        "skip_reasons", "num_detections", "num_tracks", "counts": {quality: n, "total": n},
+        "durations_s": {...}}``.
+
+    Raises:
+        CaptureError: the manifest or frames cannot be read at all.
+        ValueError: ``batch_size`` < 1, or the detector's qualities disagree with the manifest.
+        OSError: the store cannot be written.
+    """
+    from pepperq.track import PaperTracker, count_by_quality
+
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    run_id = run_id or new_run_id()
+    started = _utcnow()
+    t_start = time.perf_counter()
+    durations = {"read_s": 0.0, "detect_s": 0.0, "track_s": 0.0, "write_s": 0.0}
+    info: dict[str, Any] = {"run_id": run_id, "night_run_id": night_run_id, "batch_size": batch_size,
+                            "tracker_params": json.dumps(dataclasses.asdict(tracker_cfg), sort_keys=True),
+                            "started_at": started, "schema_version": SCHEMA_VERSION,
+                            "pepperq_version": _pepperq_version(), "host": host_name()}
+    try:
+        manifest = load_manifest(ref.path)
+        info["frames_expected"] = manifest.num_frames
+        det = detector(ref.path, manifest) if not hasattr(detector, "detect_batch") else detector
+        info.update(model_name=det.name, model_version=det.version, qualities=list(det.qualities.names))
+        qualities: QualityClasses = det.qualities
+        if manifest.qualities is not None and tuple(manifest.qualities) != tuple(qualities.names):
+            raise ValueError(
+                f"{ref.path / 'manifest.json'}: qualities {list(manifest.qualities)} differ from the "
+                f"detector's {list(qualities.names)}"
+            )
+        tracker = PaperTracker(tracker_cfg, frame_size=manifest.frame_size, direction=manifest.direction,
+                               num_qualities=len(qualities))
+        source = open_frames(ref.path, manifest)
+        frames_iter = iter(source)
+        pending: list[dict[str, np.ndarray]] = []
+        pending_rows = 0
+        frames_done = 0
+        last_index = -1
+        with store.open_slice(ref.date, ref.row, ref.sub_region, run_id) as writer:
+            batches = batched(frames_iter, batch_size)
+            while True:
+                t0 = time.perf_counter()
+                batch = next(batches, None)
+                durations["read_s"] += time.perf_counter() - t0
+                if batch is None:
+                    break
+                indices = [f.index for f in batch]
+                t0 = time.perf_counter()
+                dets = det.detect_batch([f.image for f in batch], indices)
+                durations["detect_s"] += time.perf_counter() - t0
+                if len(dets) != len(batch):
+                    raise ValueError(f"detector {det.name} returned {len(dets)} results for {len(batch)} frames")
+                t0 = time.perf_counter()
+                use_image = tracker_cfg.motion_compensation
+                ids = [tracker.update(d, image=f.image if use_image else None) for d, f in zip(dets, batch)]
+                durations["track_s"] += time.perf_counter() - t0
+                part = _detections_batch(run_id, indices, dets, ids)
+                if part is not None:
+                    pending.append(part)
+                    pending_rows += len(part["frame"])
+                if pending_rows >= DETECTION_FLUSH_ROWS:
+                    t0 = time.perf_counter()
+                    writer.write_detections(_detections_table(run_id, pending))
+                    durations["write_s"] += time.perf_counter() - t0
+                    pending, pending_rows = [], 0
+                frames_done += len(batch)
+                last_index = indices[-1]
+                if progress is not None:
+                    progress(frames_done, manifest.num_frames)
+            t0 = time.perf_counter()
+            tracks = tracker.finish()
+            durations["track_s"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            writer.write_detections(_detections_table(run_id, pending))
+            num_frames = max(manifest.num_frames or 0, last_index + 1)
+            counts = count_by_quality(tracks, qualities, min_detections=min_detections)
+            writer.write_table("tracks", tracks_table(tracks, qualities, run_id, manifest, num_frames, min_detections))
+            writer.write_table("counts", _counts_table(counts, qualities, run_id))
+            skips = source.skips
+            info.update(
+                status="ok", frames_read=frames_done, frames_skipped=skips.num_skipped,
+                frames_missing=len(skips.missing), skip_reasons=json.dumps(skips.reasons(), sort_keys=True),
+                skipped_frames=json.dumps([{"index": s.index, "path": s.path, "reason": s.reason}
+                                           for s in skips.skipped[:MAX_LISTED_SKIPS]]),
+                num_detections=writer.num_detections, num_tracks=len(tracks), num_counted=counts["total"],
+            )
+            durations["write_s"] += time.perf_counter() - t0
+            info.update(durations, total_s=time.perf_counter() - t_start, finished_at=_utcnow())
+            record = _run_record(info)
+            writer.write_table("runs", record)
+        store.record_attempt(ref.date, ref.row, ref.sub_region, record)
+        if publish:
+            store.publish_night(ref.date)
+    except BaseException as exc:
+        info.update(durations, status="failed", error_type=type(exc).__name__, error=_error_text(exc),
+                    total_s=time.perf_counter() - t_start, finished_at=_utcnow())
+        try:
+            store.record_attempt(ref.date, ref.row, ref.sub_region, _run_record(info))
+            if publish:
+                store.publish_night(ref.date)
+        except Exception:  # noqa: BLE001 - never hide the original error behind a bookkeeping one
+            log.exception("%s: could not record the failed attempt", ref.key)
+        log.error("%s: failed: %s: %s", ref.key, type(exc).__name__, exc)
+        raise
+    result = {
+        "key": ref.key, "date": ref.date.isoformat(), "row": ref.row, "sub_region": ref.sub_region,
+        "run_id": run_id, "status": "ok", "frames_read": frames_done, "frames_skipped": info["frames_skipped"],
+        "frames_missing": info["frames_missing"], "skip_reasons": skips.reasons(),
+        "num_detections": info["num_detections"], "num_tracks": len(tracks), "counts": counts,
+        "durations_s": {k: round(v, 4) for k, v in durations.items()} | {"total_s": round(info["total_s"], 4)},
+    }
+    log.info("%s: %d frames (%d skipped), %d tracks, %d fruit in %.2f s", ref.key, frames_done,
+             info["frames_skipped"], len(tracks), counts["total"], info["total_s"])
+    return result
+
+
+def _error_text(exc: BaseException) -> str:
+    text = f"{type(exc).__name__}: {exc}"
+    tb = traceback.extract_tb(exc.__traceback__)
+    if tb:
+        last = tb[-1]
+        text += f" (at {Path(last.filename).name}:{last.lineno})"
+    return text[:2000]
+
+
+def run_sub_region(
+    captures: str | Path,
+    date: str,
+    row: str,
+    sub_region: str,
+    store_root: str | Path,
+    model: str | None = None,
+    tracker: dict[str, Any] | None = None,
+    batch_size: int = 8,
+    night_run_id: str | None = None,
+    progress: ProgressFn | None = None,
+    detector_threads: int | None = None,
+    publish: bool = True,
+) -> dict[str, Any]:
+    """:func:`process_sub_region` from plain values (what a flow task calls).
+
+    Args:
+        captures: the capture root; the sub-region is ``<captures>/<date>/<row>/<sub_region>``.
+        date: ``YYYY-MM-DD``.
+        row, sub_region: names (validated).
+        store_root: the track store folder.
+        model: see :func:`make_detector_factory`.
+        tracker: TrackerConfig fields to override (e.g. ``{"min_score": 0.6}``).
+        batch_size, night_run_id, progress, publish: as for :func:`process_sub_region`.
+        detector_threads: torch threads of a model detector (share the cores between parallel tasks).
+
+    Returns:
+        :func:`process_sub_region`'s result dict.
+    """
+    cfg = from_mapping(TrackerConfig, tracker or {}, "tracker")
+    ref = SubRegionRef(Path(captures), parse_date(date, f"{captures}/{date}"), row, sub_region)
+    return process_sub_region(ref, make_detector_factory(model, detector_threads), cfg, TrackStore(store_root), batch_size,
+                              night_run_id=night_run_id, progress=progress, publish=publish)
+
+
+# --------------------------------------------------------------------------------------------- the night
+def plan_night(
+    captures: str | Path,
+    date: str,
+    store_root: str | Path,
+    rows: Sequence[str] | None = None,
+    night_run_id: str | None = None,
+) -> dict[str, Any]:
+    """Find a night's sub-regions and validate their manifests.
+
+    Invalid manifests are recorded as failed attempts in the store (so the night's record says
+    what failed and why) and left out of ``valid``.
+
+    Returns:
+        ``{"date", "valid": [{"row", "sub_region", "num_frames"}], "invalid": [{"row", "sub_region",
+        "error"}], "refused": [{"path", "reason"}]}``.
+
+    Raises:
+        CaptureError: there is no capture folder for ``date``.
+    """
+    found = find_sub_regions(captures, date, list(rows) if rows is not None else None)
+    store = TrackStore(store_root)
+    plan: dict[str, Any] = {"date": str(date), "valid": [], "invalid": [],
+                            "refused": [{"path": p, "reason": r} for p, r in found.refused]}
+    for ref in found.found:
+        try:
+            manifest = load_manifest(ref.path)
+        except CaptureError as exc:
+            now = _utcnow()
+            store.record_attempt(ref.date, ref.row, ref.sub_region, _run_record({
+                "run_id": new_run_id(), "night_run_id": night_run_id, "status": "failed",
+                "error_type": type(exc).__name__, "error": str(exc)[:2000], "started_at": now, "finished_at": now,
+                "schema_version": SCHEMA_VERSION, "pepperq_version": _pepperq_version(), "host": host_name()}))
+            plan["invalid"].append({"row": ref.row, "sub_region": ref.sub_region, "error": str(exc)})
+            log.error("%s: invalid manifest: %s", ref.key, exc)
+            continue
+        plan["valid"].append({"row": ref.row, "sub_region": ref.sub_region, "num_frames": manifest.num_frames})
+    log.info("%s: %d sub-region(s) to process, %d invalid, %d refused", date, len(plan["valid"]),
+             len(plan["invalid"]), len(plan["refused"]))
+    return plan
+
+
+def refresh_store(store_root: str | Path) -> list[str]:
+    """Publish the store's changed nights and re-create its SQL views; returns the view names.
+
+    When readers keep the database file locked, the nights are still published (the views read
+    them through globs, so the new data shows) and only the view re-creation is skipped with a
+    warning (returns ``[]``), unless the file does not exist yet.
+    """
+    store = TrackStore(store_root)
+    try:
+        return store.refresh_views()
+    except StoreError as exc:
+        if "locked" not in str(exc) or not store.db_path.is_file():
+            raise
+        store.publish_all()
+        log.warning("%s: views not refreshed, the database is in use: %s", store.db_path, exc)
+        return []
+
+
+def prune_removed(store_root: str | Path, captures: str | Path, date: str, rows: Iterable[str]) -> list[str]:
+    """Remove published slices of ``rows`` on ``date`` whose capture folder no longer exists.
+
+    A re-run of a night then leaves exactly the sub-regions that are on disk; a sub-region that
+    exists but failed keeps its previous data.
+
+    Returns:
+        The removed slice keys.
+    """
+    store = TrackStore(store_root)
+    removed = []
+    for row in rows:
+        for key in store.slices(date, row):
+            if not (Path(captures) / key.date / key.row / key.sub_region).is_dir():
+                store.delete_sub_region(key.date, key.row, key.sub_region)
+                removed.append(str(key))
+    return removed
+
+
+def summarise_night(
+    store_root: str | Path,
+    date: str,
+    night_run_id: str,
+    results: Sequence[dict[str, Any]],
+    failures: Sequence[dict[str, Any]],
+    out_dir: str | Path | None = None,
+    captures: str | Path | None = None,
+) -> dict[str, Any]:
+    """The night's summary: per-row counts from SQL, failures, and the reports.
+
+    Builds the night's reports with ``pepperq.report.build_night_reports(store, date, out_dir,
+    captures=captures)`` (into ``<out_dir>/<date>/``) when that module exists, else writes a
+    Markdown summary table there. Also writes the summary as
+    JSON to ``<store>/nights/<date>/<night_run_id>.json``.
+
+    Args:
+        store_root: the track store.
+        date: ``YYYY-MM-DD``.
+        night_run_id: the nightly run's id.
+        results: :func:`process_sub_region` result dicts of the sub-regions that succeeded.
+        failures: ``{"row", "sub_region", "error"}`` of those that failed.
+        out_dir: reports root (default ``<store>/reports``); the night's go to ``<out_dir>/<date>``.
+        captures: the capture root, passed to the report (sub-region lengths, ground truth).
+
+    Returns:
+        ``{"date", "night_run_id", "status": "complete" | "partial" | "failed" | "empty", "rows": [...],
+        "qualities", "failures", "frames_read", "sub_regions_ok", "sub_regions_failed", "reports": [...],
+        "report_dir", "summary_markdown", "report_markdown" (when the report stage made one),
+        "report_error" (when it failed: the summary table is written instead)}``.
+    """
+    store = TrackStore(store_root)
+    day = str(date)
+    reports_root = Path(out_dir) if out_dir is not None else store.root / "reports"
+    table = store.query(store.named_query("night_counts_by_row"), [day]).to_pylist()
+    qualities: list[str] = []
+    per_row: dict[str, dict[str, int]] = {}
+    for r in table:
+        if r["quality_name"] not in qualities:
+            qualities.append(r["quality_name"])
+        per_row.setdefault(r["row"], {})[r["quality_name"]] = int(r["n"])
+    rows = [{"row": row, **c, "total": sum(c.values())} for row, c in per_row.items()]
+    n_ok, n_failed = len(results), len(failures)
+    status = "empty" if n_ok + n_failed == 0 else "complete" if n_failed == 0 else "failed" if n_ok == 0 else "partial"
+    summary: dict[str, Any] = {
+        "date": day, "night_run_id": night_run_id, "status": status, "qualities": qualities, "rows": rows,
+        "sub_regions_ok": n_ok, "sub_regions_failed": n_failed, "failures": list(failures),
+        "frames_read": int(sum(r.get("frames_read", 0) for r in results)),
+        "frames_skipped": int(sum(r.get("frames_skipped", 0) for r in results)),
+        "processing_s": round(float(sum(r.get("durations_s", {}).get("total_s", 0.0) for r in results)), 3),
+    }
+    summary["summary_markdown"] = night_markdown(summary)
+    try:
+        from pepperq.report import build_night_reports  # the report stage; optional here
+    except ImportError:
+        build_night_reports = None
+    made = None
+    if build_night_reports is not None:
+        try:
+            made = build_night_reports(store, day, reports_root, captures=captures)
+        except Exception as exc:  # noqa: BLE001 - the counts are stored; a report bug must not lose the night
+            log.exception("%s: building the night's reports failed; writing the summary table instead", day)
+            summary["report_error"] = f"{type(exc).__name__}: {exc}"[:2000]
+    if made is not None:
+        report_dir = Path(getattr(made, "out_dir", reports_root / day))
+        paths = [getattr(made, a, None) for a in ("index_html", "markdown_path", "pdf_path")]
+        reports = [str(p) for p in paths if p]
+        if getattr(made, "markdown", None):
+            summary["report_markdown"] = made.markdown
+    else:
+        report_dir = reports_root / day
+        report_dir.mkdir(parents=True, exist_ok=True)
+        path = report_dir / "summary.md"
+        path.write_text(summary["summary_markdown"], encoding="utf-8")
+        reports = [str(path)]
+    summary["report_dir"] = str(report_dir)
+    summary["reports"] = reports
+    record_dir = store.night_record_dir(day)
+    record_dir.mkdir(parents=True, exist_ok=True)
+    (record_dir / f"{night_run_id}.json").write_text(json.dumps(summary, indent=2, default=str), encoding="utf-8")
+    return summary
+
+
+def night_markdown(summary: dict[str, Any]) -> str:
+    """A Markdown table of a night summary's per-row counts and its failures."""
+    q = summary["qualities"]
+    lines = [f"# Night {summary['date']} — {summary['status']}", "",
+             f"{summary['sub_regions_ok']} sub-region(s) processed, {summary['sub_regions_failed']} failed; "
+             f"{summary['frames_read']} frames read, {summary['frames_skipped']} skipped.", ""]
+    if summary["rows"]:
+        lines += ["| row | " + " | ".join(q) + " | total |", "|---" * (len(q) + 2) + "|"]
+        for r in summary["rows"]:
+            lines.append(f"| {r['row']} | " + " | ".join(str(r.get(n, 0)) for n in q) + f" | {r['total']} |")
+    else:
+        lines.append("No counts stored for this night.")
+    if summary["failures"]:
+        lines += ["", "## Failed sub-regions", "", "| row | sub-region | error |", "|---|---|---|"]
+        for f in summary["failures"]:
+            err = str(f.get("error", "")).replace("|", "\\|").replace("\n", " ")[:300]
+            lines.append(f"| {f['row']} | {f['sub_region']} | {err} |")
+    return "\n".join(lines) + "\n"

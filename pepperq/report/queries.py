@@ -1,0 +1,285 @@
+"""Fill a :class:`~pepperq.report.model.NightReportData` from the track store.
+
+The SQL lives in ``sql/report_*.sql``: each file defines one TEMP table macro named after the file,
+defined here on the store's read-only connection and called with bound parameters (never formatted
+into the SQL text). Optionally, the night's capture folder adds what the store does not keep:
+sub-region lengths and offsets along the row, ground-truth counts, and sub-regions captured but never
+processed.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import logging
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from pepperq.capture.manifest import CaptureError, find_sub_regions, load_manifest
+from pepperq.config import FarmConfig
+from pepperq.report.model import (
+    STATUS_FAILED,
+    STATUS_MISSING,
+    STATUS_OK,
+    FruitPosition,
+    HistoryPoint,
+    NightReportData,
+    SubRegionNight,
+    Transition,
+)
+from pepperq.report.model_card import model_info
+from pepperq.report.plan import harvest_ready_index
+from pepperq.types import QualityClasses, validate_name
+
+__all__ = ["REPORT_QUERIES", "load_night_data", "report_sql_dir", "run_report_query"]
+
+log = logging.getLogger(__name__)
+
+#: The report's query macros, one per ``sql/<name>.sql`` file.
+REPORT_QUERIES = ("report_sub_regions", "report_counts", "report_expected", "report_positions", "report_transitions")
+
+
+def report_sql_dir() -> Path:
+    """The folder holding ``report_*.sql`` (the repo's ``sql/``, or one packaged beside pepperq)."""
+    here = Path(__file__).resolve()
+    for candidate in (here.parents[2] / "sql", here.parents[1] / "sql"):
+        if (candidate / "report_counts.sql").is_file():
+            return candidate
+    raise FileNotFoundError(f"no sql/report_*.sql query files found near {here.parents[1]}")
+
+
+def _define_macros(con, sql_dir: Path) -> None:
+    for name in REPORT_QUERIES:
+        path = sql_dir / f"{name}.sql"
+        try:
+            con.execute(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{path}: report query file missing") from None
+        except Exception as exc:  # duckdb.Error subclasses; name the file
+            raise ValueError(f"{path}: report query does not bind against the store: {exc}") from None
+
+
+def run_report_query(con, name: str, params: list[Any]) -> list[dict[str, Any]]:
+    """Call report macro ``name`` with bound ``params``; returns the rows as dicts.
+
+    Raises:
+        ValueError: ``name`` is not one of :data:`REPORT_QUERIES`.
+    """
+    if name not in REPORT_QUERIES:
+        raise ValueError(f"unknown report query {name!r}; expected one of {REPORT_QUERIES}")
+    placeholders = ", ".join("?" for _ in params)
+    cur = con.execute(f"SELECT * FROM {name}({placeholders})", params)  # name is from the fixed list above
+    cols = [d[0] for d in cur.description]
+    return [dict(zip(cols, r)) for r in cur.fetchall()]
+
+
+def _qualities_from_runs(runs: list[dict[str, Any]], farm: FarmConfig) -> QualityClasses:
+    seen = [tuple(r["qualities"]) for r in runs if r.get("qualities")]
+    if not seen:
+        return QualityClasses(tuple(farm.detector.qualities))
+    first = seen[0]
+    if any(s != first for s in seen):
+        raise ValueError(f"runs of one night use different quality classes: {sorted(set(seen))}")
+    if tuple(farm.detector.qualities) != first:
+        log.warning("store qualities %s differ from the farm config's %s; using the store's",
+                    list(first), list(farm.detector.qualities))
+    return QualityClasses(first)
+
+
+def _aware(ts: dt.datetime | None) -> dt.datetime | None:
+    if ts is None:
+        return None
+    return ts if ts.tzinfo is not None else ts.replace(tzinfo=dt.timezone.utc)
+
+
+def _skip_message(run: dict[str, Any]) -> str:
+    reasons = run.get("skip_reasons")
+    if not reasons:
+        return ""
+    try:
+        doc = json.loads(reasons)
+    except (TypeError, ValueError):
+        return ""
+    if not isinstance(doc, dict) or not doc:
+        return ""
+    return "skipped frames: " + ", ".join(f"{k} {v}" for k, v in sorted(doc.items(), key=lambda kv: -int(kv[1])))
+
+
+def _capture_info(captures: Path, date: dt.date, qualities: QualityClasses) -> dict[tuple[str, str], dict]:
+    """Per captured sub-region: row offset and length (m), ground-truth counts, from the manifests."""
+    out: dict[tuple[str, str], dict] = {}
+    try:
+        report = find_sub_regions(captures, date)
+    except (CaptureError, FileNotFoundError) as exc:
+        log.warning("captures %s for %s unreadable, lengths and ground truth left out: %s", captures, date, exc)
+        return out
+    for ref in report.found:
+        info: dict[str, Any] = {}
+        try:
+            m = load_manifest(ref.path)
+        except CaptureError as exc:
+            log.warning("%s: manifest unreadable: %s", ref.key, exc)
+            out[(ref.row, ref.sub_region)] = info
+            continue
+        info["row_offset_m"], info["length_m"] = m.row_offset_m, m.length_m
+        if m.gt_counts:
+            path = ref.path / m.gt_counts
+            try:
+                doc = json.loads(path.read_text(encoding="utf-8"))
+                counts = {str(k): int(v) for k, v in doc["counts"].items()}
+            except FileNotFoundError:
+                counts = None
+            except (ValueError, KeyError, TypeError, AttributeError) as exc:
+                raise ValueError(f"{path}: malformed ground-truth counts: {exc}") from None
+            if counts is not None:
+                unknown = sorted(set(counts) - set(qualities.names))
+                if unknown:
+                    raise ValueError(f"{path}: ground-truth qualities {unknown} are not the crop's {list(qualities.names)}")
+                info["true_counts"] = tuple(counts.get(q, 0) for q in qualities.names)
+        out[(ref.row, ref.sub_region)] = info
+    return out
+
+
+def load_night_data(
+    store,
+    date: dt.date,
+    farm: FarmConfig | None = None,
+    *,
+    captures: str | Path | None = None,
+    models_dir: str | Path | None = None,
+    history_days: int = 28,
+    now: dt.datetime | None = None,
+) -> NightReportData:
+    """Query the store (and optionally the captures) for one night's report data.
+
+    Args:
+        store: a :class:`pepperq.store.TrackStore` (anything with ``connect()`` giving a DuckDB connection
+            with the store's views).
+        date: the capture night.
+        farm: farm configuration (defaults when ``None``).
+        captures: the captures root (``<captures>/<date>/<row>/<sub_region>/manifest.json``), optional.
+        models_dir: folder of model cards (default ``pepperq/models``).
+        history_days: trend window, days before ``date`` included.
+        now: report time (default: now, UTC).
+
+    Returns:
+        The filled :class:`NightReportData`.
+
+    Raises:
+        ValueError: bad date or window, inconsistent quality classes, or a malformed query file / model card.
+    """
+    farm = farm or FarmConfig()
+    if not isinstance(date, dt.date):
+        raise ValueError(f"date must be a datetime.date, got {date!r}")
+    if not 1 <= history_days <= 3660:
+        raise ValueError(f"history_days must be in 1..3660, got {history_days}")
+    start = date - dt.timedelta(days=history_days)
+    con = store.connect()
+    try:
+        _define_macros(con, report_sql_dir())
+        runs = run_report_query(con, "report_sub_regions", [date])
+        counts_rows = run_report_query(con, "report_counts", [start, date])
+        expected = run_report_query(con, "report_expected", [start, date])
+        positions_rows = run_report_query(con, "report_positions", [date])
+        transition_rows = run_report_query(
+            con, "report_transitions", [start, date, float(farm.labour.ripening_match_tolerance_m)]
+        )
+    finally:
+        con.close()
+
+    qualities = _qualities_from_runs(runs, farm)
+    q_index = {name: i for i, name in enumerate(qualities.names)}
+    k = len(qualities)
+
+    def qi(name: str, where: str) -> int:
+        if name not in q_index:
+            raise ValueError(f"store {where}: quality {name!r} is not one of the crop's {list(qualities.names)}")
+        return q_index[name]
+
+    per_slice: dict[tuple[dt.date, str, str], list[int]] = defaultdict(lambda: [0] * k)
+    for r in counts_rows:
+        per_slice[(r["date"], r["row"], r["sub_region"])][qi(r["quality_name"], "counts")] += int(r["count"])
+    history = tuple(
+        HistoryPoint(day, row, sr, tuple(c)) for (day, row, sr), c in sorted(per_slice.items())
+    )
+
+    capture_info = _capture_info(Path(captures), date, qualities) if captures is not None else {}
+    subs: list[SubRegionNight] = []
+    seen: set[tuple[str, str]] = set()
+    model_keys: dict[tuple[str, str], int] = {}
+    for r in runs:
+        key = (r["row"], r["sub_region"])
+        seen.add(key)
+        info = capture_info.get(key, {})
+        frames_skipped = int(r["frames_skipped"] or 0)
+        frames_missing = int(r["frames_missing"] or 0)
+        if r["published"] and r["status"] == STATUS_OK:
+            c = per_slice.get((date, r["row"], r["sub_region"]), [0] * k)
+            notes = [_skip_message(r)]
+            if r["latest_status"] == STATUS_FAILED:
+                notes.append(f"a later re-run failed ({r['latest_error'] or 'no reason given'}); these are the earlier counts")
+            model_keys[(r["model_name"] or "", r["model_version"] or "")] = 1
+            subs.append(SubRegionNight(
+                row=r["row"], sub_region=r["sub_region"], status=STATUS_OK, counts=tuple(c),
+                frames_processed=int(r["frames_read"] or 0), frames_skipped=frames_skipped,
+                frames_missing=frames_missing, row_offset_m=info.get("row_offset_m"), length_m=info.get("length_m"),
+                message="; ".join(n for n in notes if n), true_counts=info.get("true_counts"),
+                model=r["model_name"] or "", processed_at=_aware(r["finished_at"]),
+            ))
+        else:
+            reason = r["error"] or r["error_type"] or "no reason recorded"
+            subs.append(SubRegionNight(
+                row=r["row"], sub_region=r["sub_region"], status=STATUS_FAILED,
+                frames_processed=int(r["frames_read"] or 0), frames_skipped=frames_skipped,
+                frames_missing=frames_missing, row_offset_m=info.get("row_offset_m"), length_m=info.get("length_m"),
+                message=f"processing failed: {reason}", model=r["model_name"] or "",
+                processed_at=_aware(r["finished_at"]),
+            ))
+    for (row, sr), info in sorted(capture_info.items()):
+        if (row, sr) not in seen:
+            seen.add((row, sr))
+            subs.append(SubRegionNight(row=row, sub_region=sr, status=STATUS_MISSING,
+                                       row_offset_m=info.get("row_offset_m"), length_m=info.get("length_m"),
+                                       message="captured but not processed"))
+    for e in expected:
+        key = (e["row"], e["sub_region"])
+        if key not in seen:
+            seen.add(key)
+            subs.append(SubRegionNight(row=validate_name(e["row"], "row"), sub_region=e["sub_region"],
+                                       status=STATUS_MISSING,
+                                       message=f"no capture tonight (last seen {e['last_seen'].isoformat()})"))
+
+    positions = tuple(
+        FruitPosition(row=p["row"], sub_region=p["sub_region"], position_m=float(p["position_m"]),
+                      quality=qi(p["quality_name"], "tracks"))
+        for p in positions_rows
+    )
+    transitions = tuple(
+        Transition(row=t["row"], from_quality=qi(t["from_quality"], "tracks"), to_quality=qi(t["to_quality"], "tracks"),
+                   fruit=int(t["fruit"]), days=float((t["date"] - t["prev_date"]).days))
+        for t in transition_rows
+    )
+    # One entry per model name: the ground-truth oracle, for one, has a version per capture.
+    versions: dict[str, set[str]] = defaultdict(set)
+    for name, version in model_keys:
+        versions[name].add(version)
+    models = tuple(
+        model_info(name, next(iter(v)) if len(v) == 1 else "", models_dir) for name, v in sorted(versions.items())
+    )
+    return NightReportData(
+        farm_name=farm.name,
+        date=date,
+        timezone=farm.timezone,
+        qualities=qualities,
+        harvest_ready=harvest_ready_index(qualities, farm.labour),
+        row_length_m=farm.row_length_m,
+        sub_regions=tuple(subs),
+        history=history,
+        positions=positions,
+        transitions=transitions,
+        models=models,
+        labour=farm.labour,
+        generated_at=now or dt.datetime.now(dt.timezone.utc),
+        history_days=history_days,
+    )

@@ -1,0 +1,100 @@
+"""``pepperq simulate``: write a simulated farm's captures with ground truth (and optionally a preview / COCO)."""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+from pathlib import Path
+
+from pepperq.simulate.coco import DEFAULT_MIN_VISIBLE_FRACTION, export_coco
+from pepperq.simulate.preview import render_preview
+from pepperq.simulate.spec import FOLIAGE_LEVELS, FarmSpec
+from pepperq.simulate.writer import read_counts, simulate_farm
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(p.strip() for p in text.split(",") if p.strip())
+
+
+def _mix(text: str) -> tuple[float, float, float]:
+    parts = _csv(text)
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"--quality-mix needs three numbers green,mixed,red, got {text!r}")
+    try:
+        return tuple(float(p) for p in parts)  # type: ignore[return-value]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--quality-mix needs numbers, got {text!r}") from None
+
+
+def _rows(text: str) -> tuple[str, ...]:
+    """``3`` -> row-01..row-03, or a comma-separated list of names."""
+    if text.isdigit():
+        return tuple(f"row-{k + 1:02d}" for k in range(int(text)))
+    return _csv(text)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "simulate",
+        help="simulate greenhouse-row captures with exact ground truth",
+        description="Render a simulated farm (rows x sub-regions x nights) into the nightly capture layout, "
+        "with per-frame ground-truth boxes and true counts beside each capture.",
+    )
+    d = FarmSpec()
+    p.add_argument("--out", required=True, type=Path, help="captures folder to write")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--start-date", type=dt.date.fromisoformat, default=d.start_date, help="first night, YYYY-MM-DD")
+    p.add_argument("--days", type=int, default=d.days)
+    p.add_argument("--rows", type=_rows, default=d.rows, help="row count (e.g. 2) or names row-01,row-02")
+    p.add_argument("--sub-regions", type=int, default=d.sub_regions_per_row, help="sub-regions per row")
+    p.add_argument("--frames", type=int, default=d.frames_per_sub_region, help="frames per sub-region")
+    p.add_argument("--fps", type=float, default=d.frame_rate_hz)
+    p.add_argument("--speed", type=float, default=d.speed_m_s, help="m/s along the row")
+    p.add_argument("--direction", choices=("right_to_left", "left_to_right"), default=d.direction)
+    p.add_argument("--foliage", type=_csv, default=d.foliage, help=f"per night, cycled; of {','.join(FOLIAGE_LEVELS)}")
+    p.add_argument("--quality-mix", type=_mix, default=d.quality_mix, help="green,mixed,red shares")
+    p.add_argument("--juvenile-frac", type=float, default=d.juvenile_frac)
+    p.add_argument("--fruit-per-m", type=float, default=d.fruit_per_m)
+    p.add_argument("--size", default="640x480", help="WIDTHxHEIGHT px")
+    p.add_argument("--jpeg-quality", type=int, default=d.jpeg_quality)
+    p.add_argument("--video", action="store_true", help="write video.mp4 instead of a JPEG folder")
+    p.add_argument("--depth", action="store_true", help="also write 16-bit depth PNGs (mm)")
+    p.add_argument("--preview", nargs="?", const="", default=None, metavar="PNG",
+                   help="also write a contact sheet (default <out>/preview.png)")
+    p.add_argument("--coco", type=Path, default=None, metavar="DIR", help="also export a COCO json + images here")
+    p.add_argument("--coco-rows", type=_csv, default=None, help="rows for the COCO export (default all)")
+    p.add_argument("--coco-every", type=int, default=5, help="every n-th frame into the COCO export")
+    p.add_argument("--coco-min-visible", type=float, default=DEFAULT_MIN_VISIBLE_FRACTION)
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    try:
+        w, h = (int(v) for v in args.size.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--size must be WIDTHxHEIGHT, got {args.size!r}") from None
+    spec = FarmSpec(
+        seed=args.seed, start_date=args.start_date, days=args.days, rows=args.rows,
+        sub_regions_per_row=args.sub_regions, frames_per_sub_region=args.frames, frame_rate_hz=args.fps,
+        speed_m_s=args.speed, direction=args.direction, foliage=args.foliage, quality_mix=args.quality_mix,
+        juvenile_frac=args.juvenile_frac, frame_size=(w, h), output="video" if args.video else "frames",
+        jpeg_quality=args.jpeg_quality, fruit_per_m=args.fruit_per_m, write_depth=args.depth,
+    )
+    refs = simulate_farm(args.out, spec)
+    head = ("date", "row", "sub-region", "foliage")
+    print(f"{head[0]:<10}  {head[1]:<10} {head[2]:<10} {head[3]:<7} {'green':>5} {'mixed':>5} {'red':>5} {'total':>5}")
+    for ref in refs:
+        c = read_counts(ref)
+        n = c["counts"]
+        print(f"{ref.date.isoformat():<10}  {ref.row:<10} {ref.sub_region:<10} {c.get('foliage', ''):<7} "
+              f"{n['green']:>5} {n['mixed']:>5} {n['red']:>5} {c['total']:>5}")
+    if args.preview is not None:
+        png = Path(args.preview) if args.preview else args.out / "preview.png"
+        print(f"preview: {render_preview(args.out, png)}")
+    if args.coco is not None:
+        path = export_coco(args.out, args.coco, rows=args.coco_rows, every_nth_frame=args.coco_every,
+                           min_visible_fraction=args.coco_min_visible)
+        doc = json.loads(path.read_text())
+        print(f"coco: {path} ({len(doc['images'])} images, {len(doc['annotations'])} boxes)")
+    return 0

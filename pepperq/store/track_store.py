@@ -1,0 +1,685 @@
+"""The track store: Parquet files (the source of truth) plus a DuckDB file of SQL views over them.
+
+Layout under the store root (hive-partitioned by date and row)::
+
+    store.json                                   {"schema_version": 1, ...}
+    pepperq.duckdb                               views from sql/*.sql (relative paths)
+    sql/*.sql                                    copies of the view SQL last applied
+    data/date=YYYY-MM-DD/row=<row>/              the source of truth, one slice per sub-region
+        sub_region=<sr>  -> .gen~<sr>~<run_id>   symlink: the committed slice
+        .gen~<sr>~<run_id>/                      one committed generation of the slice
+            detections.parquet tracks.parquet counts.parquet runs.parquet
+        .tmp~<sr>~<run_id>/                      a slice being written (invisible to readers)
+    attempts/date=YYYY-MM-DD/row=<row>/sub_region=<sr>/<run_id>.parquet
+                                                 every processing attempt, ok or failed
+    published/date=YYYY-MM-DD -> .night~<date>~<id>   symlink: the night as the views read it
+        .night~<date>~<id>/{detections,tracks,counts,runs,attempts}.parquet + sources.json
+    published/date=1970-01-01/                   zero-row files so the views bind on an empty store
+
+Atomicity: a slice's four files are written into a hidden directory, then one ``os.replace`` of
+the ``sub_region=<sr>`` symlink publishes them together. A crash at any point leaves the previous
+generation in place (a left-over hidden directory is ignored and later removed). The previous
+generation is kept until the next write so a reader that resolved it can still read it.
+
+Views read ``published/``: per night, the concatenation of its slices (rebuilt from ``data/`` by
+:meth:`TrackStore.publish_night` when a slice or attempt changed, then swapped in with one
+symlink replace), so a season's query opens one file per night and table instead of one per
+sub-region, and a reader sees a night before or after an update, never a mix. ``published/`` is
+derived: delete it and :meth:`TrackStore.refresh_views` rebuilds it.
+
+The views' SQL uses paths relative to the store root, so any DuckDB client started in the store
+folder (``cd store && duckdb pepperq.duckdb``) can query them; :meth:`TrackStore.query` sets
+DuckDB's ``file_search_path`` to the root instead.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import logging
+import os
+import shutil
+import socket
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import duckdb
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pepperq.store.schema import PUBLISHED, RUNS, SCHEMA_VERSION, SLICE_TABLES, TABLES
+from pepperq.types import validate_name
+
+__all__ = ["StoreError", "TrackStore", "SliceWriter", "SliceKey", "new_run_id", "default_sql_dir"]
+
+log = logging.getLogger(__name__)
+
+STORE_META = "store.json"
+DB_NAME = "pepperq.duckdb"
+DATA_DIR = "data"
+ATTEMPTS_DIR = "attempts"
+PUBLISHED_DIR = "published"
+#: Placeholder night holding zero-row published files so the views bind on an empty store.
+SEED_DATE = "1970-01-01"
+SOURCES_NAME = "sources.json"
+#: Hidden directories of crashed writers older than this are removed at the next commit of their slice.
+STALE_TMP_AGE_S = 3600.0
+_READ_STATEMENTS = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN}
+
+
+class StoreError(RuntimeError):
+    """The store is unusable (wrong schema version, locked, a bad query); the message names the path."""
+
+
+def new_run_id(now: dt.datetime | None = None) -> str:
+    """A sortable, unique run id: ``YYYYmmddTHHMMSSffffffZ-<8 hex>`` (UTC)."""
+    now = now or dt.datetime.now(dt.timezone.utc)
+    return now.astimezone(dt.timezone.utc).strftime("%Y%m%dT%H%M%S%fZ") + "-" + uuid.uuid4().hex[:8]
+
+
+def default_sql_dir() -> Path:
+    """The ``sql/`` folder with the view definitions (the repo's, or one packaged beside pepperq)."""
+    here = Path(__file__).resolve()
+    for candidate in (here.parents[2] / "sql", here.parents[1] / "sql"):
+        if candidate.is_dir() and any(candidate.glob("*.sql")):
+            return candidate
+    raise StoreError(f"no sql/*.sql view definitions found near {here.parents[1]}")
+
+
+def _date_text(date: dt.date | str) -> str:
+    if isinstance(date, dt.date):
+        return date.isoformat()
+    try:
+        return dt.date.fromisoformat(str(date)).isoformat()
+    except ValueError:
+        raise ValueError(f"date must be YYYY-MM-DD, got {date!r}") from None
+
+
+@dataclass(frozen=True)
+class SliceKey:
+    """One (date, row, sub-region) slice of the store."""
+
+    date: str
+    row: str
+    sub_region: str
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "date", _date_text(self.date))
+        validate_name(self.row, "row")
+        validate_name(self.sub_region, "sub-region")
+
+    def __str__(self) -> str:
+        return f"{self.date}/{self.row}/{self.sub_region}"
+
+
+def _fsync_path(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _conform(table: pa.Table, schema: pa.Schema, what: str) -> pa.Table:
+    """Select and cast ``table``'s columns to ``schema``; missing columns are an error naming them."""
+    missing = [n for n in schema.names if n not in table.column_names]
+    if missing:
+        raise ValueError(f"{what}: missing column(s) {missing}; expected {schema.names}")
+    try:
+        return table.select(schema.names).cast(schema)
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as exc:
+        raise ValueError(f"{what}: columns do not fit the schema: {exc}") from None
+
+
+def _with_keys(table: pa.Table, row: str, sub_region: str) -> pa.Table:
+    n = table.num_rows
+    table = table.add_column(0, "sub_region", pa.array([sub_region] * n, pa.string()))
+    return table.add_column(0, "row", pa.array([row] * n, pa.string()))
+
+
+def _file_metadata() -> dict[bytes, bytes]:
+    return {b"pepperq.schema_version": str(SCHEMA_VERSION).encode()}
+
+
+class SliceWriter:
+    """Writes one (date, row, sub-region) slice beside the published one, then swaps it in.
+
+    Use as a context manager: leaving the block normally commits, an exception aborts (the
+    previous data stays published). Detections may be streamed in pieces with
+    :meth:`write_detections` (bounded memory); ``tracks``, ``counts`` and ``runs`` are written whole.
+
+    Args:
+        store: the :class:`TrackStore`.
+        key: the slice.
+        run_id: this attempt's id (:func:`new_run_id`).
+    """
+
+    def __init__(self, store: "TrackStore", key: SliceKey, run_id: str) -> None:
+        self.store = store
+        self.key = key
+        self.run_id = run_id
+        self.row_dir = store.row_dir(key.date, key.row)
+        self.tmp_dir = self.row_dir / f".tmp~{key.sub_region}~{run_id}"
+        self.gen_dir = self.row_dir / f".gen~{key.sub_region}~{run_id}"
+        self.tmp_dir.mkdir(parents=True, exist_ok=False)
+        self._det_writer: pq.ParquetWriter | None = None
+        self._written: set[str] = set()
+        self.committed = False
+        self.num_detections = 0
+
+    def __enter__(self) -> "SliceWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None and not self.committed:
+            self.commit()
+        elif exc_type is not None:
+            self.abort()
+
+    def _path(self, table: str) -> Path:
+        return self.tmp_dir / f"{table}.parquet"
+
+    def write_detections(self, table: pa.Table | pa.RecordBatch) -> None:
+        """Append detections (any number of rows, also 0) to the slice's ``detections.parquet``."""
+        if isinstance(table, pa.RecordBatch):
+            table = pa.Table.from_batches([table])
+        table = _conform(table, TABLES["detections"], f"{self.key} detections")
+        if self._det_writer is None:
+            schema = TABLES["detections"].with_metadata(_file_metadata())
+            self._det_writer = pq.ParquetWriter(self._path("detections"), schema, compression="zstd")
+            self._written.add("detections")
+        if table.num_rows:
+            self._det_writer.write_table(table.replace_schema_metadata(_file_metadata()))
+            self.num_detections += table.num_rows
+
+    def write_table(self, name: str, table: pa.Table) -> None:
+        """Write the whole ``tracks``, ``counts`` or ``runs`` table of the slice."""
+        if name not in ("tracks", "counts", "runs"):
+            raise ValueError(f"write_table: table must be 'tracks', 'counts' or 'runs', got {name!r}")
+        table = _conform(table, TABLES[name], f"{self.key} {name}").replace_schema_metadata(_file_metadata())
+        pq.write_table(table, self._path(name), compression="zstd")
+        self._written.add(name)
+
+    def commit(self) -> Path:
+        """Publish the slice atomically; returns the committed generation directory.
+
+        Raises:
+            ValueError: a table was not written (detections may be empty but must be opened).
+        """
+        if self._det_writer is None:
+            self.write_detections(TABLES["detections"].empty_table())
+        self._det_writer.close()
+        missing = [t for t in SLICE_TABLES if t not in self._written]
+        if missing:
+            self.abort()
+            raise ValueError(f"{self.key}: cannot commit, table(s) {missing} not written")
+        for name in SLICE_TABLES:
+            _fsync_path(self._path(name))
+        os.replace(self.tmp_dir, self.gen_dir)
+        link = self.row_dir / f"sub_region={self.key.sub_region}"
+        previous = None
+        if link.is_symlink():
+            previous = os.readlink(link)
+        elif link.exists():
+            raise StoreError(f"{link}: expected a symlink to a slice generation, found a real directory")
+        tmp_link = self.row_dir / f".lnk~{self.key.sub_region}~{self.run_id}"
+        os.symlink(self.gen_dir.name, tmp_link)
+        os.replace(tmp_link, link)  # the commit point
+        _fsync_path(self.row_dir)
+        self.committed = True
+        self.store._cleanup_slice(self.key, keep={self.gen_dir.name, previous})
+        log.debug("%s: committed generation %s", self.key, self.gen_dir.name)
+        return self.gen_dir
+
+    def abort(self) -> None:
+        """Drop what was written; the published slice is untouched."""
+        if self._det_writer is not None:
+            try:
+                self._det_writer.close()
+            except Exception:  # noqa: BLE001 - closing a half-written file on the error path
+                pass
+        shutil.rmtree(self.tmp_dir, ignore_errors=True)
+
+
+class TrackStore:
+    """A folder of Parquet tables plus a DuckDB file of views, written per (date, row, sub-region).
+
+    Args:
+        root: the store folder (created on first write).
+        sql_dir: folder of ``*.sql`` view definitions (default: :func:`default_sql_dir`).
+
+    Raises:
+        StoreError: the folder holds a store of another schema version.
+    """
+
+    def __init__(self, root: str | Path, sql_dir: str | Path | None = None) -> None:
+        self.root = Path(root).absolute()
+        self._sql_dir = Path(sql_dir) if sql_dir is not None else None
+        meta = self.root / STORE_META
+        if meta.is_file():
+            try:
+                version = json.loads(meta.read_text(encoding="utf-8"))["schema_version"]
+            except (ValueError, KeyError, TypeError) as exc:
+                raise StoreError(f"{meta}: unreadable store metadata: {exc}") from None
+            if version != SCHEMA_VERSION:
+                raise StoreError(
+                    f"{meta}: store schema_version {version} differs from this pepperq's {SCHEMA_VERSION}; "
+                    "rebuild the store (re-run the nights) or migrate it"
+                )
+
+    # ------------------------------------------------------------------ layout
+    @property
+    def db_path(self) -> Path:
+        return self.root / DB_NAME
+
+    @property
+    def sql_dir(self) -> Path:
+        return self._sql_dir if self._sql_dir is not None else default_sql_dir()
+
+    def row_dir(self, date: dt.date | str, row: str) -> Path:
+        return self.root / DATA_DIR / f"date={_date_text(date)}" / f"row={validate_name(row, 'row')}"
+
+    def slice_dir(self, key: SliceKey) -> Path:
+        """The published ``sub_region=`` link of a slice (may not exist)."""
+        return self.row_dir(key.date, key.row) / f"sub_region={key.sub_region}"
+
+    def init(self) -> None:
+        """Create the folder, ``store.json`` and the zero-row seed files (idempotent)."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        meta = self.root / STORE_META
+        if not meta.is_file():
+            doc = {"schema_version": SCHEMA_VERSION, "created_at": dt.datetime.now(dt.timezone.utc).isoformat(),
+                   "layout": "data/date=*/row=*/sub_region=*/<table>.parquet (see pepperq.store.track_store)"}
+            _atomic_write_text(meta, json.dumps(doc, indent=2))
+        seed = self.root / PUBLISHED_DIR / f"date={SEED_DATE}"
+        seed.mkdir(parents=True, exist_ok=True)
+        for name, schema in PUBLISHED.items():
+            path = seed / f"{name}.parquet"
+            if not path.is_file():
+                tmp = path.with_name(path.name + f".{uuid.uuid4().hex[:8]}.tmp")
+                pq.write_table(schema.empty_table().replace_schema_metadata(_file_metadata()), tmp)
+                os.replace(tmp, path)
+
+    # ------------------------------------------------------------------ writes
+    def open_slice(self, date: dt.date | str, row: str, sub_region: str, run_id: str) -> SliceWriter:
+        """A :class:`SliceWriter` for one slice (use it as a context manager)."""
+        self.init()
+        return SliceWriter(self, SliceKey(_date_text(date), row, sub_region), run_id)
+
+    def write_sub_region(
+        self,
+        date: dt.date | str,
+        row: str,
+        sub_region: str,
+        *,
+        detections: pa.Table,
+        tracks: pa.Table,
+        counts: pa.Table,
+        run: pa.Table,
+        record_attempt: bool = True,
+        publish: bool = True,
+    ) -> Path:
+        """Replace one slice with these tables, atomically; returns the committed generation dir.
+
+        All tables must carry the same single ``run_id``. The run record is also appended to
+        ``attempts`` unless ``record_attempt`` is false; the night is re-published for the views
+        (:meth:`publish_night`) unless ``publish`` is false.
+
+        Raises:
+            ValueError: a table misses columns, or the run ids disagree.
+        """
+        ids = set(run.column("run_id").to_pylist()) if "run_id" in run.column_names else set()
+        if len(ids) != 1 or run.num_rows != 1:
+            raise ValueError(f"run must be one row with one run_id, got {run.num_rows} row(s), ids {sorted(ids)}")
+        run_id = ids.pop()
+        for name, t in (("detections", detections), ("tracks", tracks), ("counts", counts)):
+            if t.num_rows and "run_id" in t.column_names and set(t.column("run_id").to_pylist()) != {run_id}:
+                raise ValueError(f"{name}: run_id must be {run_id!r} on every row")
+        with self.open_slice(date, row, sub_region, run_id) as w:
+            w.write_detections(detections)
+            w.write_table("tracks", tracks)
+            w.write_table("counts", counts)
+            w.write_table("runs", run)
+        if record_attempt:
+            self.record_attempt(date, row, sub_region, run)
+        if publish:
+            self.publish_night(date)
+        return w.gen_dir
+
+    def record_attempt(self, date: dt.date | str, row: str, sub_region: str, run: pa.Table) -> Path:
+        """Append a run record (ok or failed) to the ``attempts`` history; returns its file."""
+        self.init()
+        key = SliceKey(_date_text(date), row, sub_region)
+        run = _conform(run, RUNS, f"{key} run record")
+        ids = run.column("run_id").to_pylist()
+        if len(ids) != 1:
+            raise ValueError(f"{key}: a run record is one row, got {len(ids)}")
+        folder = (self.root / ATTEMPTS_DIR / f"date={key.date}" / f"row={key.row}"
+                  / f"sub_region={key.sub_region}")
+        folder.mkdir(parents=True, exist_ok=True)
+        target = folder / f"{validate_name(ids[0], 'run id')}.parquet"
+        tmp = folder / f".{target.name}.{uuid.uuid4().hex[:8]}.tmp"
+        pq.write_table(run.replace_schema_metadata(_file_metadata()), tmp)
+        os.replace(tmp, target)
+        return target
+
+    def delete_sub_region(self, date: dt.date | str, row: str, sub_region: str, publish: bool = True) -> bool:
+        """Remove one slice (its attempt history stays) and re-publish its night. Returns whether it existed."""
+        key = SliceKey(_date_text(date), row, sub_region)
+        link = self.slice_dir(key)
+        existed = link.is_symlink()
+        if existed:
+            os.unlink(link)
+        self._cleanup_slice(key, keep=set(), tmp_age_s=STALE_TMP_AGE_S)
+        if publish:
+            self.publish_night(key.date)
+        return existed
+
+    def _cleanup_slice(self, key: SliceKey, keep: set, tmp_age_s: float = STALE_TMP_AGE_S) -> None:
+        row_dir = self.row_dir(key.date, key.row)
+        now = time.time()
+        for p in row_dir.glob(f".*~{key.sub_region}~*"):
+            kind = p.name.split("~", 1)[0]
+            if p.name in keep:
+                continue
+            try:
+                if kind == ".gen":
+                    shutil.rmtree(p, ignore_errors=True)
+                elif kind in (".tmp", ".lnk") and now - p.lstat().st_mtime > tmp_age_s:
+                    if p.is_symlink() or p.is_file():
+                        p.unlink()
+                    else:
+                        shutil.rmtree(p, ignore_errors=True)
+            except FileNotFoundError:
+                continue
+
+    # ------------------------------------------------------------------ publishing
+    def _night_sources(self, date: str) -> dict[str, Any]:
+        """What a night's published files are built from: slice generations and attempt files."""
+        slices: dict[str, str] = {}
+        ddir = self.root / DATA_DIR / f"date={date}"
+        if ddir.is_dir():
+            for rdir in sorted(ddir.glob("row=*")):
+                for link in sorted(rdir.glob("sub_region=*")):
+                    if link.is_symlink():
+                        slices[f"{rdir.name[4:]}/{link.name[len('sub_region='):]}"] = os.readlink(link)
+        attempts: list[str] = []
+        adir = self.root / ATTEMPTS_DIR / f"date={date}"
+        if adir.is_dir():
+            attempts = sorted(str(p.relative_to(adir)) for p in adir.glob("row=*/sub_region=*/*.parquet"))
+        return {"slices": slices, "attempts": attempts}
+
+    def published_dir(self, date: dt.date | str) -> Path:
+        """The ``published/date=<date>`` link of a night (may not exist)."""
+        return self.root / PUBLISHED_DIR / f"date={_date_text(date)}"
+
+    def publish_night(self, date: dt.date | str, force: bool = False, retries: int = 3) -> bool:
+        """Rebuild a night's published files (what the views read) if its slices or attempts changed.
+
+        Concatenates every published slice's tables (with ``row`` and ``sub_region`` columns) and
+        every attempt record into ``published/.night~<date>~<id>/``, then swaps the
+        ``published/date=<date>`` symlink: readers see the night before or after, never a mix.
+        Views then read one file per table per night instead of one per sub-region, which keeps a
+        season's queries fast. Concurrent publishers are safe (the last swap wins, and a stale one
+        is rebuilt by the next call, since the night's sources differ).
+
+        Returns:
+            Whether the night was (re)built.
+        """
+        day = _date_text(date)
+        self.init()
+        link = self.published_dir(day)
+        for attempt in range(retries):
+            sources = self._night_sources(day)
+            current = link / SOURCES_NAME
+            if not force and current.is_file():
+                try:
+                    if json.loads(current.read_text(encoding="utf-8")) == sources:
+                        return False
+                except ValueError:
+                    pass
+            if not sources["slices"] and not sources["attempts"]:
+                existed = link.is_symlink()
+                if existed:
+                    os.unlink(link)
+                    self._cleanup_nights(day, keep=set())
+                return existed
+            try:
+                self._build_night(day, sources, link)
+                return True
+            except FileNotFoundError:
+                # A slice was rewritten twice while we read it (its generation is gone): read again.
+                if attempt == retries - 1:
+                    raise
+        return False
+
+    def _build_night(self, day: str, sources: dict[str, Any], link: Path) -> None:
+        pub_root = self.root / PUBLISHED_DIR
+        gen_name = f".night~{day}~{new_run_id()}"
+        tmp = pub_root / (gen_name + ".tmp")
+        tmp.mkdir(parents=True)
+        try:
+            parts: dict[str, list[pa.Table]] = {name: [] for name in PUBLISHED}
+            ddir = self.root / DATA_DIR / f"date={day}"
+            for key, target in sources["slices"].items():
+                row, sub_region = key.split("/")
+                gen_dir = ddir / f"row={row}" / target
+                for name in SLICE_TABLES:
+                    t = pq.read_table(gen_dir / f"{name}.parquet", schema=TABLES[name])
+                    parts[name].append(_with_keys(t, row, sub_region))
+            adir = self.root / ATTEMPTS_DIR / f"date={day}"
+            for rel in sources["attempts"]:
+                row_part, sr_part, _ = rel.split("/", 2)
+                t = pq.read_table(adir / rel, schema=RUNS)
+                parts["attempts"].append(_with_keys(t, row_part[4:], sr_part[len("sub_region="):]))
+            for name, schema in PUBLISHED.items():
+                table = pa.concat_tables(parts[name]) if parts[name] else schema.empty_table()
+                pq.write_table(table.cast(schema).replace_schema_metadata(_file_metadata()),
+                               tmp / f"{name}.parquet", compression="zstd")
+                _fsync_path(tmp / f"{name}.parquet")
+            (tmp / SOURCES_NAME).write_text(json.dumps(sources, indent=1, sort_keys=True), encoding="utf-8")
+            os.replace(tmp, pub_root / gen_name)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        previous = os.readlink(link) if link.is_symlink() else None
+        tmp_link = pub_root / f".lnk~{day}~{uuid.uuid4().hex[:8]}"
+        os.symlink(gen_name, tmp_link)
+        os.replace(tmp_link, link)
+        _fsync_path(pub_root)
+        self._cleanup_nights(day, keep={gen_name, previous})
+        log.debug("night %s published: %d slice(s), %d attempt(s)", day, len(sources["slices"]),
+                  len(sources["attempts"]))
+
+    def _cleanup_nights(self, day: str, keep: set) -> None:
+        now = time.time()
+        for p in (self.root / PUBLISHED_DIR).glob(f".*~{day}~*"):
+            if p.name in keep:
+                continue
+            try:
+                if p.name.startswith(".night") and not p.name.endswith(".tmp"):
+                    shutil.rmtree(p, ignore_errors=True)
+                elif now - p.lstat().st_mtime > STALE_TMP_AGE_S:
+                    p.unlink() if p.is_symlink() else shutil.rmtree(p, ignore_errors=True)
+            except FileNotFoundError:
+                continue
+
+    def publish_all(self, force: bool = False) -> list[str]:
+        """:meth:`publish_night` for every night with slices, attempts or published files; returns those rebuilt."""
+        days: set[str] = set()
+        for sub in (DATA_DIR, ATTEMPTS_DIR, PUBLISHED_DIR):
+            base = self.root / sub
+            if base.is_dir():
+                days |= {p.name[5:] for p in base.glob("date=*")}
+        days.discard(SEED_DATE)
+        return [d for d in sorted(days) if self.publish_night(d, force=force)]
+
+    # ------------------------------------------------------------------ reads
+    def slices(self, date: dt.date | str | None = None, row: str | None = None) -> list[SliceKey]:
+        """The published slices, sorted, optionally for one date and/or row."""
+        base = self.root / DATA_DIR
+        if not base.is_dir():
+            return []
+        out = []
+        dates = [f"date={_date_text(date)}"] if date is not None else sorted(p.name for p in base.iterdir())
+        for dname in dates:
+            ddir = base / dname
+            if not ddir.is_dir() or dname == f"date={SEED_DATE}":
+                continue
+            rows = [f"row={validate_name(row, 'row')}"] if row is not None else sorted(p.name for p in ddir.iterdir())
+            for rname in rows:
+                rdir = ddir / rname
+                if not rdir.is_dir():
+                    continue
+                for link in sorted(rdir.glob("sub_region=*")):
+                    if link.is_symlink() and link.exists():
+                        out.append(SliceKey(dname[5:], rname[4:], link.name[len("sub_region="):]))
+        return out
+
+    def read_slice(self, key: SliceKey, table: str) -> pa.Table:
+        """One published slice's table (Parquet read through the symlink).
+
+        Raises:
+            FileNotFoundError: the slice is not published.
+        """
+        if table not in TABLES:
+            raise ValueError(f"unknown table {table!r}; expected one of {sorted(TABLES)}")
+        path = self.slice_dir(key) / f"{table}.parquet"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: slice {key} has no published {table}")
+        return pq.read_table(path)
+
+    def sql_files(self) -> list[Path]:
+        files = sorted(self.sql_dir.glob("*.sql"))
+        if not files:
+            raise StoreError(f"{self.sql_dir}: no *.sql view definitions")
+        return files
+
+    def named_query(self, name: str) -> str:
+        """The text of ``sql/queries/<name>.sql`` (parameterised; run it with :meth:`query`).
+
+        Raises:
+            StoreError: no such query file.
+        """
+        path = self.sql_dir / "queries" / f"{validate_name(name, 'query name')}.sql"
+        if not path.is_file():
+            raise StoreError(f"{path}: no such query")
+        return path.read_text(encoding="utf-8")
+
+    def refresh_views(self, retries: int = 20, delay_s: float = 0.25) -> list[str]:
+        """Publish changed nights, then (re)create the SQL views from ``sql/*.sql``; returns the view names.
+
+        Also copies the SQL applied into ``<root>/sql/`` so the store is self-describing.
+
+        Raises:
+            StoreError: the database stays locked by another process, or a view fails to bind.
+        """
+        self.init()
+        self.publish_all()
+        files = self.sql_files()
+        con = _connect_with_retry(self.db_path, read_only=False, retries=retries, delay_s=delay_s)
+        try:
+            con.execute("SET file_search_path = ?", [str(self.root)])
+            for f in files:
+                try:
+                    con.execute(f.read_text(encoding="utf-8"))
+                except duckdb.Error as exc:
+                    raise StoreError(f"{f}: view definition failed: {exc}") from None
+            views = [r[0] for r in con.execute(
+                "SELECT view_name FROM duckdb_views() WHERE NOT internal ORDER BY view_name").fetchall()]
+            con.execute("CHECKPOINT")
+        finally:
+            con.close()
+        sql_copy = self.root / "sql"
+        sql_copy.mkdir(exist_ok=True)
+        for f in files:
+            _atomic_write_text(sql_copy / f.name, f.read_text(encoding="utf-8"))
+        log.info("store %s: %d views refreshed", self.root, len(views))
+        return views
+
+    def connect(self, retries: int = 20, delay_s: float = 0.25) -> duckdb.DuckDBPyConnection:
+        """A read-only DuckDB connection with the views, paths resolved against the store root.
+
+        Uses ``pepperq.duckdb`` when it exists, else an in-memory database with the views (the
+        store is never written by a reader).
+        """
+        if self.db_path.is_file():
+            con = _connect_with_retry(self.db_path, read_only=True, retries=retries, delay_s=delay_s)
+            con.execute("SET file_search_path = ?", [str(self.root)])
+        else:
+            if not (self.root / PUBLISHED_DIR).is_dir():
+                raise StoreError(f"{self.root}: not a pepperq store (no {PUBLISHED_DIR}/ folder); run a night first")
+            con = duckdb.connect(":memory:")
+            con.execute("SET file_search_path = ?", [str(self.root)])
+            for f in self.sql_files():
+                con.execute(f.read_text(encoding="utf-8"))
+        con.execute("SET lock_configuration = true")
+        return con
+
+    def query(self, sql: str, params: Sequence[Any] | dict | None = None) -> pa.Table:
+        """Run one read-only query (SELECT / WITH / DESCRIBE / SHOW / EXPLAIN); returns a pyarrow Table.
+
+        Args:
+            sql: one SQL statement; values should be bound with ``?`` or ``$name`` parameters.
+            params: the bound values.
+
+        Raises:
+            StoreError: the SQL is not a single read-only statement, or it fails.
+        """
+        con = self.connect()
+        try:
+            try:
+                statements = con.extract_statements(sql)
+            except duckdb.Error as exc:
+                raise StoreError(f"SQL does not parse: {exc}") from None
+            if len(statements) != 1:
+                raise StoreError(f"expected exactly one SQL statement, got {len(statements)}")
+            if statements[0].type not in _READ_STATEMENTS:
+                raise StoreError(
+                    f"only read-only queries are allowed (SELECT, WITH, DESCRIBE, SHOW, EXPLAIN); "
+                    f"got a {statements[0].type.name} statement"
+                )
+            try:
+                return con.execute(sql, params).to_arrow_table() if params is not None else \
+                    con.execute(sql).to_arrow_table()
+            except duckdb.Error as exc:
+                raise StoreError(f"query failed: {exc}") from None
+        finally:
+            con.close()
+
+    def night_record_dir(self, date: dt.date | str) -> Path:
+        return self.root / "nights" / _date_text(date)
+
+
+def _connect_with_retry(path: Path, read_only: bool, retries: int, delay_s: float) -> duckdb.DuckDBPyConnection:
+    """Open the DuckDB file, waiting while another process holds its write lock."""
+    last: Exception | None = None
+    for _ in range(max(1, retries)):
+        try:
+            return duckdb.connect(str(path), read_only=read_only)
+        except duckdb.IOException as exc:
+            if "lock" not in str(exc).lower():
+                raise StoreError(f"{path}: cannot open the store database: {exc}") from None
+            last = exc
+            time.sleep(delay_s)
+    raise StoreError(f"{path}: the store database stays locked by another process: {last}")
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def host_name() -> str:
+    """``<hostname>:<pid>`` of the process writing a run record (which worker did it)."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def iter_tables(store: TrackStore, keys: Iterable[SliceKey], table: str) -> Iterable[pa.Table]:
+    """Each published slice's ``table``, in order (for tests and exports)."""
+    for k in keys:
+        yield store.read_slice(k, table)

@@ -1,0 +1,141 @@
+"""Baseline trackers from the ``trackers`` package (SORT, ByteTrack, OC-SORT) behind our API.
+
+:class:`BaselineTracker` has the same ``update`` / ``finish`` interface as
+:class:`pepperq.track.PaperTracker`, so counting and MOT evaluation run on it unchanged. The
+baselines are used as shipped (their own Kalman filters, thresholds and births); they have no start
+/ stop zones, which are the paper's own device. Their tracks are counted with the same rule as the
+paper tracker's (``TrackerConfig.count_rule``), so the comparison is of tracking, not of counting.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from pepperq.track.paper import Track, mark_centre_line_crossings, tracks_from_log
+from pepperq.types import Detections
+
+__all__ = ["BASELINES", "BaselineTracker", "make_tracker"]
+
+
+def _sort(frame_rate: float):
+    from trackers import SORTTracker
+
+    return SORTTracker(frame_rate=frame_rate)
+
+
+def _bytetrack(frame_rate: float):
+    from trackers import ByteTrackTracker
+
+    return ByteTrackTracker(frame_rate=frame_rate)
+
+
+def _ocsort(frame_rate: float):
+    from trackers import OCSORTTracker
+
+    return OCSORTTracker(frame_rate=frame_rate)
+
+
+#: Baseline name -> factory(frame_rate_hz) of the ``trackers`` object.
+BASELINES: dict[str, Callable[[float], object]] = {"sort": _sort, "bytetrack": _bytetrack, "ocsort": _ocsort}
+
+
+class BaselineTracker:
+    """A ``trackers`` tracker adapted to :class:`~pepperq.types.Detections` in, :class:`Track` out.
+
+    Args:
+        name: one of :data:`BASELINES`.
+        frame_rate_hz: the sequence's frame rate (the baselines scale their lost-track buffer by it).
+        num_qualities: K.
+        quality_fusion: how a track's per-frame qualities are fused (see :func:`fuse_quality`).
+        count_line_x: apply the centre-line counting rule at this x (px) to the tracks, as the
+            paper tracker does with ``count_rule="centre_line"``; ``None`` counts every track.
+
+    Raises:
+        ValueError: unknown name.
+    """
+
+    def __init__(self, name: str, frame_rate_hz: float = 15.0, num_qualities: int = 3,
+                 quality_fusion: str = "majority", count_line_x: float | None = None) -> None:
+        if name not in BASELINES:
+            raise ValueError(f"unknown baseline tracker {name!r}; expected one of {sorted(BASELINES)}")
+        import supervision as sv  # the trackers package's detection type
+
+        self._sv = sv
+        self.name = name
+        self.frame_rate_hz = float(frame_rate_hz)
+        self.num_qualities = int(num_qualities)
+        self.quality_fusion = quality_fusion
+        self.count_line_x = count_line_x
+        self.reset()
+
+    def reset(self) -> None:
+        self._tracker = BASELINES[self.name](self.frame_rate_hz)
+        self._frame = 0
+        self._rows: list[tuple[np.ndarray, ...]] = []
+        self._finished: list[Track] | None = None
+
+    def update(self, dets: Detections, image: np.ndarray | None = None) -> np.ndarray:
+        """Feed one frame; returns (N,) int64 track id per detection row, -1 when unassigned."""
+        del image  # the baselines' own CMC is not used
+        if self._finished is not None:
+            raise RuntimeError(f"{self.name}: update() called after finish()")
+        frame = self._frame
+        self._frame += 1
+        n = len(dets)
+        out = np.full(n, -1, np.int64)
+        sv_dets = self._sv.Detections(
+            xyxy=dets.xyxy.astype(np.float32).reshape(-1, 4),
+            confidence=dets.scores.astype(np.float32),
+            data={"row": np.arange(n)},
+        )
+        res = self._tracker.update(sv_dets)
+        if len(res) == 0:
+            return out
+        rows = np.asarray(res.data["row"], np.int64)
+        tid = np.asarray(res.tracker_id, np.int64)
+        ok = tid >= 0
+        rows, tid = rows[ok], tid[ok]
+        out[rows] = tid
+        if rows.size:
+            self._rows.append((np.full(rows.size, frame, np.int64), tid, dets.xyxy[rows], dets.scores[rows],
+                               dets.quality_probs[rows]))
+        return out
+
+    def finish(self) -> list[Track]:
+        """All tracks of the run, sorted by id (missed frames inside a track filled as not detected)."""
+        if self._finished is None:
+            if self._rows:
+                f, i, b, s, p = (np.concatenate(c) for c in zip(*self._rows))
+                self._finished = tracks_from_log(f, i, b, s, p, np.ones(f.size, bool), fusion=self.quality_fusion)
+            else:
+                self._finished = []
+            if self.count_line_x is not None:
+                self._finished = mark_centre_line_crossings(self._finished, self._frame, self.count_line_x)
+        return self._finished
+
+
+def make_tracker(name: str, cfg, frame_size: tuple[int, int], direction: str, num_qualities: int,
+                 frame_rate_hz: float = 15.0):
+    """A tracker by name: ``"paper"`` (:class:`PaperTracker` with ``cfg``) or a baseline.
+
+    Args:
+        name: ``"paper"`` or one of :data:`BASELINES`.
+        cfg: :class:`pepperq.config.TrackerConfig` (the baselines use only its quality fusion and
+            counting rule).
+        frame_size: (width, height) px.
+        direction: the manifest's direction.
+        num_qualities: K.
+        frame_rate_hz: the (effective) frame rate.
+
+    Raises:
+        ValueError: unknown name.
+    """
+    if name == "paper":
+        from pepperq.track.paper import PaperTracker
+
+        return PaperTracker(cfg, frame_size=frame_size, direction=direction, num_qualities=num_qualities)
+    line = frame_size[0] * cfg.count_line_frac if cfg.count_rule == "centre_line" else None
+    return BaselineTracker(name, frame_rate_hz=frame_rate_hz, num_qualities=num_qualities,
+                           quality_fusion=cfg.quality_fusion, count_line_x=line)

@@ -1,0 +1,258 @@
+"""Tracking and count-evaluation commands.
+
+``pepperq evaluate-counts``   the paper's table of tracking results (estimated vs GT per quality)
+``pepperq tune-tracker``      grid search of the tracker thresholds on a train split
+``pepperq compare-trackers``  the paper's tracker beside SORT, ByteTrack and OC-SORT
+``pepperq frame-rate-sweep``  plain vs motion-compensated tracker at 1, 1/2, 1/4, 1/8 of the frame rate
+
+Detections come from the ground truth (``gt``) or a degraded copy standing in for a detector
+(``gt-noisy``). Tracker settings: ``--config farm.toml`` ([tracker] table), ``--tracker-json`` (the
+``best_config`` of a tune-tracker result), then ``--set key=value`` overrides, in that order.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import tempfile
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pepperq.config import ConfigError, TrackerConfig, from_mapping, load_farm_config
+from pepperq.types import QualityClasses
+
+
+def _tracker_config(args: argparse.Namespace) -> TrackerConfig:
+    cfg = load_farm_config(args.config).tracker if args.config else TrackerConfig()
+    if args.tracker_json:
+        path = Path(args.tracker_json)
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"{path}: cannot read tracker JSON: {exc}") from None
+        table = doc.get("best_config", doc) if isinstance(doc, dict) else doc
+        cfg = from_mapping(TrackerConfig, table, str(path))
+    if args.set:
+        overrides: dict[str, Any] = {}
+        for item in args.set:
+            if "=" not in item:
+                raise ConfigError(f"--set {item!r}: expected key=value")
+            key, value = item.split("=", 1)
+            try:
+                overrides.update(tomllib.loads(f"{key.strip()} = {value.strip()}"))
+            except tomllib.TOMLDecodeError:
+                overrides[key.strip()] = value.strip()  # a bare string, e.g. quality_fusion=mean_probs
+        cfg = from_mapping(TrackerConfig, {**dataclasses.asdict(cfg), **overrides}, "--set")
+    return cfg
+
+
+def _write_json(path: Path | None, doc: Any) -> None:
+    if path is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "w", encoding="utf-8") as fh:
+        json.dump(doc, fh, indent=2, default=str)
+    os.replace(tmp, path)
+
+
+def _common(p: argparse.ArgumentParser, split_flag: str = "--split") -> None:
+    p.add_argument("--captures", required=True, type=Path, help="captures folder (<date>/<row>/<sub_region>/)")
+    p.add_argument("--detections", choices=("gt", "gt-noisy"), default="gt",
+                   help="ground-truth boxes, or a degraded copy standing in for a detector")
+    p.add_argument(split_flag, dest="split", nargs="*", default=None, metavar="SEL",
+                   help="sub-regions to use: dates, row names or key prefixes (date/row[/sub]); default all")
+    p.add_argument("--seed", type=int, default=0, help="seed of the gt-noisy degradation")
+    p.add_argument("--min-visible-fraction", type=float, default=0.3,
+                   help="GT boxes of fruit less visible than this are not detections")
+    p.add_argument("--config", type=Path, help="farm TOML whose [tracker] table to use")
+    p.add_argument("--tracker-json", type=Path, help="tune-tracker JSON output (its best_config)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrackerConfig field")
+    p.add_argument("--json", type=Path, help="write the result as JSON here")
+
+
+def _sequences(args: argparse.Namespace, qualities: QualityClasses, with_images: bool = False):
+    from pepperq.evaluate.counting import load_sequences, select_sequences
+
+    seqs = load_sequences(args.captures, qualities, args.detections, seed=args.seed, with_images=with_images,
+                          min_visible_fraction=args.min_visible_fraction)
+    return select_sequences(seqs, args.split)
+
+
+def _qualities(args: argparse.Namespace) -> QualityClasses:
+    return QualityClasses()
+
+
+def _evaluate_counts(args: argparse.Namespace) -> int:
+    from pepperq.evaluate.counting import evaluate_counts
+
+    q = _qualities(args)
+    cfg = _tracker_config(args)
+    seqs = _sequences(args, q, with_images=cfg.motion_compensation)
+    table = evaluate_counts(seqs, cfg, q, tracker=args.tracker, frame_step=args.frame_step, with_mot=args.mot,
+                            settings={"detections": args.detections, "split": args.split, "seed": args.seed})
+    levels = ("sub_region", "day", "combined") if args.per_sub_region else ("day", "combined")
+    print(table.to_text(levels))
+    summ = table.summary()
+    print(f"total count error {summ['total_error_pct']:.2f} %, worst quality "
+          f"{summ['max_quality_error_pct'] if summ['max_quality_error_pct'] is None else round(summ['max_quality_error_pct'], 2)} %, "
+          f"mean |sub-region error| {summ['mean_abs_sub_region_total_error_pct']:.2f} %"
+          + (f", HOTA {summ['HOTA']:.2f} MOTA {summ['MOTA']:.2f} IDF1 {summ['IDF1']:.2f}" if "HOTA" in summ else ""))
+    _write_json(args.json, table.to_json())
+    return 0
+
+
+_GRIDS = {
+    # A two-point grid for smoke tests.
+    "quick": {"min_match_iou": (0.3, 0.5)},
+    # The paper tuned gamma_dt, gamma_merge, gamma_bndry on its train split and set the zones empirically.
+    "paper": {
+        "min_match_iou": (0.2, 0.3, 0.4, 0.5),
+        "merge_iou": (0.3, 0.4, 0.5, 0.6),
+        "boundary_containment": (0.5, 0.7, 0.9),
+        "start_zone_frac": (0.1, 0.2),
+        "stop_zone_frac": (0.1, 0.15),
+    },
+    # Beyond the paper: the same with offline re-linking and its gap / IoU.
+    "extended": {
+        "min_match_iou": (0.2, 0.3, 0.4),
+        "merge_iou": (0.3, 0.4, 0.5),
+        "boundary_containment": (0.5, 0.9),
+        "start_zone_frac": (0.1, 0.2),
+        "stop_zone_frac": (0.1, 0.15),
+        "relink_max_gap_frames": (0, 60),
+        "relink_max_distance": (0.5, 1.0, 1.5),
+    },
+    # For a noisy detector: also the track-confirmation length that discards short spurious tracks.
+    "noisy": {
+        "min_match_iou": (0.2, 0.3),
+        "merge_iou": (0.3, 0.4),
+        "boundary_containment": (0.5, 0.9),
+        "start_zone_frac": (0.1, 0.2),
+        "stop_zone_frac": (0.15,),
+        "relink_max_gap_frames": (0, 60),
+        "relink_max_distance": (1.0,),
+        "min_track_detections": (1, 3, 6),
+    },
+}
+
+
+def _tune(args: argparse.Namespace) -> int:
+    from pepperq.evaluate.counting import evaluate_counts, tune_tracker
+
+    q = _qualities(args)
+    base = _tracker_config(args)
+    train = _sequences(args, q)
+    best, results = tune_tracker(train, base, q, _GRIDS[args.grid])
+    print(f"train split: {len(train)} sub-regions; {len(results)} grid points ({args.grid} grid)")
+    print("best 5 (objective = sum |total error| over sub-regions, then sum |per-quality errors|):")
+    for r in results[:5]:
+        print(f"  {r['objective']}  {r['params']}  total error {r['summary']['total_error_pct']:.2f} %")
+    paper = next((r for r in results if all(getattr(TrackerConfig(), k) == v for k, v in r["params"].items())), None)
+    if paper:
+        print(f"paper defaults: objective {paper['objective']}, total error {paper['summary']['total_error_pct']:.2f} %")
+    table = evaluate_counts(train, best, q)
+    _write_json(args.json, {"train_split": args.split, "train_sub_regions": [s.ref.key for s in train],
+                            "grid": {k: list(v) for k, v in _GRIDS[args.grid].items()},
+                            "best_config": dataclasses.asdict(best), "train_table": table.to_json(),
+                            "results": results})
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from pepperq.evaluate.counting import evaluate_counts
+
+    q = _qualities(args)
+    cfg = _tracker_config(args)
+    seqs = _sequences(args, q)
+    rows = []
+    for name in args.trackers:
+        table = evaluate_counts(seqs, cfg, q, tracker=name, with_mot=True)
+        s = table.summary()
+        per_frame_ms = 1000.0 * table.settings["tracking_s"] / max(table.settings["frames"], 1)
+        rows.append({"tracker": name, **{k: s[k] for k in ("estimated_total", "gt_total", "total_error_pct",
+                                                         "max_quality_error_pct",
+                                                         "mean_abs_sub_region_total_error_pct", "HOTA", "MOTA",
+                                                         "IDF1")}, "ms_per_frame": per_frame_ms,
+                     "table": table.to_json()})
+    head = (f"{'tracker':<10}{'est':>6}{'gt':>6}{'total err %':>13}{'worst q %':>11}{'mean |sub| %':>14}"
+            f"{'HOTA':>8}{'MOTA':>8}{'IDF1':>8}{'ms/frame':>10}")
+    print(f"{len(seqs)} sub-regions, detections: {args.detections}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        worst = "n/a" if r["max_quality_error_pct"] is None else f"{r['max_quality_error_pct']:.1f}"
+        print(f"{r['tracker']:<10}{r['estimated_total']:>6d}{r['gt_total']:>6d}{r['total_error_pct']:>13.2f}"
+              f"{worst:>11}{r['mean_abs_sub_region_total_error_pct']:>14.2f}{r['HOTA']:>8.2f}{r['MOTA']:>8.2f}"
+              f"{r['IDF1']:>8.2f}{r['ms_per_frame']:>10.3f}")
+    _write_json(args.json, {"detections": args.detections, "split": args.split, "trackers": rows})
+    return 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from pepperq.evaluate.counting import evaluate_counts
+
+    q = _qualities(args)
+    cfg = _tracker_config(args)
+    variants = {
+        "plain": dataclasses.replace(cfg, motion_compensation=False),
+        "compensated": dataclasses.replace(cfg, motion_compensation=True),
+    }
+    seqs = _sequences(args, q, with_images=not args.no_images)
+    out = []
+    print(f"{len(seqs)} sub-regions, detections: {args.detections}, motion from "
+          f"{'detections only' if args.no_images else 'images (phase correlation)'}")
+    head = f"{'rate':<8}{'variant':<13}{'est':>6}{'gt':>6}{'total err %':>13}{'worst q %':>11}{'mean |sub| %':>14}{'HOTA':>8}"
+    print(head)
+    print("-" * len(head))
+    for step in args.steps:
+        for name, c in variants.items():
+            table = evaluate_counts(seqs, c, q, frame_step=step, with_mot=True)
+            s = table.summary()
+            worst = "n/a" if s["max_quality_error_pct"] is None else f"{s['max_quality_error_pct']:.1f}"
+            print(f"{'1/' + str(step):<8}{name:<13}{s['estimated_total']:>6d}{s['gt_total']:>6d}"
+                  f"{s['total_error_pct']:>13.2f}{worst:>11}{s['mean_abs_sub_region_total_error_pct']:>14.2f}"
+                  f"{s['HOTA']:>8.2f}")
+            out.append({"frame_step": step, "variant": name, "summary": s, "table": table.to_json()})
+    _write_json(args.json, {"detections": args.detections, "split": args.split, "images": not args.no_images,
+                            "runs": out})
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("evaluate-counts", help="estimated vs ground-truth fruit counts (the paper's table)",
+                              description="Track every sub-region and tabulate estimated vs ground-truth counts per "
+                              "quality, per sub-region, per day and combined, with percent errors.")
+    _common(p)
+    p.add_argument("--tracker", default="paper", choices=("paper", "sort", "bytetrack", "ocsort"))
+    p.add_argument("--frame-step", type=int, default=1, help="use every N-th frame (N=4: a quarter of the rate)")
+    p.add_argument("--mot", action="store_true", help="also compute HOTA / MOTA / IDF1")
+    p.add_argument("--per-sub-region", action="store_true", help="print every sub-region, not only days")
+    p.set_defaults(func=_evaluate_counts)
+
+    p = subparsers.add_parser("tune-tracker", help="grid-search tracker thresholds on a train split",
+                              description="Grid search of gamma_dt, gamma_merge, gamma_bndry and the zones on the "
+                              "train split, minimising count error. Never pass the eval split here.")
+    _common(p, "--train-split")
+    p.add_argument("--grid", choices=sorted(_GRIDS), default="paper")
+    p.set_defaults(func=_tune)
+
+    p = subparsers.add_parser("compare-trackers", help="paper tracker vs SORT / ByteTrack / OC-SORT",
+                              description="Run the paper's tracker and the `trackers` package baselines on the same "
+                              "detections; count error and HOTA / MOTA / IDF1 side by side.")
+    _common(p)
+    p.add_argument("--trackers", nargs="+", default=["paper", "sort", "bytetrack", "ocsort"],
+                   choices=("paper", "sort", "bytetrack", "ocsort"))
+    p.set_defaults(func=_compare)
+
+    p = subparsers.add_parser("frame-rate-sweep", help="plain vs motion-compensated tracker at reduced frame rates",
+                              description="Count error of the plain and the motion-compensated tracker at 1/N of the "
+                              "frame rate (every N-th frame).")
+    _common(p)
+    p.add_argument("--steps", type=int, nargs="+", default=[1, 2, 4, 8])
+    p.add_argument("--no-images", action="store_true",
+                   help="estimate motion from the detections only (no image decoding)")
+    p.set_defaults(func=_sweep)

@@ -1,0 +1,140 @@
+"""Offline re-linking of fragmented tracks (beyond the paper).
+
+The online tracker splits a fruit into two tracks when it misses it for ``max_unseen_frames``
+frames (occlusion by a leaf) and the fruit then re-appears outside the merge / boundary tests.
+After the run the whole history is known, so a track that ended can be joined to one that started
+a little later where the first one was heading: gap closing by predicted position (constant
+velocity, from the track itself or from the median motion of all tracks), size and quality.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Sequence
+
+import numpy as np
+
+from pepperq.config import TrackerConfig
+from pepperq.track.paper import Track, centres_2d, tracks_from_log
+
+__all__ = ["relink_tracks", "track_velocities"]
+
+log = logging.getLogger(__name__)
+
+#: A track needs this many detections for its own velocity; shorter ones use the median of all.
+_MIN_DETECTIONS_FOR_OWN_VELOCITY = 3
+#: Cost added when the two fragments' fused qualities differ (distance costs are in [0, 1]).
+_QUALITY_MISMATCH_COST = 0.5
+#: Relative error allowed on the distance a fragment travelled through the gap (velocity error).
+_VELOCITY_ERROR = 0.15
+
+
+def track_velocities(tracks: Sequence[Track]) -> np.ndarray:
+    """(T, 2) px/frame centre velocity per track (its own, or the median of the others).
+
+    Args:
+        tracks: the tracks.
+
+    Returns:
+        (T, 2) float64; a track with fewer than 3 detections gets the median velocity of the tracks
+        that have enough (all fruit move with the camera), or 0 when none has.
+    """
+    own = np.zeros((len(tracks), 2))
+    ok = np.zeros(len(tracks), bool)
+    for i, t in enumerate(tracks):
+        hit = np.flatnonzero(t.detected)
+        if hit.size >= _MIN_DETECTIONS_FOR_OWN_VELOCITY:
+            c = centres_2d(t.xyxy[hit])
+            span = float(t.frames[hit[-1]] - t.frames[hit[0]])
+            own[i] = (c[-1] - c[0]) / span
+            ok[i] = True
+    fallback = np.median(own[ok], axis=0) if ok.any() else np.zeros(2)
+    own[~ok] = fallback
+    return own
+
+
+def relink_tracks(tracks: Sequence[Track], cfg: TrackerConfig, direction: str = "right_to_left") -> list[Track]:
+    """Join fragments of one fruit: the tail of track A to the head of a later track B.
+
+    A pair is a candidate when B starts 1..``cfg.relink_max_gap_frames`` frames after A's last
+    frame, B's first box centre lies within ``cfg.relink_max_distance`` box sizes (the square root
+    of the area, averaged over the two boxes) plus 15 % of the distance travelled of where A's
+    last box was heading at A's velocity, and their areas differ by at most
+    ``cfg.relink_max_area_ratio``. Candidates are taken greedily by cost = distance / allowed
+    distance (+0.5 when the fused qualities differ); each tail and each head is used once, so
+    chains A-B-C form. The joined track keeps A's id; its
+    quality is re-fused over all its frames with ``cfg.quality_fusion``.
+
+    Args:
+        tracks: one run's tracks.
+        cfg: the tracker configuration (re-linking fields).
+        direction: unused by the gap test itself (velocities are measured), kept for callers that
+            log per direction.
+
+    Returns:
+        list[Track] sorted by track_id (fewer or equal in number).
+    """
+    del direction
+    tracks = sorted(tracks, key=lambda t: t.track_id)
+    n = len(tracks)
+    if n < 2 or cfg.relink_max_gap_frames <= 0:
+        return list(tracks)
+    first = np.array([t.first_frame for t in tracks])
+    last = np.array([t.last_frame for t in tracks])
+    head = np.stack([t.xyxy[0] for t in tracks]).astype(np.float64)
+    tail = np.stack([t.xyxy[-1] for t in tracks]).astype(np.float64)
+    quality = np.array([t.quality for t in tracks])
+    vel = track_velocities(tracks)
+
+    gap = first[None, :] - last[:, None]  # (A, B)
+    cand = (gap >= 1) & (gap <= cfg.relink_max_gap_frames)
+    ai, bi = np.nonzero(cand)
+    if ai.size == 0:
+        return list(tracks)
+    g = gap[ai, bi].astype(np.float64)
+    move = vel[ai] * g[:, None]
+    pred = tail[ai] + np.concatenate([move, move], axis=1)
+    tgt = head[bi]
+    size_p = np.sqrt(np.clip((pred[:, 2] - pred[:, 0]) * (pred[:, 3] - pred[:, 1]), 0, None))
+    size_t = np.sqrt(np.clip((tgt[:, 2] - tgt[:, 0]) * (tgt[:, 3] - tgt[:, 1]), 0, None))
+    dist = np.hypot(*(centres_2d(pred) - centres_2d(tgt)).T)
+    allowed = cfg.relink_max_distance * 0.5 * (size_p + size_t) + _VELOCITY_ERROR * np.hypot(*move.T)
+    ratio = np.divide(np.maximum(size_p, size_t) ** 2, np.minimum(size_p, size_t) ** 2,
+                      out=np.full_like(dist, np.inf), where=np.minimum(size_p, size_t) > 0)
+    ok = (dist <= allowed) & (ratio <= cfg.relink_max_area_ratio)
+    ai, bi = ai[ok], bi[ok]
+    cost = dist[ok] / np.maximum(allowed[ok], 1e-9) + _QUALITY_MISMATCH_COST * (quality[ai] != quality[bi])
+
+    next_of = np.full(n, -1)
+    tail_used = np.zeros(n, bool)
+    head_used = np.zeros(n, bool)
+    for j in np.argsort(cost, kind="stable"):
+        a, b = ai[j], bi[j]
+        if tail_used[a] or head_used[b]:
+            continue
+        tail_used[a] = head_used[b] = True
+        next_of[a] = b
+    if not tail_used.any():
+        return list(tracks)
+
+    # Walk chains from their heads; every chain gets the id of its first track.
+    rows_frame, rows_id, rows_box, rows_score, rows_probs, rows_det = [], [], [], [], [], []
+    for start in np.flatnonzero(~head_used):
+        i = start
+        new_id = tracks[start].track_id
+        while i != -1:
+            t = tracks[i]
+            rows_frame.append(t.frames)
+            rows_id.append(np.full(t.frames.size, new_id, np.int64))
+            rows_box.append(t.xyxy)
+            rows_score.append(t.scores)
+            rows_probs.append(t.quality_probs)
+            rows_det.append(t.detected)
+            i = next_of[i]
+    linked = tracks_from_log(
+        np.concatenate(rows_frame), np.concatenate(rows_id), np.concatenate(rows_box),
+        np.concatenate(rows_score), np.concatenate(rows_probs), np.concatenate(rows_det),
+        fusion=cfg.quality_fusion,
+    )
+    log.debug("re-linking joined %d fragments: %d -> %d tracks", int(tail_used.sum()), n, len(linked))
+    return linked

@@ -1,0 +1,98 @@
+"""Parallel-FRCNN's quality head: zero-safe loss, background masked out, gradients, row-aligned inference."""
+
+import numpy as np
+import pytest
+import torch
+
+from pepperq.config import DetectorConfig
+from pepperq.detect.models import BACKBONES, QualityRoIHeads, build_model, quality_loss
+
+TINY = dict(backbone="tiny_fpn", min_size=64, max_size=96)
+
+
+def _targets(quality=(2,), boxes=((10.0, 10.0, 40.0, 40.0),), variant="parallel"):
+    q = torch.tensor(quality, dtype=torch.int64)
+    b = torch.tensor(boxes, dtype=torch.float32).reshape(-1, 4)
+    labels = torch.ones_like(q) if variant == "parallel" else q + 1
+    return {"boxes": b, "labels": labels, "quality": q}
+
+
+def test_quality_loss_masks_background_regions():
+    logits = torch.tensor([[5.0, 0.0, 0.0], [0.0, 0.0, 9.0], [0.0, 9.0, 0.0]], requires_grad=True)
+    targets = torch.tensor([0, 0, 0])
+    labels = torch.tensor([1, 0, 0])  # only the first region is fruit
+    loss = quality_loss(logits, targets, labels)
+    expected = torch.nn.functional.cross_entropy(logits[:1], targets[:1])
+    assert torch.isclose(loss, expected)
+    loss.backward()
+    assert torch.all(logits.grad[1:] == 0) and torch.any(logits.grad[0] != 0)
+
+
+def test_quality_loss_is_zero_and_connected_without_fruit():
+    logits = torch.randn(4, 3, requires_grad=True)
+    loss = quality_loss(logits, torch.zeros(4, dtype=torch.int64), torch.zeros(4, dtype=torch.int64))
+    assert loss.item() == 0.0 and loss.requires_grad
+    loss.backward()
+    assert torch.all(logits.grad == 0)
+
+
+def test_fruitless_image_trains_without_error():
+    model = build_model(DetectorConfig(**TINY)).train()
+    images = [torch.rand(3, 64, 96), torch.rand(3, 64, 96)]
+    empty = _targets(quality=(), boxes=())
+    losses = model(images, [empty, empty])
+    assert losses["loss_quality"].item() == 0.0
+    sum(losses.values()).backward()
+    mixed = model(images, [empty, _targets()])
+    assert torch.isfinite(mixed["loss_quality"]) and mixed["loss_quality"].item() > 0
+
+
+def test_gradient_reaches_the_quality_layer():
+    model = build_model(DetectorConfig(**TINY)).train()
+    assert isinstance(model.roi_heads, QualityRoIHeads)
+    losses = model([torch.rand(3, 64, 96)], [_targets(boxes=((10, 10, 40, 40),) * 1)])
+    losses["loss_quality"].backward()
+    w = model.roi_heads.quality_predictor.weight.grad
+    assert w is not None and w.abs().sum() > 0
+    # The fruit/background classifier gets nothing from the quality loss alone.
+    assert model.roi_heads.box_predictor.cls_score.weight.grad is None or \
+        model.roi_heads.box_predictor.cls_score.weight.grad.abs().sum() == 0
+
+
+def test_inference_returns_row_aligned_quality_probs():
+    cfg = DetectorConfig(**TINY, score_threshold=0.0)
+    model = build_model(cfg).eval()
+    with torch.inference_mode():
+        out = model([torch.rand(3, 64, 96), torch.rand(3, 50, 70)])
+    for r in out:
+        n = r["boxes"].shape[0]
+        assert r["quality_probs"].shape == (n, 3) and r["scores"].shape == (n,)
+        if n:
+            assert torch.allclose(r["quality_probs"].sum(1), torch.ones(n), atol=1e-5)
+    # Row alignment: row i's probabilities are the quality layer applied to box i's own re-pooled features.
+    # A 64x96 image is not resized by the transform (min_size 64, max_size 96), so boxes are in input pixels.
+    r = out[0]
+    assert r["boxes"].shape[0] >= 2
+    rh = model.roi_heads
+    with torch.inference_mode():
+        image = torch.rand(3, 64, 96)
+        r = model([image])[0]
+        il, _ = model.transform([image])
+        feats = model.backbone(il.tensors)
+        pooled = rh.box_head(rh.box_roi_pool(feats, [r["boxes"]], il.image_sizes))
+        expected = torch.softmax(rh.quality_predictor(pooled), -1)
+    assert torch.allclose(r["quality_probs"], expected, atol=1e-5)
+
+
+def test_quality_count_is_configuration():
+    model = build_model(DetectorConfig(**TINY, qualities=("ripe", "unripe")))
+    assert model.roi_heads.quality_predictor.out_features == 2
+    mc = build_model(DetectorConfig(**TINY, variant="multiclass", qualities=("ripe", "unripe")))
+    assert mc.roi_heads.box_predictor.cls_score.out_features == 3
+    assert not hasattr(mc.roi_heads, "quality_predictor")
+
+
+def test_unknown_backbone():
+    with pytest.raises(ValueError, match="unknown backbone"):
+        build_model(DetectorConfig(backbone="resnet9000"))
+    assert "convnet_fpn" in BACKBONES

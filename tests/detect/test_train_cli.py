@@ -1,0 +1,89 @@
+"""`pepperq train / evaluate / detect` end to end with a tiny model; resume; over-fitting two images."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pepperq.cli import main
+from pepperq.config import DetectorConfig
+from pepperq.detect.data import AugmentSettings, load_coco
+from pepperq.detect.inference import load_detector
+from pepperq.detect.train import TrainSettings, evaluate_model, train_detector
+from pepperq.detect.weights import read_metadata
+from pepperq.types import QualityClasses
+
+from .conftest import write_coco
+
+TINY_ARGS = ["--backbone", "tiny_fpn", "--min-size", "64", "--max-size", "96", "--threads", "1", "--crop", "48"]
+
+
+def test_train_resume_evaluate_detect(tmp_path, capsys):
+    js = write_coco(tmp_path / "data", n_images=6)
+    run = tmp_path / "run"
+    base = ["train", "--coco", str(js), "--images", str(tmp_path / "data" / "images"), "--out", str(run),
+            "--batch-size", "2", "--val-fraction", "0.34", "--warmup-iters", "2", *TINY_ARGS]
+    assert main(base + ["--epochs", "1"]) == 0
+    for name in ("model.safetensors", "last.safetensors", "state.pt", "history.jsonl", "import_report.json"):
+        assert (run / name).is_file(), name
+    cfg, info = read_metadata(run / "model.safetensors")
+    assert cfg.variant == "parallel" and cfg.backbone == "tiny_fpn" and info["data"]["train_images"] == 4
+    steps_1 = sum(1 for line in (run / "history.jsonl").read_text().splitlines() if '"val"' in line)
+    assert main(base + ["--epochs", "2", "--resume"]) == 0
+    history = [json.loads(x) for x in (run / "history.jsonl").read_text().splitlines()]
+    vals = [h for h in history if h["type"] == "val"]
+    assert len(vals) == steps_1 + 1 and vals[-1]["step"] == 4  # 2 epochs x 2 steps, resumed after the first
+
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--model", str(run / "model.safetensors"), "--coco", str(js), "--images",
+                 str(tmp_path / "data" / "images"), "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["num_images"] == 6 and res["num_gt"] == 12 and "0.4" in res["detection"]
+    assert (out / "pr_curves.png").is_file() and (out / "quality_confusion.png").is_file()
+
+    det_out = tmp_path / "det"
+    assert main(["detect", "--model", str(run / "model.safetensors"), str(tmp_path / "data" / "images"),
+                 "--out", str(det_out), "--min-score", "0.0"]) == 0
+    doc = json.loads((det_out / "detections.json").read_text())
+    assert len(doc["images"]) == 6 and len(list(det_out.glob("*_det.jpg"))) == 6
+    for a in doc["annotations"]:
+        assert len(a["quality_probs"]) == 3 and a["quality"] in ("green", "mixed", "red")
+
+
+def test_resume_without_a_run_is_refused(tmp_path, capsys):
+    js = write_coco(tmp_path / "data", n_images=2)
+    rc = main(["train", "--coco", str(js), "--images", str(tmp_path / "data" / "images"), "--out",
+               str(tmp_path / "run"), "--resume", *TINY_ARGS])
+    assert rc == 2 and "nothing to resume" in capsys.readouterr().err
+
+
+def test_tomato_trains_with_no_code_change(tmp_path):
+    def tomato(doc):
+        doc["categories"] = [{"id": 1, "name": "Unripe"}, {"id": 2, "name": "flower"}, {"id": 3, "name": "Ripe"}]
+
+    js = write_coco(tmp_path / "data", n_images=2, extra=tomato)
+    run = tmp_path / "run"
+    assert main(["train", "--coco", str(js), "--images", str(tmp_path / "data" / "images"), "--out", str(run),
+                 "--qualities", "ripe,unripe", "--category-map", "Ripe=ripe,Unripe=unripe", "--epochs", "1",
+                 "--val-fraction", "0", "--variant", "multiclass", *TINY_ARGS]) == 0
+    det = load_detector(run / "model.safetensors")
+    assert det.qualities.names == ("ripe", "unripe") and det.config.variant == "multiclass"
+    rep = json.loads((run / "import_report.json").read_text())
+    assert rep["ignored_categories"] == {"flower": 1}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["parallel", "multiclass"])
+def test_tiny_model_overfits_two_images(tmp_path, variant):
+    js = write_coco(tmp_path, n_images=2)
+    samples, _ = load_coco(js, tmp_path / "images", QualityClasses())
+    cfg = DetectorConfig(variant=variant, backbone="tiny_fpn", min_size=64, max_size=96)
+    aug = AugmentSettings(hflip_prob=0.5, crop_prob=0.0, zoom_out_prob=0.0, brightness=0.0, contrast=0.0)
+    settings = TrainSettings(epochs=120, batch_size=2, lr=5e-3, warmup_iters=10, augment=aug,
+                             checkpoint_every_iters=10_000, val_every_epochs=10_000, num_threads=1)
+    train_detector(samples, [], cfg, settings, tmp_path / "run")
+    det = load_detector(tmp_path / "run" / "model.safetensors")
+    res = evaluate_model(det.model, det.config, samples, iou_thresholds=(0.5,), quality_iou=0.5)
+    assert res["detection"]["0.5"]["best_f1"]["f1"] >= 0.75
+    assert res["quality"]["average_accuracy"] is not None and res["quality"]["average_accuracy"] >= 75

@@ -1,0 +1,77 @@
+"""Weights round-trip through safetensors with their config; load_detector; TorchDetector output."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from pepperq.config import DetectorConfig
+from pepperq.detect.inference import TorchDetector, load_detector, outputs_to_detections
+from pepperq.detect.models import build_model
+from pepperq.detect.weights import file_sha256, load_weights, read_metadata, save_weights
+from pepperq.types import FrameDetector
+
+TINY = dict(backbone="tiny_fpn", min_size=64, max_size=96, score_threshold=0.0)
+
+
+@pytest.mark.parametrize("variant", ["parallel", "multiclass"])
+def test_round_trip_fp16(tmp_path, variant):
+    cfg = DetectorConfig(variant=variant, qualities=("ripe", "unripe"), **TINY)
+    model = build_model(cfg).eval()
+    path = save_weights(tmp_path / "m.safetensors", model.state_dict(), cfg, {"name": "tomato"}, half=True)
+    state, cfg2, info = load_weights(path)
+    assert cfg2 == cfg and info["name"] == "tomato"
+    for k, v in model.state_dict().items():
+        assert state[k].dtype == (torch.float32 if v.is_floating_point() else v.dtype)
+        torch.testing.assert_close(state[k].float(), v.float().half().float(), rtol=0, atol=0)
+    det = load_detector(path)
+    assert isinstance(det, FrameDetector)
+    assert det.version == file_sha256(path)[:12] and det.name == "tomato"
+    assert det.qualities.names == ("ripe", "unripe") and det.config == cfg
+
+
+def test_detect_batch_shapes_and_empty_input(tmp_path):
+    cfg = DetectorConfig(**TINY)
+    path = save_weights(tmp_path / "m.safetensors", build_model(cfg).state_dict(), cfg)
+    det = load_detector(path)
+    imgs = [np.zeros((64, 96, 3), np.uint8), np.full((80, 120, 3), 128, np.uint8)]
+    out = det.detect_batch(imgs, [0, 1])
+    assert len(out) == 2
+    for d, img in zip(out, imgs):
+        assert d.quality_probs.shape == (len(d), 3)
+        if len(d):
+            assert d.xyxy[:, 2].max() <= img.shape[1] + 1e-3 and d.xyxy[:, 3].max() <= img.shape[0] + 1e-3
+    assert det.detect_batch([], []) == []
+    with pytest.raises(ValueError, match="uint8"):
+        det.detect_batch([np.zeros((64, 96), np.uint8)], [0])
+
+
+def test_multiclass_quality_probs_are_one_hot_of_label():
+    cfg = DetectorConfig(variant="multiclass", **TINY)
+    out = {"boxes": torch.tensor([[0.0, 0, 5, 5], [1, 1, 9, 9]]), "scores": torch.tensor([0.9, 0.4]),
+           "labels": torch.tensor([3, 1])}
+    d = outputs_to_detections(out, cfg)
+    np.testing.assert_array_equal(d.quality_probs, [[0, 0, 1], [1, 0, 0]])
+    np.testing.assert_allclose(d.scores, [0.9, 0.4])
+
+
+def test_refuses_foreign_files(tmp_path):
+    save_file({"w": torch.zeros(2)}, str(tmp_path / "plain.safetensors"))
+    with pytest.raises(ValueError, match="not a pepperq detector"):
+        load_detector(tmp_path / "plain.safetensors")
+    (tmp_path / "pickle.safetensors").write_bytes(b"\x80\x04K\x01.")
+    with pytest.raises(ValueError, match="not a safetensors"):
+        read_metadata(tmp_path / "pickle.safetensors")
+    with pytest.raises(FileNotFoundError):
+        load_detector(tmp_path / "missing.safetensors")
+
+
+def test_weights_not_fitting_config(tmp_path):
+    cfg = DetectorConfig(**TINY)
+    state = build_model(cfg).state_dict()
+    other = DetectorConfig(**{**TINY, "qualities": ("a", "b")})
+    path = save_weights(tmp_path / "m.safetensors", state, other)
+    with pytest.raises(ValueError, match="do not fit"):
+        load_detector(path)

@@ -1,0 +1,42 @@
+"""``pepperq simulate`` end to end on a tiny farm, and the in-memory farm iterator."""
+
+from __future__ import annotations
+
+import json
+
+from pepperq.cli import main
+from pepperq.simulate import FarmSpec, iter_farm_frames
+
+
+def test_cli_writes_captures_counts_preview_and_coco(tmp_path, capsys):
+    out = tmp_path / "cap"
+    rc = main([
+        "simulate", "--out", str(out), "--start-date", "2026-11-01", "--days", "2", "--rows", "2",
+        "--sub-regions", "1", "--frames", "6", "--size", "96x72", "--foliage", "dense,sparse",
+        "--preview", "--coco", str(tmp_path / "coco"), "--coco-rows", "row-02", "--coco-every", "3",
+    ])
+    assert rc == 0
+    text = capsys.readouterr().out
+    lines = [ln for ln in text.splitlines() if ln.startswith("2026-11-0")]
+    assert len(lines) == 4  # 2 nights x 2 rows x 1 sub-region
+    first = lines[0].split()
+    counts = json.loads((out / "2026-11-01" / "row-01" / "sub-01" / "ground_truth" / "counts.json").read_text())
+    assert first[:4] == ["2026-11-01", "row-01", "sub-01", "dense"]
+    assert int(first[-1]) == counts["total"]
+    assert (out / "preview.png").is_file()
+    doc = json.loads((tmp_path / "coco" / "annotations.json").read_text())
+    assert {i["row"] for i in doc["images"]} == {"row-02"} and len(doc["images"]) == 2 * 2
+
+
+def test_cli_rejects_bad_foliage(tmp_path, capsys):
+    assert main(["simulate", "--out", str(tmp_path), "--foliage", "jungle"]) == 2
+    assert "foliage" in capsys.readouterr().err
+
+
+def test_iter_farm_frames_selects_rows_and_frames():
+    import datetime as dt
+
+    spec = FarmSpec(start_date=dt.date(2026, 11, 1), days=1, rows=("a", "b"), sub_regions_per_row=2,
+                    frames_per_sub_region=5, frame_size=(64, 48))
+    got = [(r.row, r.sub_region, i) for r, i, _img, _t in iter_farm_frames(spec, rows=["b"], every_nth_frame=2)]
+    assert got == [("b", s, i) for s in ("sub-01", "sub-02") for i in (0, 2, 4)]

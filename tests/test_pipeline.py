@@ -1,0 +1,158 @@
+"""pepperq.pipeline: one sub-region through frames -> detector -> tracker -> store, and the night's plan."""
+
+from __future__ import annotations
+
+import datetime as dt
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pepperq import pipeline
+from pepperq.capture.manifest import CaptureError, SubRegionRef
+from pepperq.config import TrackerConfig
+from pepperq.store import TrackStore
+from pepperq.types import Detections, QualityClasses
+from tests.store.captures import QUALITIES, break_manifest, make_capture, make_night
+
+DATE = "2026-12-01"
+
+
+def ref(captures: Path, row: str = "r01", sr: str = "s01") -> SubRegionRef:
+    return SubRegionRef(captures, dt.date.fromisoformat(DATE), row, sr)
+
+
+class ConstantDetector:
+    """A FrameDetector that is not the oracle: one fixed box in every frame (a static false positive)."""
+
+    name, version, qualities = "constant", "1", QualityClasses(QUALITIES)
+
+    def __init__(self) -> None:
+        self.calls: list[list[int]] = []
+
+    def detect_batch(self, images, frame_indices):
+        self.calls.append(list(frame_indices))
+        return [Detections.from_labels(np.array([[60, 50, 76, 66]], np.float32), [1], 3) for _ in images]
+
+
+class FailingDetector(ConstantDetector):
+    def detect_batch(self, images, frame_indices):
+        if frame_indices[0] >= 16:
+            raise RuntimeError("detector crashed")
+        return super().detect_batch(images, frame_indices)
+
+
+def test_oracle_counts_every_fruit_once(tmp_path: Path) -> None:
+    make_capture(tmp_path / "cap" / DATE / "r01" / "s01", ["red", "green", "red", "mixed"], 60,
+                 row_offset_m=10.0, length_m=6.0)
+    store = TrackStore(tmp_path / "store")
+    seen = []
+    res = pipeline.process_sub_region(ref(tmp_path / "cap"), pipeline.make_detector_factory("oracle"),
+                                      TrackerConfig(), store, batch_size=7, night_run_id="night-1",
+                                      progress=lambda done, total: seen.append((done, total)))
+    assert res["counts"] == {"green": 1, "mixed": 1, "red": 2, "total": 4}
+    assert res["frames_read"] == 60 and res["frames_skipped"] == 0
+    assert seen[0] == (7, 60) and seen[-1] == (60, 60)
+    store.refresh_views()
+    tracks = store.query("SELECT quality_name, position_m, num_detections, counted FROM tracks ORDER BY track_id")
+    assert sorted(tracks.column("quality_name").to_pylist()) == ["green", "mixed", "red", "red"]
+    pos = np.array(tracks.column("position_m").to_pylist())
+    assert ((pos >= 10.0) & (pos <= 16.0)).all() and (np.diff(pos) > 0).all()  # later fruit, further along
+    n_det = store.query("SELECT count(*) AS n FROM detections").column("n").to_pylist()[0]
+    assert n_det == res["num_detections"] > 0
+    run = store.query("SELECT status, model_name, frames_read, night_run_id, tracker_params FROM runs").to_pylist()[0]
+    assert run["status"] == "ok" and run["model_name"].startswith("ground-truth-oracle")
+    assert run["frames_read"] == 60 and run["night_run_id"] == "night-1"
+    assert '"min_match_iou": 0.3' in run["tracker_params"]
+
+
+def test_any_frame_detector_is_accepted_and_batched(tmp_path: Path) -> None:
+    make_capture(tmp_path / "cap" / DATE / "r01" / "s01", ["red"], 40)
+    det = ConstantDetector()
+    res = pipeline.process_sub_region(ref(tmp_path / "cap"), det, TrackerConfig(), TrackStore(tmp_path / "s"),
+                                      batch_size=16)
+    assert [len(c) for c in det.calls] == [16, 16, 8]
+    assert res["num_detections"] == 40 and res["num_tracks"] == 1
+
+
+def test_a_sub_region_without_fruit_stores_zero_counts(tmp_path: Path) -> None:
+    make_capture(tmp_path / "cap" / DATE / "r01" / "s01", [], 20)
+    store = TrackStore(tmp_path / "store")
+    res = pipeline.process_sub_region(ref(tmp_path / "cap"), pipeline.make_detector_factory("oracle"),
+                                      TrackerConfig(), store)
+    assert res["counts"] == {"green": 0, "mixed": 0, "red": 0, "total": 0} and res["num_tracks"] == 0
+    got = store.query("SELECT quality_name, count FROM counts ORDER BY quality").to_pylist()
+    assert got == [{"quality_name": q, "count": 0} for q in QUALITIES]
+    assert store.query("SELECT count(*) AS n FROM detections").column("n").to_pylist() == [0]
+
+
+def test_corrupt_frames_are_skipped_and_recorded(tmp_path: Path) -> None:
+    folder = tmp_path / "cap" / DATE / "r01" / "s01"
+    make_capture(folder, ["red", "green"], 50)
+    (folder / "frames" / "000003.jpg").write_bytes(b"")
+    (folder / "frames" / "000004.jpg").write_bytes(b"\xff\xd8 not really a jpeg")
+    store = TrackStore(tmp_path / "store")
+    res = pipeline.process_sub_region(ref(tmp_path / "cap"), pipeline.make_detector_factory("oracle"),
+                                      TrackerConfig(), store)
+    assert res["frames_read"] == 48 and res["frames_skipped"] == 2
+    run = store.query("SELECT frames_skipped, skip_reasons, skipped_frames FROM runs").to_pylist()[0]
+    assert run["frames_skipped"] == 2 and "empty" in run["skip_reasons"] and "000004.jpg" in run["skipped_frames"]
+
+
+def test_a_failure_is_recorded_and_keeps_the_previous_data(tmp_path: Path) -> None:
+    make_capture(tmp_path / "cap" / DATE / "r01" / "s01", ["red", "green"], 50)
+    store = TrackStore(tmp_path / "store")
+    ok = pipeline.process_sub_region(ref(tmp_path / "cap"), ConstantDetector(), TrackerConfig(), store)
+    with pytest.raises(RuntimeError, match="detector crashed"):
+        pipeline.process_sub_region(ref(tmp_path / "cap"), FailingDetector(), TrackerConfig(), store,
+                                    night_run_id="n2")
+    store.refresh_views()
+    assert store.query("SELECT DISTINCT run_id FROM tracks").column("run_id").to_pylist() == [ok["run_id"]]
+    fail = store.query("SELECT error_type, error, night_run_id FROM failures").to_pylist()
+    assert fail[0]["error_type"] == "RuntimeError" and "detector crashed" in fail[0]["error"]
+    assert store.query("SELECT status FROM night_runs").column("status").to_pylist() == ["failed"]
+
+
+def test_plan_night_validates_manifests(tmp_path: Path) -> None:
+    make_night(tmp_path / "cap", DATE, num_frames=40)
+    break_manifest(tmp_path / "cap" / DATE / "r01" / "s02")
+    (tmp_path / "cap" / DATE / "r02" / "bad name").mkdir()
+    store = tmp_path / "store"
+    plan = pipeline.plan_night(tmp_path / "cap", DATE, store, night_run_id="n1")
+    assert [(v["row"], v["sub_region"]) for v in plan["valid"]] == [("r01", "s01"), ("r02", "s01")]
+    assert plan["invalid"][0]["sub_region"] == "s02" and "direction" in plan["invalid"][0]["error"]
+    assert plan["refused"] and "bad name" in plan["refused"][0]["path"]
+    TrackStore(store).refresh_views()
+    assert TrackStore(store).query("SELECT sub_region FROM failures").column("sub_region").to_pylist() == ["s02"]
+    only = pipeline.plan_night(tmp_path / "cap", DATE, store, rows=["r02"])
+    assert [v["row"] for v in only["valid"]] == ["r02"]
+
+
+def test_a_missing_night_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(CaptureError, match="no captures for 2026-12-02"):
+        pipeline.plan_night(tmp_path, "2026-12-02", tmp_path / "store")
+
+
+def test_oracle_needs_ground_truth(tmp_path: Path) -> None:
+    from tests.capture.helpers import make_frames_capture
+
+    make_frames_capture(tmp_path / "cap" / DATE / "r01" / "s01", n=5)
+    with pytest.raises(CaptureError, match="needs ground truth"):
+        pipeline.run_sub_region(tmp_path / "cap", DATE, "r01", "s01", tmp_path / "store", model="oracle")
+
+
+def test_summary_and_prune(tmp_path: Path) -> None:
+    expected = make_night(tmp_path / "cap", DATE, num_frames=40)
+    store = tmp_path / "store"
+    results = [pipeline.run_sub_region(tmp_path / "cap", DATE, r, s, store, model="oracle")
+               for r, s in (("r01", "s01"), ("r01", "s02"), ("r02", "s01"))]
+    pipeline.refresh_store(store)
+    summary = pipeline.summarise_night(store, DATE, "n1", results, [{"row": "r03", "sub_region": "x", "error": "E"}])
+    assert summary["status"] == "partial"
+    assert {r["row"]: {q: r[q] for q in QUALITIES} for r in summary["rows"]} == expected
+    assert Path(summary["reports"][0]).is_file() and (store / "nights" / DATE / "n1.json").is_file()
+    import shutil
+
+    shutil.rmtree(tmp_path / "cap" / DATE / "r01" / "s02")
+    assert pipeline.prune_removed(store, tmp_path / "cap", DATE, ["r01"]) == [f"{DATE}/r01/s02"]
+    assert [k.sub_region for k in TrackStore(store).slices(DATE, "r01")] == ["s01"]

@@ -1,0 +1,58 @@
+"""The tracking commands, end to end on a tiny synthetic capture folder."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pepperq.cli import main
+from pepperq.track.synthetic import synthetic_sequence, write_synthetic_capture
+
+
+@pytest.fixture(scope="module")
+def captures(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cap")
+    for d, date in enumerate(["2026-12-01", "2026-12-02"]):
+        for r, row in enumerate(["row-01", "row-02"]):
+            seq = synthetic_sequence(num_frames=60, num_fruit=12, speed_px=10, seed=100 * d + r, box_size_px=(40, 50))
+            write_synthetic_capture(root, date, row, "sub-01", seq)
+    return root
+
+
+def test_evaluate_counts_prints_the_table_and_writes_json(captures, tmp_path, capsys):
+    out = tmp_path / "counts.json"
+    assert main(["evaluate-counts", "--captures", str(captures), "--json", str(out), "--mot", "--per-sub-region"]) == 0
+    text = capsys.readouterr().out
+    assert "combined (Estimated)" in text and "HOTA" in text
+    doc = json.loads(out.read_text())
+    assert doc["summary"]["gt_total"] > 0
+    assert doc["settings"]["detections"] == "gt"
+
+
+def test_tune_then_evaluate_with_the_tuned_config(captures, tmp_path, capsys):
+    tuned = tmp_path / "tuned.json"
+    assert main(["tune-tracker", "--captures", str(captures), "--train-split", "row-01", "--grid", "quick",
+                 "--json", str(tuned)]) == 0
+    doc = json.loads(tuned.read_text())
+    assert all(k.endswith("/row-01/sub-01") for k in doc["train_sub_regions"])
+    assert main(["evaluate-counts", "--captures", str(captures), "--split", "row-02", "--tracker-json", str(tuned),
+                 "--set", "quality_fusion=mean_probs"]) == 0
+    assert "combined" in capsys.readouterr().out
+
+
+def test_compare_trackers_and_sweep(captures, tmp_path, capsys):
+    out = tmp_path / "cmp.json"
+    assert main(["compare-trackers", "--captures", str(captures), "--detections", "gt-noisy", "--json", str(out)]) == 0
+    names = [r["tracker"] for r in json.loads(out.read_text())["trackers"]]
+    assert names == ["paper", "sort", "bytetrack", "ocsort"]
+    assert main(["frame-rate-sweep", "--captures", str(captures), "--steps", "1", "4", "--no-images"]) == 0
+    text = capsys.readouterr().out
+    assert "1/4" in text and "compensated" in text
+
+
+def test_bad_split_and_bad_override_are_reported(captures, capsys):
+    assert main(["evaluate-counts", "--captures", str(captures), "--split", "row-99"]) == 2
+    assert "row-99" in capsys.readouterr().err
+    assert main(["evaluate-counts", "--captures", str(captures), "--set", "min_match_iou=2"]) == 2
+    assert "min_match_iou" in capsys.readouterr().err
