@@ -44,7 +44,7 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	@mkdir -p benchmarks/results
-	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+	@for b in benchmarks/bench_*.py; do echo "== $$b"; nice -n 5 $(PY) $$b || exit 1; done
 	@echo "results in benchmarks/results/"
 
 clean:

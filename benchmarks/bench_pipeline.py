@@ -73,8 +73,9 @@ def direct_night(captures: Path, store: Path, items: list) -> dict:
     t0 = time.perf_counter()
     plan = pipeline.plan_night(captures, DATE.isoformat(), store, night_run_id="direct")
     t_process = time.perf_counter()
+    # publish=False: like the flow, publish the night once, in the refresh step.
     results = [pipeline.run_sub_region(captures, DATE.isoformat(), v["row"], v["sub_region"], store, model="oracle",
-                                       night_run_id="direct") for v in plan["valid"]]
+                                       night_run_id="direct", publish=False) for v in plan["valid"]]
     t_process = time.perf_counter() - t_process
     pipeline.refresh_store(store)
     summary = pipeline.summarise_night(store, DATE.isoformat(), "direct", results, [], captures=captures)
@@ -145,6 +146,10 @@ def main(argv: list[str] | None = None) -> int:
           f"({flow1['fps']:.0f} frames/s); flow x2 {flow2['wall_s']:.2f} s ({flow2['fps']:.0f} frames/s); "
           f"overhead {overhead:.3f} s per sub-region", flush=True)
 
+    if args.skip_memory and Path(args.out).is_file():
+        previous = json.loads(Path(args.out).read_text())
+        if "memory" in previous:
+            doc["memory"] = previous["memory"] | {"from_run": previous.get("when")}
     if not args.skip_memory:
         print("2. peak memory against sequence length", flush=True)
         mem = {}

@@ -55,6 +55,39 @@ def look(w: int, h: int) -> dict:
     return out
 
 
+def gt_stats(w: int, h: int, frames: int = 300) -> dict:
+    """Box sizes, time in view and fruit per frame from the ground truth (the brief's geometry targets)."""
+    import collections
+
+    import numpy as np
+
+    out = {}
+    for foliage in ("sparse", "dense"):
+        spec = FarmSpec(seed=2, days=1, rows=("row-01",), sub_regions_per_row=2, frames_per_sub_region=frames,
+                        foliage=(foliage,), juvenile_frac=0.3, frame_size=(w, h))
+        mature, juvenile, per_frame, vfs = [], [], [], []
+        life = collections.defaultdict(list)
+        for k in range(spec.sub_regions_per_row):
+            for i, _img, t in iter_frames(spec, spec.dates[0], "row-01", k, compress=False):
+                per_frame.append(len(t.fruit_id))
+                vfs.extend(t.visible_fraction.tolist())
+                for fid, b, vf, j in zip(t.fruit_id.tolist(), t.xyxy, t.visible_fraction, t.juvenile):
+                    life[(k, fid)].append(i)
+                    inside = b[0] > 0 and b[1] > 0 and b[2] < w and b[3] < h
+                    if vf > 0.97 and inside:
+                        (juvenile if j else mature).append(float(b[2] - b[0]))
+        spans = [max(v) - min(v) + 1 for v in life.values() if min(v) > 0 and max(v) < frames - 1]
+        pct = lambda xs, q: np.percentile(xs, q).round(1).tolist() if len(xs) else None  # noqa: E731
+        out[foliage] = {
+            "mature_full_box_width_px_p5_p50_p95": pct(mature, [5, 50, 95]),
+            "juvenile_full_box_width_px_p5_p50_p95": pct(juvenile, [5, 50, 95]),
+            "seconds_in_view_p10_p50_p90": pct(np.asarray(spans) / spec.frame_rate_hz, [10, 50, 90]),
+            "fruit_boxes_per_frame_mean": round(float(np.mean(per_frame)), 2),
+            "visible_fraction_p25_p50_p75": pct(vfs, [25, 50, 75]),
+        }
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=240)
@@ -108,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         "note": "shared 2-core machine (other jobs running); rates include the per-chunk strip building",
         "results": results,
         "look": look(w, h),
+        "ground_truth_geometry": gt_stats(w, h),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=2))

@@ -1,7 +1,7 @@
 """Tracker speed: the paper's tracker vs the `trackers` package (ByteTrack, SORT, OC-SORT), same detections.
 
 Synthetic boxes sliding across a 640x480 frame, ~30 detections per frame, with misses and jitter.
-Each tracker runs the whole sequence `--repeats` times; the best run is reported (per-frame time).
+Each tracker runs the whole sequence `--repeats` times, interleaved; the best run is reported (per-frame time).
 The baselines get pre-built `supervision.Detections` (their native input), so conversion is not
 charged to them; the paper tracker's time includes `finish()` (building the Track objects).
 
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 import warnings
@@ -24,7 +25,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=600)
     parser.add_argument("--per-frame", type=int, default=30, help="target detections per frame")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "tracker.json")
     args = parser.parse_args()
 
@@ -44,11 +45,11 @@ def main() -> int:
     mean_n = float(np.mean([len(d) for d in dets]))
     sv_dets = [sv.Detections(xyxy=d.xyxy.copy(), confidence=d.scores.copy()) for d in dets]
 
-    def run_paper(cfg: TrackerConfig):
+    def run_paper(cfg: TrackerConfig, finish: bool = True):
         t = PaperTracker(cfg, frame_size=(640, 480))
         for d in dets:
             t.update(d)
-        return len(t.finish())
+        return len(t.finish()) if finish else None
 
     def run_baseline(cls):
         t = cls(frame_rate=15.0)
@@ -58,24 +59,29 @@ def main() -> int:
 
     candidates = {
         "paper": lambda: run_paper(TrackerConfig()),
+        "paper (update only)": lambda: run_paper(TrackerConfig(), finish=False),
         "paper+motion": lambda: run_paper(TrackerConfig(motion_compensation=True)),
         "paper+motion+relink": lambda: run_paper(TrackerConfig(motion_compensation=True, relink_max_gap_frames=60)),
         "bytetrack": lambda: run_baseline(ByteTrackTracker),
         "sort": lambda: run_baseline(SORTTracker),
         "ocsort": lambda: run_baseline(OCSORTTracker),
     }
-    results = {}
     warnings.simplefilter("ignore")
-    for name, fn in candidates.items():
-        best = float("inf")
-        for _ in range(args.repeats):
+    # Interleaved repeats (every tracker once per round) so that load from other processes on the
+    # shared machine hits all of them alike; the best round of each is reported.
+    best = {name: float("inf") for name in candidates}
+    for _ in range(args.repeats):
+        for name, fn in candidates.items():
             t0 = time.perf_counter()
             fn()
-            best = min(best, time.perf_counter() - t0)
-        results[name] = {"seconds": best, "us_per_frame": 1e6 * best / args.frames}
-        print(f"{name:<22}{results[name]['us_per_frame']:>10.1f} us/frame")
+            best[name] = min(best[name], time.perf_counter() - t0)
+    results = {name: {"seconds": sec, "us_per_frame": 1e6 * sec / args.frames} for name, sec in best.items()}
+    for name, r in results.items():
+        print(f"{name:<22}{r['us_per_frame']:>10.1f} us/frame")
     speedup = results["bytetrack"]["seconds"] / results["paper"]["seconds"]
-    print(f"paper tracker is {speedup:.1f}x faster than trackers' ByteTrack ({mean_n:.1f} detections/frame)")
+    print(f"paper tracker is {speedup:.1f}x faster than trackers' ByteTrack ({mean_n:.1f} detections/frame; "
+          f"{results['bytetrack']['seconds'] / results['paper (update only)']['seconds']:.1f}x without finish()); "
+          f"load average {os.getloadavg()[0]:.1f}")
     doc = {
         "benchmark": "tracker",
         "frames": args.frames,
@@ -83,7 +89,9 @@ def main() -> int:
         "repeats": args.repeats,
         "results": results,
         "speedup_vs_bytetrack": speedup,
+        "speedup_vs_bytetrack_update_only": results["bytetrack"]["seconds"] / results["paper (update only)"]["seconds"],
         "speedup_vs_bytetrack_with_motion": results["bytetrack"]["seconds"] / results["paper+motion"]["seconds"],
+        "load_average_1min": os.getloadavg()[0],
         "python": platform.python_version(),
         "machine": platform.machine(),
         "note": "best of repeats; baselines fed pre-built supervision.Detections; shared 2-core machine",

@@ -43,7 +43,7 @@ def _first_night(nights: int) -> dt.date:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flows.demo", description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", default="build/demo", help="demo folder (captures/, store/, reports under store/)")
+    p.add_argument("--out", default="build/demo", help="demo folder (captures/ and store/)")
     p.add_argument("--nights", type=int, default=3)
     p.add_argument("--rows", type=int, default=2)
     p.add_argument("--sub-regions", type=int, default=2)
@@ -51,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", default="auto", help="'auto', 'oracle', or a weights file")
     p.add_argument("--max-parallel", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--farm-config", default="configs/farm.toml", help="farm TOML (tuned tracker, labour); '' = defaults")
+    p.add_argument("--reports", default="reports", help="reports root; each night's go to <reports>/<date>/")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
@@ -62,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
 
     out = Path(args.out).absolute()
     captures, store = out / "captures", out / "store"
+    reports = Path(args.reports).absolute()
     spec = FarmSpec(seed=args.seed, start_date=_first_night(args.nights), days=args.nights,
                     rows=tuple(f"row-{i + 1:02d}" for i in range(args.rows)),
                     sub_regions_per_row=args.sub_regions, frames_per_sub_region=args.frames)
@@ -75,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     for day in spec.dates:
         t1 = time.perf_counter()
         state = nightly(day.isoformat(), str(captures), str(store), model, max_parallel=args.max_parallel,
-                        return_state=True)
+                        reports_dir=str(reports), farm_config=args.farm_config or None, return_state=True)
         summary = state.result(raise_on_failure=False)
         statuses[day.isoformat()] = summary.get("status", state.name) if isinstance(summary, dict) else state.name
         print(f"night {day}: {state.name} in {time.perf_counter() - t1:.1f} s", flush=True)
@@ -98,9 +101,9 @@ def main(argv: list[str] | None = None) -> int:
 
     print()
     print(f"store:   {store}   (query: pepperq sql \"SELECT * FROM row_day_summary\" --store {store})")
-    print(f"reports: {store / 'reports'}/<date>/")
+    print(f"reports: {reports}/<date>/")
     for day in spec.dates:
-        rdir = store / "reports" / day.isoformat()
+        rdir = reports / day.isoformat()
         entry = next((f for f in ("index.html", "summary.md") if (rdir / f).is_file()), None)
         print(f"  {day}: {rdir / entry if entry else rdir}  [{statuses.get(day.isoformat())}]")
     print()

@@ -20,6 +20,7 @@ night's summary, and the flow ends in a ``Failed`` state named ``Partial``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as dt
 import json
 import logging
@@ -36,6 +37,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 
 from pepperq import pipeline
 from pepperq.capture.manifest import iter_dates
+from pepperq.config import load_farm_config
 from pepperq.store.track_store import new_run_id
 
 __all__ = ["nightly", "backfill", "process_sub_regions", "make_task_runner", "default_night", "main"]
@@ -102,8 +104,8 @@ def refresh_task(store: str) -> list[str]:
 
 @task(name="night-report")
 def report_task(store: str, date: str, night_run_id: str, results: list[dict], failures: list[dict],
-                reports_dir: str | None, captures: str) -> dict:
-    return pipeline.summarise_night(store, date, night_run_id, results, failures, reports_dir, captures)
+                reports_dir: str | None, captures: str, farm_config: str | None = None) -> dict:
+    return pipeline.summarise_night(store, date, night_run_id, results, failures, reports_dir, captures, farm_config)
 
 
 def make_task_runner(max_parallel: int = 2, dask_address: str | None = None, dask_workers: int | None = None):
@@ -161,7 +163,8 @@ def nightly(
     dask_address: str | None = None,
     dask_workers: int | None = None,
     reports_dir: str | None = None,
-    timezone: str = DEFAULT_TIMEZONE,
+    timezone: str | None = None,
+    farm_config: str | None = None,
 ):
     """Process one capture night: plan -> detect/track/write per sub-region -> views -> reports.
 
@@ -176,14 +179,19 @@ def nightly(
         tracker: TrackerConfig overrides.
         dask_address / dask_workers: run the sub-region tasks on Dask (see :func:`make_task_runner`).
         reports_dir: reports root (default ``<store>/reports``); the night's go to ``<reports_dir>/<date>``.
-        timezone: the farm's timezone, for the default date.
+        timezone: the farm's timezone, for the default date (default: the farm config's, else Brisbane).
+        farm_config: the farm TOML file: its ``[tracker]`` table is used when ``tracker`` is not given, its
+            timezone and labour parameters by the reports.
 
     Returns:
         The night's summary dict (:func:`pepperq.pipeline.summarise_night`) in a ``Completed`` state,
         or a ``Failed`` state named ``Partial`` (some sub-regions failed) carrying the same summary.
     """
     logger = get_run_logger()
-    date = date or default_night(timezone)
+    farm = load_farm_config(farm_config)
+    if tracker is None and farm_config is not None:
+        tracker = dataclasses.asdict(farm.tracker)
+    date = date or default_night(timezone or farm.timezone)
     from prefect.runtime import flow_run
 
     night_run_id = str(flow_run.id or new_run_id())
@@ -206,7 +214,8 @@ def nightly(
     if removed:
         logger.info("removed %d slice(s) whose captures are gone: %s", len(removed), ", ".join(removed))
     refresh_task(store)
-    summary = report_task(store, date, night_run_id, results, failures, reports_dir, captures)
+    summary = report_task(store, date, night_run_id, results, failures, reports_dir, captures,
+                          str(Path(farm_config).absolute()) if farm_config else None)
     _publish(summary)
     logger.info("night %s %s; store %s; reports %s\n%s", date, summary["status"], store, summary["report_dir"],
                 summary["summary_markdown"])
@@ -245,6 +254,7 @@ def backfill(
     tracker: dict[str, Any] | None = None,
     dask_address: str | None = None,
     dask_workers: int | None = None,
+    farm_config: str | None = None,
 ) -> dict[str, str]:
     """Run :func:`nightly` for every capture night from ``start`` to ``end`` (inclusive).
 
@@ -262,7 +272,7 @@ def backfill(
     statuses: dict[str, str] = {}
     for d in nights:
         state = nightly(d.isoformat(), captures, store, model, rows, max_parallel, batch_size, tracker,
-                        dask_address, dask_workers, return_state=True)
+                        dask_address, dask_workers, farm_config=farm_config, return_state=True)
         try:
             statuses[d.isoformat()] = state.result(raise_on_failure=False)["status"]
         except Exception:  # noqa: BLE001 - the night failed before producing a summary
@@ -286,17 +296,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--dask-address", default=None, help="Dask scheduler address, e.g. tcp://10.0.0.5:8786")
     p.add_argument("--dask-workers", type=int, default=None, help="start a local Dask cluster of N workers")
-    p.add_argument("--timezone", default=DEFAULT_TIMEZONE)
+    p.add_argument("--timezone", default=None, help=f"farm timezone (default: the farm config's, else {DEFAULT_TIMEZONE})")
+    p.add_argument("--farm-config", default=None, help="farm TOML file ([tracker], timezone, [labour]); "
+                   "configs/farm.toml holds the tracker settings tuned on the simulator")
     args = p.parse_args(argv)
     if args.end:
         if not args.date:
             p.error("--end needs --date")
         state = backfill(args.date, args.end, args.captures, args.store, args.model, args.rows, args.max_parallel,
-                         args.batch_size, None, args.dask_address, args.dask_workers, return_state=True)
+                         args.batch_size, None, args.dask_address, args.dask_workers, farm_config=args.farm_config,
+                         return_state=True)
     else:
         state = nightly(args.date, args.captures, args.store, args.model, args.rows, args.max_parallel,
                         args.batch_size, None, args.dask_address, args.dask_workers, None, args.timezone,
-                        return_state=True)
+                        farm_config=args.farm_config, return_state=True)
     value = state.result(raise_on_failure=False)
     if isinstance(value, dict):
         print(json.dumps({k: v for k, v in value.items() if k != "summary_markdown"}, indent=2, default=str))

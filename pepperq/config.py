@@ -63,6 +63,9 @@ class TrackerConfig:
     #: Tracks matched in fewer frames than this are dropped at the end of the run as spurious
     #: (beyond the paper, which keeps every track: 1).
     min_track_detections: int = 1
+    #: Tracks whose mean fruit score over their detected frames is below this are dropped at the
+    #: end of the run (beyond the paper, which stores the score per track; 0 keeps all).
+    min_track_mean_score: float = 0.0
     #: Which tracks count as fruit of the sub-region. "centre_line": a track whose box centre crosses
     #: the vertical line at count_line_frac of the width during the run (extrapolated at the track's
     #: velocity when the crossing itself was not seen), so contiguous sub-regions of a row never count a
@@ -88,6 +91,7 @@ class TrackerConfig:
         _check_range(src, "stop_zone_frac", self.stop_zone_frac, 0.0, 0.5)
         _check_range(src, "max_unseen_frames", self.max_unseen_frames, 1, 1000)
         _check_range(src, "min_track_detections", self.min_track_detections, 1, 10000)
+        _check_range(src, "min_track_mean_score", self.min_track_mean_score, 0.0, 1.0)
         _check_range(src, "relink_max_gap_frames", self.relink_max_gap_frames, 0, 10000)
         _check_range(src, "relink_max_distance", self.relink_max_distance, 0.0, 100.0)
         _check_range(src, "relink_max_area_ratio", self.relink_max_area_ratio, 1.0, 100.0)

@@ -25,7 +25,7 @@ import pyarrow as pa
 
 from pepperq.capture.manifest import CaptureError, Manifest, SubRegionRef, find_sub_regions, load_manifest, parse_date
 from pepperq.capture.sources import batched, open_frames
-from pepperq.config import TrackerConfig, from_mapping
+from pepperq.config import TrackerConfig, from_mapping, load_farm_config
 from pepperq.store.schema import COUNTS, DETECTIONS, RUNS, SCHEMA_VERSION, TRACKS
 from pepperq.store.track_store import StoreError, TrackStore, host_name, new_run_id
 from pepperq.types import Detections, FrameDetector, QualityClasses
@@ -324,7 +324,14 @@ def process_sub_region(
                     raise ValueError(f"detector {det.name} returned {len(dets)} results for {len(batch)} frames")
                 t0 = time.perf_counter()
                 use_image = tracker_cfg.motion_compensation
-                ids = [tracker.update(d, image=f.image if use_image else None) for d, f in zip(dets, batch)]
+                ids = []
+                for d, f in zip(dets, batch):
+                    # A skipped or missing frame is a frame in which nothing was seen: feeding it as empty keeps
+                    # the tracker's frame numbers equal to the capture's, and ages tracks as time really passed.
+                    for _ in range(f.index - (last_index + 1)):
+                        tracker.update(Detections.empty(len(qualities)))
+                    ids.append(tracker.update(d, image=f.image if use_image else None))
+                    last_index = f.index
                 durations["track_s"] += time.perf_counter() - t0
                 part = _detections_batch(run_id, indices, dets, ids)
                 if part is not None:
@@ -336,7 +343,6 @@ def process_sub_region(
                     durations["write_s"] += time.perf_counter() - t0
                     pending, pending_rows = [], 0
                 frames_done += len(batch)
-                last_index = indices[-1]
                 if progress is not None:
                     progress(frames_done, manifest.num_frames)
             t0 = time.perf_counter()
@@ -517,6 +523,7 @@ def summarise_night(
     failures: Sequence[dict[str, Any]],
     out_dir: str | Path | None = None,
     captures: str | Path | None = None,
+    farm_config: str | Path | None = None,
 ) -> dict[str, Any]:
     """The night's summary: per-row counts from SQL, failures, and the reports.
 
@@ -533,6 +540,7 @@ def summarise_night(
         failures: ``{"row", "sub_region", "error"}`` of those that failed.
         out_dir: reports root (default ``<store>/reports``); the night's go to ``<out_dir>/<date>``.
         captures: the capture root, passed to the report (sub-region lengths, ground truth).
+        farm_config: the farm TOML file (timezone, row length, labour parameters); ``None`` = defaults.
 
     Returns:
         ``{"date", "night_run_id", "status": "complete" | "partial" | "failed" | "empty", "rows": [...],
@@ -568,7 +576,8 @@ def summarise_night(
     made = None
     if build_night_reports is not None:
         try:
-            made = build_night_reports(store, day, reports_root, captures=captures)
+            made = build_night_reports(store, day, reports_root, captures=captures,
+                                       farm=load_farm_config(farm_config))
         except Exception as exc:  # noqa: BLE001 - the counts are stored; a report bug must not lose the night
             log.exception("%s: building the night's reports failed; writing the summary table instead", day)
             summary["report_error"] = f"{type(exc).__name__}: {exc}"[:2000]

@@ -156,3 +156,24 @@ def test_summary_and_prune(tmp_path: Path) -> None:
     shutil.rmtree(tmp_path / "cap" / DATE / "r01" / "s02")
     assert pipeline.prune_removed(store, tmp_path / "cap", DATE, ["r01"]) == [f"{DATE}/r01/s02"]
     assert [k.sub_region for k in TrackStore(store).slices(DATE, "r01")] == ["s01"]
+
+
+def test_skipped_frames_keep_tracker_frame_numbers_equal_to_the_capture_s(tmp_path: Path) -> None:
+    """A corrupt frame is a frame in which nothing was seen: track frame numbers stay capture frame numbers."""
+    folder = tmp_path / "cap" / DATE / "r01" / "s01"
+    make_capture(folder, ["red"], 40)
+    frames = sorted((folder / "frames").iterdir())
+    frames[5].write_bytes(b"")  # zero-byte frame 5
+    frames[6].unlink()  # gap at 6
+    store = TrackStore(tmp_path / "store")
+    det = ConstantDetector()
+    res = pipeline.process_sub_region(ref(tmp_path / "cap"), det, TrackerConfig(start_zone_frac=0.0),
+                                      store, batch_size=4, night_run_id="night-1")
+    assert res["frames_read"] == 38 and res["frames_skipped"] == 1 and res["frames_missing"] == 1
+    store.refresh_views()
+    seen = store.query("SELECT DISTINCT frame FROM detections ORDER BY frame").column("frame").to_pylist()
+    assert seen == [i for i in range(40) if i not in (5, 6)]
+    tracks = store.query("SELECT first_frame, last_frame FROM tracks ORDER BY track_id").to_pylist()
+    # The constant box is matched in every frame it is seen; the 2-frame hole is shorter than the 3 the paper
+    # allows, so one track spans the whole capture and ends on the capture's last frame number.
+    assert tracks == [{"first_frame": 0, "last_frame": 39}]

@@ -440,11 +440,12 @@ def _add(a: dict[str, int], b: dict[str, int]) -> dict[str, int]:
     return {k: a.get(k, 0) + b[k] for k in b}
 
 
-def _mot_rows(seq: SubRegionSequence, tracks: Sequence[Track], cfg: TrackerConfig, frame_step: int):
+def _mot_rows(seq: SubRegionSequence, tracks: Sequence[Track], cfg: TrackerConfig, frame_step: int,
+              min_visible_fraction: float):
     """GT and tracker MOT rows restricted to the counting region (outside Z_start and Z_stop)."""
     from pepperq.evaluate.mot import gt_to_mot, tracks_to_mot
 
-    gt_rows = gt_to_mot(seq.ground_truth)
+    gt_rows = gt_to_mot(seq.ground_truth, min_visible_fraction=min_visible_fraction)
     gt_rows = gt_rows[(gt_rows[:, 0] - 1) % frame_step == 0]
     gt_rows[:, 0] = (gt_rows[:, 0] - 1) // frame_step + 1
     trk_rows = tracks_to_mot(tracks)
@@ -467,6 +468,8 @@ def evaluate_counts(
     frame_step: int = 1,
     with_mot: bool = False,
     settings: Mapping[str, Any] | None = None,
+    mot_min_visible_fraction: float = 0.3,
+    mot_export_dir: str | Path | None = None,
 ) -> CountTable:
     """Track every sub-region and tabulate estimated vs ground-truth counts.
 
@@ -479,6 +482,11 @@ def evaluate_counts(
         with_mot: also compute HOTA / MOTA / IDF1 per sub-region and combined, on the counting
             region (box centres outside Z_start and Z_stop, for ground truth and tracks alike).
         settings: recorded in the table (e.g. the detection source).
+        mot_min_visible_fraction: for the MOT metrics, ground-truth boxes of fruit less visible
+            than this are ignored (neither a miss nor a match), as the detections leave them out.
+        mot_export_dir: with ``with_mot``, also write the MOTChallenge files TrackEval reads:
+            ``gt/<seq>/gt/gt.txt`` + ``seqinfo.ini`` and ``trackers/<tracker>/data/<seq>.txt``, where
+            ``<seq>`` is the sub-region key with ``/`` replaced by ``_``.
 
     Returns:
         CountTable with one row per sub-region (sorted), per day and one combined row.
@@ -504,11 +512,13 @@ def evaluate_counts(
         per_day[day] = (_add(e0, est), _add(g0, gt))
         total = (_add(total[0], est), _add(total[1], gt))
         if with_mot:
-            mot_in[seq.ref.key] = _mot_rows(seq, tracks, cfg, frame_step)
+            mot_in[seq.ref.key] = _mot_rows(seq, tracks, cfg, frame_step, mot_min_visible_fraction)
         log.debug("%s: estimated %s, gt %s", seq.ref.key, est, gt)
     rows = sub_rows + [CountRow("day", d, e, g) for d, (e, g) in sorted(per_day.items())]
     rows.append(CountRow("combined", "combined", *total))
     mot = None
+    if with_mot and mot_export_dir is not None:
+        _export_mot(Path(mot_export_dir), tracker, mot_in, {q.ref.key: q for q in sequences}, frame_step)
     if with_mot:
         from pepperq.evaluate.mot import mot_metrics
 
@@ -519,6 +529,22 @@ def evaluate_counts(
          "frames": frames, "tracking_s": tracking_s}
     s.update(settings or {})
     return CountTable(tuple(qualities.names), tuple(rows), s, mot)
+
+
+def _export_mot(root: Path, tracker: str, mot_in: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                seqs: Mapping[str, SubRegionSequence], frame_step: int) -> None:
+    from pepperq.evaluate.mot import write_mot_txt
+
+    for key, (gt_rows, trk_rows) in mot_in.items():
+        name = key.replace("/", "_")
+        m = seqs[key].manifest
+        write_mot_txt(root / "gt" / name / "gt" / "gt.txt", gt_rows)
+        n = len(range(0, len(seqs[key].detections), frame_step))
+        (root / "gt" / name / "seqinfo.ini").write_text(
+            f"[Sequence]\nname={name}\nseqLength={n}\nimWidth={m.frame_size[0]}\nimHeight={m.frame_size[1]}\n"
+            f"frameRate={m.frame_rate_hz / frame_step:g}\nimDir=frames\nimExt=.jpg\n", encoding="utf-8")
+        write_mot_txt(root / "trackers" / tracker / "data" / f"{name}.txt", trk_rows)
+    log.info("wrote MOTChallenge files of %d sequences under %s", len(mot_in), root)
 
 
 def count_error_objective(table: CountTable) -> tuple[float, float]:

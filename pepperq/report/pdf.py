@@ -41,9 +41,16 @@ def chromium_binary() -> str | None:
 
 
 def _weasyprint(html: str, base_dir: Path, target: Path) -> None:
-    import weasyprint  # noqa: PLC0415 - optional; import fails without Pango
+    # WeasyPrint logs every parsing and layout step at INFO; keep the CLI's INFO output about the report.
+    progress = logging.getLogger("weasyprint.progress")
+    level = progress.level
+    progress.setLevel(max(level, logging.WARNING))
+    try:
+        import weasyprint  # noqa: PLC0415 - optional; import fails without Pango
 
-    weasyprint.HTML(string=html, base_url=str(base_dir)).write_pdf(str(target))
+        weasyprint.HTML(string=html, base_url=str(base_dir)).write_pdf(str(target))
+    finally:
+        progress.setLevel(level)
 
 
 def _chromium(html_path: Path, target: Path, timeout_s: float) -> None:

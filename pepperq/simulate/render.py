@@ -13,6 +13,12 @@ layers in front let through more than half the light (combined transmission > 0.
 extent of the visible pixels, ``visible_fraction`` = visible pixels / the fruit's full silhouette
 (body + calyx, before occlusion and frame clipping). Boxes are measured before motion blur, noise and
 compression, so a blurred edge may spill a pixel or two past its box.
+
+Camera and scene effects, all deterministic per (seed, row, date, sub-region): per-layer defocus (the
+camera focuses on the fruit) and motion blur (each layer smears by its own image speed), dappled light
+anchored to the plants, per-fruit shading, near-leaf sway, a smooth vertical bob of the platform, gain
+drift with partial auto-exposure, warm/cool white balance per night, vignetting, halation around the
+clipped roof gaps and sensor noise; JPEG compression is applied by the writer / ``iter_frames``.
 """
 
 from __future__ import annotations
@@ -118,7 +124,7 @@ def _paste(strip: _Strip, color: np.ndarray, alpha: np.ndarray, x0: int, y0: int
 
 @functools.lru_cache(maxsize=16)
 def _background_tile(seed: int, row: str, width: int, height: int) -> np.ndarray:
-    """A periodic (height, period) BGR float32 texture: the next row's plants against the white roof.
+    """A periodic (height, period) BGR uint8 texture: the next row's plants against the white roof.
 
     The sky through the roof is near white (the RealSense clips it); the far plants are dark, desaturated
     leaf silhouettes in clumps (one per plant, every 0.25 m) with bright gaps between them. It is drawn at
@@ -165,10 +171,19 @@ def _background_tile(seed: int, row: str, width: int, height: int) -> np.ndarray
         wrapped = cv2.resize(wrapped, (wrapped.shape[1] * scale, ph * scale), interpolation=cv2.INTER_LINEAR)
     m_full = mh * scale
     out = cv2.GaussianBlur(wrapped, (0, 0), sigma)[:height, m_full : m_full + period]
-    return np.ascontiguousarray(out)
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)  # uint8 keeps the cache small (~4 MB per row at 640x480)
 
 
-@functools.lru_cache(maxsize=64)
+# ~0.3 MB per sprite at 640x480: 128 of them bound the cache to ~40 MB.
+@functools.lru_cache(maxsize=128)
+def _fruit_sprite(
+    seed: int, fruit_id: int, width_px: float, height_px: float, redness: float, juvenile: bool, lobes: int, tilt: float
+):
+    """A fruit's sprite, drawn from its own generator and cached: adjacent sub-regions of a night share fruit."""
+    return draw_fruit(rng_for(seed, "fruit-sprite", fruit_id), width_px, height_px, redness, juvenile, lobes, tilt)
+
+
+@functools.lru_cache(maxsize=32)
 def _light_tile(seed: int, row: str, layer: str, date: dt.date, width: int, height: int) -> np.ndarray:
     """Dappled light on a layer: a smooth gain map (height, period / 8), periodic, anchored to the row.
 
@@ -262,11 +277,11 @@ class SubRegionScene:
         for k in self._fruit_pop_index:
             layer = FRUIT_LAYERS[int(pop.layer[k])]
             ppm = self.ppm[layer]
-            rng = rng_for(self.spec.seed, "fruit-sprite", int(pop.fruit_id[k]))
-            sprite = draw_fruit(
-                rng,
-                st.width_m[k] * ppm,
-                st.height_m[k] * ppm,
+            sprite = _fruit_sprite(
+                self.spec.seed,
+                int(pop.fruit_id[k]),
+                float(st.width_m[k] * ppm),
+                float(st.height_m[k] * ppm),
                 float(st.redness[k]),
                 bool(st.juvenile[k]),
                 int(pop.lobes[k]),
@@ -302,7 +317,7 @@ class SubRegionScene:
         self.white_balance = np.array([1.0 - warm, 1.0, 1.0 + warm], np.float32)
         phase = rng.uniform(0, 2 * np.pi)
         period = rng.uniform(40, 160)
-        walk = np.cumsum(rng.normal(0, 0.004, n))
+        walk = np.clip(np.cumsum(rng.normal(0, 0.004, n)), -0.12, 0.12)  # bounded for long captures
         self.frame_gain = (1 + 0.05 * np.sin(2 * np.pi * np.arange(n) / period + phase) + walk).astype(np.float32)
         # The platform bobs on its rails: a smooth vertical image shift of up to +-margin px (camera pitch,
         # the same for every depth).
@@ -322,6 +337,7 @@ class SubRegionScene:
         self._gain_map8 = np.clip(self.vignette[..., None] * self.white_balance * 128 + 0.5, 0, 255).astype(np.uint8)
         self.noise_sigma = float(rng.uniform(2.0, 4.5))
         self.ae_target = float(rng.uniform(105, 130))
+        self.sharpen = float(rng.uniform(0.25, 0.55)) if self.W >= 64 else 0.0
         self._ae: float | None = None
         pad = 16
         noise = np.round(rng.standard_normal((2, self.H + pad, self.W + pad, 3)) * self.noise_sigma)
@@ -424,7 +440,7 @@ class SubRegionScene:
         if layer == "background":
             tile = _background_tile(self.spec.seed, self.row, self.W, self.Hs)
             cols = np.arange(g0, g1) % tile.shape[1]
-            color = np.ascontiguousarray(tile[:, cols])
+            color = tile[:, cols].astype(np.float32)
             return self._motion_blur(_Strip(g0, color, np.ones((self.Hs, Ws), np.float32)), layer)
         strip = _Strip(g0, np.zeros((self.Hs, Ws, 3), np.float32), np.zeros((self.Hs, Ws), np.float32))
         if layer in FRUIT_LAYERS:
@@ -548,6 +564,9 @@ class SubRegionScene:
             glow = cv2.GaussianBlur(cv2.subtract(small, (200, 200, 200, 0)), (0, 0), 1.5)
             glow = cv2.resize(glow, (W, self.H), interpolation=cv2.INTER_LINEAR)
             cv2.add(out, glow, dst=out)
+        # The camera's ISP sharpens (unsharp mask) before its sensor noise is added.
+        if self.sharpen > 0:
+            out = cv2.addWeighted(out, 1.0 + self.sharpen, cv2.GaussianBlur(out, (0, 0), 1.0), -self.sharpen, 0)
         ny, nx, nb = (int(v) for v in self._noise_offsets[i])
         cv2.add(out, self._noise_pos[nb % 2, ny : ny + self.H, nx : nx + W], dst=out)
         cv2.subtract(out, self._noise_neg[nb % 2, ny : ny + self.H, nx : nx + W], dst=out)

@@ -88,7 +88,7 @@ def _leaf(rng: np.random.Generator, length: int) -> LeafSprite:
     underside = rng.random() < 0.2
     if underside:
         relief = 1.0 + (relief - 1.0) * 0.6
-    base = np.array([96, 118, 104] if underside else [76, 98, 88], np.float32) * np.float32(rng.uniform(0.85, 1.15))
+    base = np.array([98, 118, 111] if underside else [80, 98, 93], np.float32) * np.float32(rng.uniform(0.85, 1.15))
     base = base * rng.uniform(0.95, 1.05, 3).astype(np.float32)
     color = base[None, None, :] * (relief * fold * broad)[..., None]
 

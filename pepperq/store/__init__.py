@@ -6,8 +6,12 @@ Public API::
     store = TrackStore("store/")
     with store.open_slice(date, row, sub_region, run_id) as w:   # atomic per (date, row, sub-region)
         w.write_detections(batch); w.write_table("tracks", t); w.write_table("counts", c); w.write_table("runs", r)
-    store.refresh_views()
+    store.record_attempt(date, row, sub_region, run_record)       # history, ok or failed
+    store.refresh_views()                                         # publish changed nights, (re)create views
     store.query("SELECT row, sum(count) FROM counts WHERE date = ? GROUP BY row", ["2026-12-01"])
+
+See :mod:`pepperq.store.track_store` for the layout and the atomicity guarantees, and
+:mod:`pepperq.store.schema` for the versioned table schemas.
 """
 
 from pepperq.store.schema import SCHEMA_VERSION

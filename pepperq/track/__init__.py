@@ -7,6 +7,15 @@ Public API::
     ids = tracker.update(dets, image=None)   # (N,) int64, -1 = not assigned
     tracks = tracker.finish()                # list[Track], sorted by track_id
     counts = count_by_quality(tracks, qualities)  # {"green": .., "mixed": .., "red": .., "total": ..}
+
+``count_by_quality`` counts the tracks whose ``counted`` flag is set: with the default
+``TrackerConfig.count_rule = "centre_line"`` only tracks whose centre crosses the image's vertical
+centre line during the run (so contiguous sub-regions of a row never count a fruit twice, which is
+also the simulator's ground-truth rule); ``"all_tracks"`` is the paper's count of every track.
+Modules: :mod:`~pepperq.track.paper` (the tracker), :mod:`~pepperq.track.motion` (image shift),
+:mod:`~pepperq.track.relink` (offline gap closing), :mod:`~pepperq.track.baselines` (SORT,
+ByteTrack, OC-SORT adapters), :mod:`~pepperq.track.synthetic` (box sequences for tests),
+:mod:`~pepperq.track.cli` (the commands).
 """
 
 from pepperq.track.paper import PaperTracker, Track, count_by_quality, fuse_quality, greedy_match

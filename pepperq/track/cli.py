@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import tempfile
 import tomllib
@@ -67,7 +68,8 @@ def _common(p: argparse.ArgumentParser, split_flag: str = "--split") -> None:
                    help="sub-regions to use: dates, row names or key prefixes (date/row[/sub]); default all")
     p.add_argument("--seed", type=int, default=0, help="seed of the gt-noisy degradation")
     p.add_argument("--min-visible-fraction", type=float, default=0.3,
-                   help="GT boxes of fruit less visible than this are not detections")
+                   help="GT boxes of fruit less visible than this are not detections (and are ignored by "
+                   "the MOT metrics)")
     p.add_argument("--config", type=Path, help="farm TOML whose [tracker] table to use")
     p.add_argument("--tracker-json", type=Path, help="tune-tracker JSON output (its best_config)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrackerConfig field")
@@ -93,7 +95,8 @@ def _evaluate_counts(args: argparse.Namespace) -> int:
     cfg = _tracker_config(args)
     seqs = _sequences(args, q, with_images=cfg.motion_compensation)
     table = evaluate_counts(seqs, cfg, q, tracker=args.tracker, frame_step=args.frame_step, with_mot=args.mot,
-                            settings={"detections": args.detections, "split": args.split, "seed": args.seed})
+                            settings={"detections": args.detections, "split": args.split, "seed": args.seed},
+                            mot_min_visible_fraction=args.min_visible_fraction, mot_export_dir=args.mot_export)
     levels = ("sub_region", "day", "combined") if args.per_sub_region else ("day", "combined")
     print(table.to_text(levels))
     summ = table.summary()
@@ -136,6 +139,7 @@ _GRIDS = {
         "relink_max_gap_frames": (0, 60),
         "relink_max_distance": (1.0,),
         "min_track_detections": (1, 3, 6),
+        "min_track_mean_score": (0.0, 0.7),
     },
 }
 
@@ -170,7 +174,8 @@ def _compare(args: argparse.Namespace) -> int:
     seqs = _sequences(args, q)
     rows = []
     for name in args.trackers:
-        table = evaluate_counts(seqs, cfg, q, tracker=name, with_mot=True)
+        table = evaluate_counts(seqs, cfg, q, tracker=name, with_mot=True,
+                                mot_min_visible_fraction=args.min_visible_fraction)
         s = table.summary()
         per_frame_ms = 1000.0 * table.settings["tracking_s"] / max(table.settings["frames"], 1)
         rows.append({"tracker": name, **{k: s[k] for k in ("estimated_total", "gt_total", "total_error_pct",
@@ -192,6 +197,16 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _per_rate(cfg: TrackerConfig, step: int) -> TrackerConfig:
+    """Scale the settings counted in frames that stand for a time span (track confirmation length,
+    re-linking gap) to 1/step of the frame rate; gamma thresholds and max_unseen_frames stay."""
+    return dataclasses.replace(
+        cfg,
+        min_track_detections=max(1, math.ceil(cfg.min_track_detections / step)),
+        relink_max_gap_frames=math.ceil(cfg.relink_max_gap_frames / step),
+    )
+
+
 def _sweep(args: argparse.Namespace) -> int:
     from pepperq.evaluate.counting import evaluate_counts
 
@@ -204,13 +219,16 @@ def _sweep(args: argparse.Namespace) -> int:
     seqs = _sequences(args, q, with_images=not args.no_images)
     out = []
     print(f"{len(seqs)} sub-regions, detections: {args.detections}, motion from "
-          f"{'detections only' if args.no_images else 'images (phase correlation)'}")
+          f"{'detections only' if args.no_images else 'images (phase correlation)'}; at 1/N of the rate "
+          "min_track_detections and relink_max_gap_frames are divided by N (same time span)")
     head = f"{'rate':<8}{'variant':<13}{'est':>6}{'gt':>6}{'total err %':>13}{'worst q %':>11}{'mean |sub| %':>14}{'HOTA':>8}"
     print(head)
     print("-" * len(head))
     for step in args.steps:
         for name, c in variants.items():
-            table = evaluate_counts(seqs, c, q, frame_step=step, with_mot=True)
+            c = _per_rate(c, step)
+            table = evaluate_counts(seqs, c, q, frame_step=step, with_mot=True,
+                                    mot_min_visible_fraction=args.min_visible_fraction)
             s = table.summary()
             worst = "n/a" if s["max_quality_error_pct"] is None else f"{s['max_quality_error_pct']:.1f}"
             print(f"{'1/' + str(step):<8}{name:<13}{s['estimated_total']:>6d}{s['gt_total']:>6d}"
@@ -230,6 +248,8 @@ def register(subparsers) -> None:
     p.add_argument("--tracker", default="paper", choices=("paper", "sort", "bytetrack", "ocsort"))
     p.add_argument("--frame-step", type=int, default=1, help="use every N-th frame (N=4: a quarter of the rate)")
     p.add_argument("--mot", action="store_true", help="also compute HOTA / MOTA / IDF1")
+    p.add_argument("--mot-export", type=Path, metavar="DIR",
+                   help="with --mot: write MOTChallenge gt / tracker files (TrackEval layout) under DIR")
     p.add_argument("--per-sub-region", action="store_true", help="print every sub-region, not only days")
     p.set_defaults(func=_evaluate_counts)
 

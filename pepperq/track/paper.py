@@ -10,7 +10,9 @@ Choices where the paper is silent or ambiguous (each pinned by a test in tests/t
 * **Frame 0** initialises a track from every detection with score >= ``min_score``; the start and
   stop zones do not apply to it ("all detected fruit within that frame are treated as unique").
 * **Stage 1** takes pairs greedily by highest IoU and accepts a pair only when IoU > gamma_dt
-  (strictly); it stops at the first pair that is not above it.
+  (strictly); it stops at the first pair that is not above it. The tracker computes the same pairs
+  with the uncontested ones taken in one vectorised step (:func:`greedy_match_fast`; a property
+  test checks it against the literal loop :func:`greedy_match`).
 * **"Unseen for three frames"** means three *consecutive* frames without a match: the unseen
   counter resets whenever the track takes a detection, and after the ``max_unseen_frames``-th
   consecutive miss the track is inactive at the end of that frame (so gaps of up to
@@ -24,7 +26,7 @@ Choices where the paper is silent or ambiguous (each pinned by a test in tests/t
   Z_start is the right ``start_zone_frac`` of the width and Z_stop the left ``stop_zone_frac``;
   ``left_to_right`` mirrors both. A detection in Z_start may still match an existing track in
   stage 1 but never starts one. A detection in Z_stop is removed before stage 1; a track whose box
-  centre is in Z_stop (after a match or a motion prediction) is closed at once.
+  centre is in Z_stop (a frame-0 track, or one moved there by motion prediction) is closed at once.
 * **Track history** covers the frames from its first to its last *matched* frame; frames missed in
   between have ``detected = False``, score 0, zero quality probabilities and the box the tracker
   held for it (the trailing misses before death are not kept).
@@ -187,13 +189,13 @@ def greedy_match(similarity: np.ndarray, threshold: float) -> tuple[np.ndarray, 
 
 
 def greedy_match_fast(similarity: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
-    """Same pairs as :func:`greedy_match`, found in a few vectorised rounds.
+    """Same pairs as :func:`greedy_match`, with the work vectorised.
 
-    Each round accepts every pair that is the best of both its row and its column (and above the
-    threshold), then removes their rows and columns. With distinct similarities this is exactly
-    the highest-first greedy matching (a pair that is best for both its track and its detection is
-    taken by the greedy loop before any pair that could block it); with exact ties the two may pick
-    different but equally good pairs.
+    A candidate pair (similarity > threshold) whose track and detection are in no other candidate
+    pair is taken by the greedy loop whatever the order, so all of those are accepted at once; the
+    literal highest-first loop runs only over the few pairs that compete for a track or a detection.
+    With exactly equal similarities the order among them follows a stable sort (as the loop's
+    row-major ``argmax`` does).
 
     Args:
         similarity: (M, K) similarities.
@@ -202,37 +204,29 @@ def greedy_match_fast(similarity: np.ndarray, threshold: float) -> tuple[np.ndar
     Returns:
         (rows, cols) int64 arrays of the accepted pairs (not in greedy order).
     """
-    if similarity.size == 0:
+    m, k = similarity.shape
+    if m == 0 or k == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    above = similarity > threshold
-    r, c = np.nonzero(above)
-    # Common case: no track or detection is in two candidate pairs, so every pair is taken.
-    if r.size <= 1 or ((r[1:] != r[:-1]).all() and np.bincount(c).max() <= 1):
+    r, c = np.nonzero(similarity > threshold)
+    if r.size <= 1:
         return r.astype(np.int64), c.astype(np.int64)
-    s = np.where(above, similarity, 0.0)
-    m = s.shape[0]
-    ar = np.arange(m)
-    rows_out: list[np.ndarray] = []
-    cols_out: list[np.ndarray] = []
-    while True:
-        rbest = s.argmax(axis=1)
-        cbest = s.argmax(axis=0)
-        sel = (cbest[rbest] == ar) & (s[ar, rbest] > 0.0)
-        r = ar[sel]
-        if r.size == 0:
-            break
-        c = rbest[r]
-        rows_out.append(r)
-        cols_out.append(c)
-        s[r, :] = 0.0
-        s[:, c] = 0.0
-        if not s.any():
-            break
-    if not rows_out:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    if len(rows_out) == 1:
-        return rows_out[0].astype(np.int64), cols_out[0].astype(np.int64)
-    return np.concatenate(rows_out).astype(np.int64), np.concatenate(cols_out).astype(np.int64)
+    solo = (np.bincount(r, minlength=m)[r] == 1) & (np.bincount(c, minlength=k)[c] == 1)
+    if solo.all():
+        return r.astype(np.int64), c.astype(np.int64)
+    rows = r[solo].tolist()
+    cols = c[solo].tolist()
+    rc, cc = r[~solo], c[~solo]
+    order = np.argsort(-similarity[rc, cc], kind="stable")
+    used_r: set[int] = set()
+    used_c: set[int] = set()
+    for i, j in zip(rc[order].tolist(), cc[order].tolist()):
+        if i in used_r or j in used_c:
+            continue
+        used_r.add(i)
+        used_c.add(j)
+        rows.append(i)
+        cols.append(j)
+    return np.asarray(rows, np.int64), np.asarray(cols, np.int64)
 
 
 class PaperTracker:
@@ -486,7 +480,8 @@ class PaperTracker:
         Calling it again returns the same list; :meth:`update` is refused until :meth:`reset`.
         When ``cfg.relink_max_gap_frames > 0`` fragmented tracks are re-linked first
         (:func:`pepperq.track.relink.relink_tracks`); then tracks matched in fewer than
-        ``cfg.min_track_detections`` frames are dropped (1, the paper's default, keeps all); with
+        ``cfg.min_track_detections`` frames, or with a mean score below ``cfg.min_track_mean_score``,
+        are dropped (the defaults keep all, as the paper does); with
         ``cfg.count_rule == "centre_line"`` each track's ``counted`` flag says whether it crossed
         the counting line during the run (:func:`mark_centre_line_crossings`).
         """
@@ -521,6 +516,8 @@ class PaperTracker:
             tracks = relink_tracks(tracks, self.cfg, direction=self.direction)
         if self.cfg.min_track_detections > 1:
             tracks = [t for t in tracks if t.num_detections >= self.cfg.min_track_detections]
+        if self.cfg.min_track_mean_score > 0:
+            tracks = [t for t in tracks if t.mean_score >= self.cfg.min_track_mean_score]
         if self.cfg.count_rule == "centre_line":
             tracks = mark_centre_line_crossings(tracks, self._frame, self.frame_size[0] * self.cfg.count_line_frac)
         self._keep(np.zeros(self._act_ids.size, bool))
@@ -653,18 +650,28 @@ def tracks_from_log(
     return tracks
 
 
+def _detected_centres(tracks: Sequence[Track]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """All tracks' detected frames and centre x stacked: (frames, cx, segment starts, segment ends)."""
+    frames = [t.frames[t.detected] for t in tracks]
+    lengths = np.array([f.size for f in frames], np.int64)
+    ends = np.cumsum(lengths)
+    starts = ends - lengths
+    if not tracks:
+        return np.zeros(0, np.int64), np.zeros(0), starts, ends
+    boxes = np.concatenate([t.xyxy[t.detected] for t in tracks])
+    return np.concatenate(frames), 0.5 * (boxes[:, 0] + boxes[:, 2]).astype(np.float64), starts, ends
+
+
 def track_velocities_x(tracks: Sequence[Track], min_detections: int = 3) -> np.ndarray:
     """(T,) px/frame horizontal centre velocity per track: its own (first to last detection) when it
     has ``min_detections`` detections, else the median of those that have (the scene moves as one),
     else 0."""
-    v = np.zeros(len(tracks))
-    ok = np.zeros(len(tracks), bool)
-    for i, t in enumerate(tracks):
-        hit = np.flatnonzero(t.detected)
-        if hit.size >= min_detections and t.frames[hit[-1]] > t.frames[hit[0]]:
-            cx = centres_x(t.xyxy[hit[[0, -1]]])
-            v[i] = (cx[1] - cx[0]) / float(t.frames[hit[-1]] - t.frames[hit[0]])
-            ok[i] = True
+    if not tracks:
+        return np.zeros(0)
+    frames, cx, starts, ends = _detected_centres(tracks)
+    span = (frames[ends - 1] - frames[starts]).astype(np.float64)
+    ok = ((ends - starts) >= min_detections) & (span > 0)
+    v = np.divide(cx[ends - 1] - cx[starts], span, out=np.zeros(len(tracks)), where=ok)
     v[~ok] = np.median(v[ok]) if ok.any() else 0.0
     return v
 
@@ -686,21 +693,21 @@ def mark_centre_line_crossings(tracks: Sequence[Track], num_frames: int, line_x:
     Returns:
         the tracks with ``counted`` set.
     """
+    if not tracks:
+        return []
     vel = track_velocities_x(tracks)
-    out = []
-    for t, v in zip(tracks, vel):
-        hit = np.flatnonzero(t.detected)
-        cx = centres_x(t.xyxy[hit])
-        if abs(v) < 1e-6:
-            counted = bool(cx.min() <= line_x <= cx.max())
-        else:
-            k = int(np.argmin(np.abs(cx - line_x)))
-            crossing = float(t.frames[hit[k]]) + (line_x - cx[k]) / v
-            # The centre is at the line at `crossing`; it crossed during the run if that lies in
-            # [0, num_frames - 1] (+/- half a frame for sampling).
-            counted = bool(-0.5 <= crossing < num_frames - 0.5)
-        out.append(dataclasses.replace(t, counted=counted) if counted != t.counted else t)
-    return out
+    frames, cx, starts, ends = _detected_centres(tracks)
+    seg = np.repeat(np.arange(len(tracks)), ends - starts)
+    dist = np.abs(cx - line_x)
+    order = np.lexsort((dist, seg))  # by track, nearest detection first
+    nearest = order[starts]
+    moving = np.abs(vel) >= 1e-6
+    crossing = frames[nearest] + np.divide(line_x - cx[nearest], vel, out=np.zeros_like(vel), where=moving)
+    # The centre is at the line at `crossing`; it crossed during the run if that lies in
+    # [0, num_frames - 1] (+/- half a frame for sampling). Static tracks: do their centres span it?
+    spans = (np.minimum.reduceat(cx, starts) <= line_x) & (np.maximum.reduceat(cx, starts) >= line_x)
+    counted = np.where(moving, (crossing >= -0.5) & (crossing < num_frames - 0.5), spans)
+    return [t if bool(c) == t.counted else dataclasses.replace(t, counted=bool(c)) for t, c in zip(tracks, counted)]
 
 
 def count_by_quality(

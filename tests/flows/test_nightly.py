@@ -80,8 +80,9 @@ def test_nightly_end_to_end(prefect_harness, tmp_path: Path) -> None:
 
     with get_client(sync_client=True) as client:
         arts = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=[f"night-{DATE}"])))
-    assert arts and arts[0].type == "table"
-    data = json.loads(arts[0].data) if isinstance(arts[0].data, str) else arts[0].data
+    (art,) = [a for a in arts if str(a.flow_run_id) == summary["night_run_id"]]
+    assert art.type == "table"
+    data = json.loads(art.data) if isinstance(art.data, str) else art.data
     assert {r["row"]: r["total"] for r in data} == {"r01": 3, "r02": 4}
 
     # 2. Fixed and re-run: complete, and the counts are the capture's truth.

@@ -40,3 +40,18 @@ def test_iter_farm_frames_selects_rows_and_frames():
                     frames_per_sub_region=5, frame_size=(64, 48))
     got = [(r.row, r.sub_region, i) for r, i, _img, _t in iter_farm_frames(spec, rows=["b"], every_nth_frame=2)]
     assert got == [("b", s, i) for s in ("sub-01", "sub-02") for i in (0, 2, 4)]
+
+
+def test_preview_from_spec_shows_each_foliage_level(tmp_path):
+    import datetime as dt
+
+    import cv2
+
+    from pepperq.simulate import render_preview
+
+    spec = FarmSpec(start_date=dt.date(2026, 11, 1), days=2, rows=("row-01",), sub_regions_per_row=1,
+                    frames_per_sub_region=6, frame_size=(96, 72), foliage=("dense", "sparse"))
+    png = render_preview(spec, tmp_path / "sheet.png", frames_per_capture=2, tile_width=96)
+    sheet = cv2.imread(str(png))
+    # Two captures (one per foliage level) x two frames, 96x72 tiles with a 4 px gutter.
+    assert sheet.shape[:2] == (2 * (72 + 4), 2 * (96 + 4))

@@ -138,3 +138,13 @@ def test_coco_and_preview(farm, tmp_path):
     png = render_preview(out, tmp_path / "p.png", frames_per_capture=2, max_captures=2)
     sheet = cv2.imread(str(png))
     assert sheet is not None and sheet.shape[0] > 100
+
+
+def test_coco_rejects_bad_arguments(farm, tmp_path):
+    spec, out, refs = farm
+    with pytest.raises(ValueError, match="no capture"):
+        export_coco(out, tmp_path / "c1", rows=["row-77"])
+    with pytest.raises(ValueError, match="every_nth_frame"):
+        export_coco(out, tmp_path / "c2", every_nth_frame=0)
+    with pytest.raises(FileNotFoundError):
+        export_coco(tmp_path / "missing", tmp_path / "c3")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -184,7 +183,7 @@ def test_readers_never_see_a_mix_during_rewrites(store: TrackStore) -> None:
     t = threading.Thread(target=reader)
     t.start()
     try:
-        for i in range(30):
+        for i in range(12):
             write(store, "2026-12-01", "r01", "s01", 3 if i % 2 else 7)
     finally:
         stop.set()

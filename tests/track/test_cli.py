@@ -22,7 +22,16 @@ def captures(tmp_path_factory):
 
 def test_evaluate_counts_prints_the_table_and_writes_json(captures, tmp_path, capsys):
     out = tmp_path / "counts.json"
-    assert main(["evaluate-counts", "--captures", str(captures), "--json", str(out), "--mot", "--per-sub-region"]) == 0
+    assert main(["evaluate-counts", "--captures", str(captures), "--json", str(out), "--mot", "--per-sub-region",
+                 "--mot-export", str(tmp_path / "mot")]) == 0
+    # The exported files read back into the same metrics through TrackEval's own evaluator.
+    from pepperq.evaluate.mot import mot_metrics_official, read_mot_txt
+
+    seq = "2026-12-01_row-01_sub-01"
+    gt = read_mot_txt(tmp_path / "mot" / "gt" / seq / "gt" / "gt.txt")
+    trk = read_mot_txt(tmp_path / "mot" / "trackers" / "paper" / "data" / f"{seq}.txt")
+    official = mot_metrics_official(gt, trk, seq_name=seq, num_frames=60)
+    assert official["HOTA"] == pytest.approx(json.loads(out.read_text())["mot"][seq.replace("_", "/")]["HOTA"], abs=1e-6)
     text = capsys.readouterr().out
     assert "combined (Estimated)" in text and "HOTA" in text
     doc = json.loads(out.read_text())

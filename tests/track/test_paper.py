@@ -243,6 +243,13 @@ def test_min_track_detections_drops_short_tracks():
     assert [tr.track_id for tr in tracks] == [1]
 
 
+def test_min_track_mean_score_drops_low_scoring_tracks():
+    t = tracker(min_track_mean_score=0.7)
+    t.update(dets(box(300), box(400), scores=[0.9, 0.6]))
+    t.update(dets(box(296), box(396), scores=[0.8, 0.65]))
+    assert [tr.track_id for tr in t.finish()] == [1]
+
+
 def test_ids_are_per_instance_and_reset_restarts_them():
     a, b = tracker(), tracker()
     assert a.update(dets(box(300))).tolist() == [1]
