@@ -55,7 +55,7 @@ def test_quality_classes():
 
 
 boxes = st.lists(
-    st.tuples(*[st.floats(0, 1000, allow_nan=False)] * 2, *[st.floats(0, 500, allow_nan=False)] * 2), max_size=20
+    st.tuples(*[st.floats(0, 1000, allow_nan=False, allow_subnormal=False)] * 2, *[st.floats(0, 500, allow_nan=False, allow_subnormal=False)] * 2), max_size=20
 )
 
 

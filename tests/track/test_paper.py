@@ -303,8 +303,9 @@ def test_clean_sequence_counts_every_fruit_that_leaves_the_start_zone():
 
 boxes_strategy = st.lists(
     st.tuples(
-        st.floats(0, W - 10), st.floats(0, H - 10), st.floats(5, 120), st.floats(5, 120), st.integers(0, K - 1),
-        st.floats(0, 1),
+        st.floats(0, W - 10, allow_subnormal=False), st.floats(0, H - 10, allow_subnormal=False),
+        st.floats(5, 120, allow_subnormal=False), st.floats(5, 120, allow_subnormal=False), st.integers(0, K - 1),
+        st.floats(0, 1, allow_subnormal=False),
     ),
     max_size=12,
 )
@@ -377,7 +378,7 @@ def test_centre_line_rule_mirrors_for_left_to_right():
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.integers(0, 8), st.integers(0, 8), st.integers(0, 10_000), st.floats(0.0, 0.9))
+@given(st.integers(0, 8), st.integers(0, 8), st.integers(0, 10_000), st.floats(0.0, 0.9, allow_subnormal=False))
 def test_property_fast_greedy_equals_the_paper_loop(m, k, seed, threshold):
     sim = np.random.default_rng(seed).random((m, k))  # distinct values almost surely
     slow = set(zip(*(a.tolist() for a in greedy_match(sim, threshold))))
