@@ -31,7 +31,8 @@ from pepperq.config import TrackerConfig
 from pepperq.track.baselines import make_tracker
 from pepperq.track.boxes import centres_x
 from pepperq.track.paper import Track, count_by_quality
-from pepperq.types import Detections, QualityClasses
+from pepperq.capture.sources import batched, open_frames
+from pepperq.types import Detections, FrameDetector, QualityClasses
 
 __all__ = [
     "CountRow",
@@ -267,6 +268,46 @@ def _image_factory(ref: SubRegionRef, manifest: Manifest) -> ImageFactory:
     return frames
 
 
+def model_detections(
+    ref: SubRegionRef, manifest: Manifest, detector: FrameDetector, num_frames: int, batch_size: int = 8,
+    min_score: float = 0.0, cache_dir: str | Path | None = None,
+) -> list[Detections]:
+    """A real detector's detections for every frame of a sub-region (empty for skipped frames).
+
+    Args:
+        ref / manifest: the sub-region.
+        detector: any :class:`~pepperq.types.FrameDetector` (e.g. ``pepperq.detect.load_detector(path)``).
+        num_frames: length of the returned list (frames beyond the source stay empty).
+        batch_size: frames per detector call.
+        min_score: drop detections scored below this (the tracker applies its own ``min_score`` too).
+        cache_dir: if given, detections are kept in ``<cache_dir>/<detector version>/<date>/<row>/<sub>.npz``
+            and read back on the next call (tuning runs the tracker many times on the same detections).
+    """
+    k = len(detector.qualities)
+    cache = None
+    if cache_dir is not None:
+        cache = Path(cache_dir) / detector.version / ref.date.isoformat() / ref.row / f"{ref.sub_region}.npz"
+        if cache.is_file():
+            with np.load(cache) as z:
+                bounds, xyxy, scores, probs = z["bounds"], z["xyxy"], z["scores"], z["probs"]
+            if len(bounds) == num_frames + 1:
+                return [Detections(xyxy[a:b], scores[a:b], probs[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
+    out = [Detections.empty(k) for _ in range(num_frames)]
+    for batch in batched(open_frames(ref.path, manifest), batch_size):
+        for frame, dets in zip(batch, detector.detect_batch([f.image for f in batch], [f.index for f in batch])):
+            if frame.index < num_frames:
+                out[frame.index] = dets.filter(min_score)
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_suffix(".tmp.npz")
+        np.savez(tmp, bounds=np.cumsum([0] + [len(d) for d in out]),
+                 xyxy=np.concatenate([d.xyxy for d in out]) if out else np.zeros((0, 4), np.float32),
+                 scores=np.concatenate([d.scores for d in out]) if out else np.zeros(0, np.float32),
+                 probs=np.concatenate([d.quality_probs for d in out]) if out else np.zeros((0, k), np.float32))
+        tmp.replace(cache)
+    return out
+
+
 def load_sequences(
     captures: str | Path,
     qualities: QualityClasses,
@@ -276,13 +317,16 @@ def load_sequences(
     seed: int = 0,
     with_images: bool = False,
     min_visible_fraction: float = 0.3,
+    detector: FrameDetector | None = None,
+    detections_cache: str | Path | None = None,
 ) -> list[SubRegionSequence]:
-    """Sub-region sequences with detections from the ground-truth oracle or its degraded copy.
+    """Sub-region sequences with detections from the ground-truth oracle, its degraded copy, or a model.
 
     Args:
         captures: the captures folder.
         qualities: the quality classes.
-        detections: ``"gt"`` (ground-truth boxes) or ``"gt-noisy"`` (:func:`degrade_detections`).
+        detections: ``"gt"`` (ground-truth boxes), ``"gt-noisy"`` (:func:`degrade_detections`) or
+            ``"model"`` (``detector`` run on the frames, :func:`model_detections`).
         dates: only these ``YYYY-MM-DD`` dates (default: all).
         noise: the degradation for ``"gt-noisy"``.
         seed: base seed for the degradation (each sub-region gets its own stream).
@@ -292,14 +336,18 @@ def load_sequences(
             is not counted, and a detector is not expected to find it).
 
     Raises:
-        ValueError: unknown ``detections`` source.
+        ValueError: unknown ``detections`` source, or ``"model"`` without a detector.
     """
-    if detections not in ("gt", "gt-noisy"):
-        raise ValueError(f"detections must be 'gt' or 'gt-noisy', got {detections!r}")
+    if detections not in ("gt", "gt-noisy", "model"):
+        raise ValueError(f"detections must be 'gt', 'gt-noisy' or 'model', got {detections!r}")
+    if detections == "model" and detector is None:
+        raise ValueError("detections='model' needs a detector")
     out = []
     for i, (ref, manifest, gt) in enumerate(load_sub_regions(captures, dates)):
         dets = gt_detections(gt, manifest, qualities, min_visible_fraction, where=str(ref.path))
-        if detections == "gt-noisy":
+        if detections == "model":
+            dets = model_detections(ref, manifest, detector, len(dets), cache_dir=detections_cache)
+        elif detections == "gt-noisy":
             dets = degrade_detections(dets, manifest.frame_size, noise, seed=seed * 1_000_003 + i,
                                       scene_shift_px=scene_shift_from_gt(gt))
         out.append(SubRegionSequence(ref, manifest, gt, dets, _image_factory(ref, manifest) if with_images else None))

@@ -62,8 +62,12 @@ def _write_json(path: Path | None, doc: Any) -> None:
 
 def _common(p: argparse.ArgumentParser, split_flag: str = "--split") -> None:
     p.add_argument("--captures", required=True, type=Path, help="captures folder (<date>/<row>/<sub_region>/)")
-    p.add_argument("--detections", choices=("gt", "gt-noisy"), default="gt",
-                   help="ground-truth boxes, or a degraded copy standing in for a detector")
+    p.add_argument("--detections", choices=("gt", "gt-noisy", "model"), default="gt",
+                   help="ground-truth boxes, a degraded copy standing in for a detector, or a real model's")
+    p.add_argument("--model", default=None,
+                   help="with --detections model: a .safetensors file (default: the shipped model)")
+    p.add_argument("--detections-cache", type=Path, default=None,
+                   help="with --detections model: keep the model's detections here for later runs")
     p.add_argument(split_flag, dest="split", nargs="*", default=None, metavar="SEL",
                    help="sub-regions to use: dates, row names or key prefixes (date/row[/sub]); default all")
     p.add_argument("--seed", type=int, default=0, help="seed of the gt-noisy degradation")
@@ -79,8 +83,14 @@ def _common(p: argparse.ArgumentParser, split_flag: str = "--split") -> None:
 def _sequences(args: argparse.Namespace, qualities: QualityClasses, with_images: bool = False):
     from pepperq.evaluate.counting import load_sequences, select_sequences
 
+    detector = None
+    if args.detections == "model":
+        from pepperq.detect import load_detector
+
+        detector = load_detector(args.model)
     seqs = load_sequences(args.captures, qualities, args.detections, seed=args.seed, with_images=with_images,
-                          min_visible_fraction=args.min_visible_fraction)
+                          min_visible_fraction=args.min_visible_fraction, detector=detector,
+                          detections_cache=args.detections_cache)
     return select_sequences(seqs, args.split)
 
 
