@@ -110,16 +110,17 @@ class DetectorConfig:
     variant: str = "parallel"
     #: Ordered quality class names; the crop's own, e.g. ("ripe", "unripe") for tomato.
     qualities: tuple[str, ...] = ("green", "mixed", "red")
-    #: Shorter image side fed to the network, px.
-    min_size: int = 320
+    #: Shorter image side fed to the network, px (the shipped model: 384, so a 640x480 frame runs at 512x384).
+    min_size: int = 384
     #: Longer image side cap, px.
-    max_size: int = 427
+    max_size: int = 512
     #: Detections below this score are dropped at inference.
     score_threshold: float = 0.05
     #: Maximum detections per image.
     detections_per_img: int = 100
-    #: Backbone name, see pepperq.detect.models.
-    backbone: str = "mobilenet_v3_small_fpn"
+    #: Backbone name, see pepperq.detect.models.BACKBONES (the shipped model's: a plain residual CNN + FPN, which
+    #: trained 3.4x faster per step than MobileNetV3 on this CPU; see pepperq/models/MODEL_CARD.md).
+    backbone: str = "convnet_fpn"
 
     def __post_init__(self) -> None:
         src = "DetectorConfig"
