@@ -74,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     refs = simulate_farm(captures, spec)
     print(f"  {len(refs)} sub-region captures in {time.perf_counter() - t0:.1f} s", flush=True)
     model = pick_model(args.model)
+    print(f"detector: {'the shipped model (pepperq/models/)' if model is None else model}; tracker and labour "
+          f"settings: {args.farm_config or 'built-in defaults'}", flush=True)
     statuses = {}
     for day in spec.dates:
         t1 = time.perf_counter()

@@ -151,6 +151,19 @@ _GRIDS = {
         "min_track_detections": (1, 3, 6),
         "min_track_mean_score": (0.0, 0.7),
     },
+    # For a real detector's detections (--detections model): its score threshold matters too.
+    "detector": {
+        "min_match_iou": (0.2, 0.3),
+        "merge_iou": (0.3, 0.4),
+        "boundary_containment": (0.5, 0.9),
+        "start_zone_frac": (0.1, 0.2),
+        "stop_zone_frac": (0.15,),
+        "relink_max_gap_frames": (0, 60),
+        "relink_max_distance": (1.0,),
+        "min_track_detections": (3, 6, 10),
+        "min_track_mean_score": (0.0, 0.7, 0.8),
+        "min_score": (0.5, 0.7),
+    },
 }
 
 
