@@ -165,6 +165,7 @@ def nightly(
     reports_dir: str | None = None,
     timezone: str | None = None,
     farm_config: str | None = None,
+    lock_wait_s: float = 0.0,
 ):
     """Process one capture night: plan -> detect/track/write per sub-region -> views -> reports.
 
@@ -182,6 +183,9 @@ def nightly(
         timezone: the farm's timezone, for the default date (default: the farm config's, else Brisbane).
         farm_config: the farm TOML file: its ``[tracker]`` table is used when ``tracker`` is not given, its
             timezone and labour parameters by the reports.
+        lock_wait_s: how long to wait when another run holds the same night (0: refuse at once).
+            One run per night at a time (:func:`pepperq.pipeline.night_lock`): a second is
+            refused, never mixed in.
 
     Returns:
         The night's summary dict (:func:`pepperq.pipeline.summarise_night`) in a ``Completed`` state,
@@ -196,37 +200,39 @@ def nightly(
 
     night_run_id = str(flow_run.id or new_run_id())
     captures, store = str(Path(captures).absolute()), str(Path(store).absolute())
-    plan = plan_task(captures, date, store, rows, night_run_id)
-    logger.info("night %s: %d sub-region(s) to process, %d invalid manifest(s)", date, len(plan["valid"]),
-                len(plan["invalid"]))
-    parallel = max_parallel if not (dask_address or dask_workers) else (dask_workers or max_parallel)
-    detector_threads = max(1, (os.cpu_count() or 1) // max(1, parallel))
-    outcomes = []
-    if plan["valid"]:
-        runner = make_task_runner(max_parallel, dask_address, dask_workers)
-        outcomes = process_sub_regions.with_options(task_runner=runner)(
-            captures, date, plan["valid"], store, model, tracker, batch_size, night_run_id, detector_threads)
-    results = [o["result"] for o in outcomes if o["ok"]]
-    failures = [{k: v for k, v in i.items()} for i in plan["invalid"]] + [
-        {"row": o["row"], "sub_region": o["sub_region"], "error": o["error"]} for o in outcomes if not o["ok"]]
-    processed_rows = sorted({i["row"] for i in plan["valid"]} | {i["row"] for i in plan["invalid"]})
-    removed = prune_task(store, captures, date, processed_rows)
-    if removed:
-        logger.info("removed %d slice(s) whose captures are gone: %s", len(removed), ", ".join(removed))
-    refresh_task(store)
-    summary = report_task(store, date, night_run_id, results, failures, reports_dir, captures,
-                          str(Path(farm_config).absolute()) if farm_config else None)
-    _publish(summary)
-    logger.info("night %s %s; store %s; reports %s\n%s", date, summary["status"], store, summary["report_dir"],
-                summary["summary_markdown"])
-    if summary.get("report_error"):
-        logger.warning("night %s: reports failed (%s); wrote the summary table instead", date, summary["report_error"])
-    if summary["status"] in ("partial", "failed"):
-        failed = ", ".join(f"{f['row']}/{f['sub_region']}" for f in failures)
-        name = "Partial" if summary["status"] == "partial" else "Failed"
-        return Failed(name=name, message=f"night {date}: {len(failures)} sub-region(s) failed: {failed}",
-                      data=summary)
-    return Completed(message=f"night {date}: {summary['sub_regions_ok']} sub-region(s) processed", data=summary)
+    with pipeline.night_lock(store, date, wait_s=lock_wait_s):
+        plan = plan_task(captures, date, store, rows, night_run_id)
+        logger.info("night %s: %d sub-region(s) to process, %d invalid manifest(s)", date, len(plan["valid"]),
+                    len(plan["invalid"]))
+        parallel = max_parallel if not (dask_address or dask_workers) else (dask_workers or max_parallel)
+        detector_threads = max(1, (os.cpu_count() or 1) // max(1, parallel))
+        outcomes = []
+        if plan["valid"]:
+            runner = make_task_runner(max_parallel, dask_address, dask_workers)
+            outcomes = process_sub_regions.with_options(task_runner=runner)(
+                captures, date, plan["valid"], store, model, tracker, batch_size, night_run_id, detector_threads)
+        results = [o["result"] for o in outcomes if o["ok"]]
+        failures = [{k: v for k, v in i.items()} for i in plan["invalid"]] + [
+            {"row": o["row"], "sub_region": o["sub_region"], "error": o["error"]} for o in outcomes if not o["ok"]]
+        processed_rows = sorted({i["row"] for i in plan["valid"]} | {i["row"] for i in plan["invalid"]})
+        removed = prune_task(store, captures, date, processed_rows)
+        if removed:
+            logger.info("removed %d slice(s) whose captures are gone: %s", len(removed), ", ".join(removed))
+        refresh_task(store)
+        summary = report_task(store, date, night_run_id, results, failures, reports_dir, captures,
+                              str(Path(farm_config).absolute()) if farm_config else None)
+        _publish(summary)
+        logger.info("night %s %s; store %s; reports %s\n%s", date, summary["status"], store, summary["report_dir"],
+                    summary["summary_markdown"])
+        if summary.get("report_error"):
+            logger.warning("night %s: reports failed (%s); wrote the summary table instead", date,
+                           summary["report_error"])
+        if summary["status"] in ("partial", "failed"):
+            failed = ", ".join(f"{f['row']}/{f['sub_region']}" for f in failures)
+            name = "Partial" if summary["status"] == "partial" else "Failed"
+            return Failed(name=name, message=f"night {date}: {len(failures)} sub-region(s) failed: {failed}",
+                          data=summary)
+        return Completed(message=f"night {date}: {summary['sub_regions_ok']} sub-region(s) processed", data=summary)
 
 
 def _publish(summary: dict) -> None:
@@ -299,6 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timezone", default=None, help=f"farm timezone (default: the farm config's, else {DEFAULT_TIMEZONE})")
     p.add_argument("--farm-config", default=None, help="farm TOML file ([tracker], timezone, [labour]); "
                    "configs/farm.toml holds the tracker settings tuned on the simulator")
+    p.add_argument("--lock-wait-s", type=float, default=0.0,
+                   help="wait this long for another run of the same night to finish (default: refuse at once)")
     args = p.parse_args(argv)
     if args.end:
         if not args.date:
@@ -309,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         state = nightly(args.date, args.captures, args.store, args.model, args.rows, args.max_parallel,
                         args.batch_size, None, args.dask_address, args.dask_workers, None, args.timezone,
-                        farm_config=args.farm_config, return_state=True)
+                        farm_config=args.farm_config, lock_wait_s=args.lock_wait_s, return_state=True)
     value = state.result(raise_on_failure=False)
     if isinstance(value, dict):
         print(json.dumps({k: v for k, v in value.items() if k != "summary_markdown"}, indent=2, default=str))

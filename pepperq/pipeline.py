@@ -34,6 +34,7 @@ __all__ = [
     "DetectorFactory",
     "ORACLE_MODEL",
     "make_detector_factory",
+    "night_lock",
     "plan_night",
     "process_sub_region",
     "refresh_store",
@@ -345,6 +346,13 @@ def process_sub_region(
                 frames_done += len(batch)
                 if progress is not None:
                     progress(frames_done, manifest.num_frames)
+            if frames_done == 0:
+                skips = source.skips
+                raise CaptureError(
+                    f"{ref.path}: no readable frame ({skips.num_skipped} skipped, {len(skips.missing)} missing "
+                    f"of {manifest.num_frames if manifest.num_frames is not None else 'unknown'} expected); "
+                    "the sub-region's earlier result, if any, is kept"
+                )
             t0 = time.perf_counter()
             tracks = tracker.finish()
             durations["track_s"] += time.perf_counter() - t0
@@ -366,7 +374,9 @@ def process_sub_region(
             info.update(durations, total_s=time.perf_counter() - t_start, finished_at=_utcnow())
             record = _run_record(info)
             writer.write_table("runs", record)
-        store.record_attempt(ref.date, ref.row, ref.sub_region, record)
+            # Recorded before the commit: if the record cannot be written (a full disk), the slice is
+            # aborted and the previous one stays, so a sub-region reported failed never replaces its data.
+            store.record_attempt(ref.date, ref.row, ref.sub_region, record)
         if publish:
             store.publish_night(ref.date)
     except BaseException as exc:
@@ -437,6 +447,16 @@ def run_sub_region(
 
 
 # --------------------------------------------------------------------------------------------- the night
+def night_lock(store_root: str | Path, date: str, wait_s: float = 0.0):
+    """The night's exclusive lock (:meth:`TrackStore.night_lock`): hold it around a whole nightly run.
+
+    A second run of the same night waits up to ``wait_s`` seconds, then is refused with a
+    :class:`~pepperq.store.track_store.StoreError` naming the holder. Entering it removes the temp
+    files of that night's writers that were killed.
+    """
+    return TrackStore(store_root).night_lock(parse_date(str(date), f"{store_root}: night"), wait_s=wait_s)
+
+
 def plan_night(
     captures: str | Path,
     date: str,

@@ -175,7 +175,8 @@ def load_night_data(
     if not 1 <= history_days <= 3660:
         raise ValueError(f"history_days must be in 1..3660, got {history_days}")
     start = date - dt.timedelta(days=history_days)
-    con = store.connect()
+    # One snapshot for all of the report's queries: a night re-published while they run must not mix two runs.
+    con = store.connect(snapshot=True)
     try:
         _define_macros(con, report_sql_dir())
         runs = run_report_query(con, "report_sub_regions", [date])

@@ -15,11 +15,17 @@ Layout under the store root (hive-partitioned by date and row)::
     published/date=YYYY-MM-DD -> .night~<date>~<id>   symlink: the night as the views read it
         .night~<date>~<id>/{detections,tracks,counts,runs,attempts}.parquet + sources.json
     published/date=1970-01-01/                   zero-row files so the views bind on an empty store
+    locks/date=YYYY-MM-DD.lock                   held (flock) by the nightly run writing that night
 
 Atomicity: a slice's four files are written into a hidden directory, then one ``os.replace`` of
 the ``sub_region=<sr>`` symlink publishes them together. A crash at any point leaves the previous
 generation in place (a left-over hidden directory is ignored and later removed). The previous
 generation is kept until the next write so a reader that resolved it can still read it.
+
+A nightly run holds the night's lock (:meth:`TrackStore.night_lock`) from plan to report: a second
+run of the same night is refused, and the holder removes what writers of that night killed earlier
+left behind (their hidden ``.tmp~`` / ``.lnk~`` entries and ``*.tmp`` files), since no other writer of
+the night can be alive. The kernel drops the lock when its process dies, so a kill leaves none.
 
 Views read ``published/``: per night, the concatenation of its slices (rebuilt from ``data/`` by
 :meth:`TrackStore.publish_night` when a slice or attempt changed, then swapped in with one
@@ -34,7 +40,9 @@ DuckDB's ``file_search_path`` to the root instead.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
+import fcntl
 import json
 import logging
 import os
@@ -44,7 +52,7 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Iterator, Sequence
 
 import duckdb
 import pyarrow as pa
@@ -62,6 +70,7 @@ DB_NAME = "pepperq.duckdb"
 DATA_DIR = "data"
 ATTEMPTS_DIR = "attempts"
 PUBLISHED_DIR = "published"
+LOCKS_DIR = "locks"
 #: Placeholder night holding zero-row published files so the views bind on an empty store.
 SEED_DATE = "1970-01-01"
 SOURCES_NAME = "sources.json"
@@ -209,25 +218,33 @@ class SliceWriter:
         Raises:
             ValueError: a table was not written (detections may be empty but must be opened).
         """
-        if self._det_writer is None:
-            self.write_detections(TABLES["detections"].empty_table())
-        self._det_writer.close()
-        missing = [t for t in SLICE_TABLES if t not in self._written]
-        if missing:
-            self.abort()
-            raise ValueError(f"{self.key}: cannot commit, table(s) {missing} not written")
-        for name in SLICE_TABLES:
-            _fsync_path(self._path(name))
-        os.replace(self.tmp_dir, self.gen_dir)
         link = self.row_dir / f"sub_region={self.key.sub_region}"
-        previous = None
-        if link.is_symlink():
-            previous = os.readlink(link)
-        elif link.exists():
-            raise StoreError(f"{link}: expected a symlink to a slice generation, found a real directory")
         tmp_link = self.row_dir / f".lnk~{self.key.sub_region}~{self.run_id}"
-        os.symlink(self.gen_dir.name, tmp_link)
-        os.replace(tmp_link, link)  # the commit point
+        try:
+            if self._det_writer is None:
+                self.write_detections(TABLES["detections"].empty_table())
+            self._det_writer.close()
+            missing = [t for t in SLICE_TABLES if t not in self._written]
+            if missing:
+                raise ValueError(f"{self.key}: cannot commit, table(s) {missing} not written")
+            for name in SLICE_TABLES:
+                _fsync_path(self._path(name))
+            os.replace(self.tmp_dir, self.gen_dir)
+            previous = None
+            if link.is_symlink():
+                previous = os.readlink(link)
+            elif link.exists():
+                raise StoreError(f"{link}: expected a symlink to a slice generation, found a real directory")
+            os.symlink(self.gen_dir.name, tmp_link)
+            os.replace(tmp_link, link)  # the commit point
+        except BaseException:
+            # Not committed (a full disk closing a file, a failed rename): leave nothing behind.
+            self.abort()
+            if tmp_link.is_symlink():
+                tmp_link.unlink()
+            if self.gen_dir.is_dir() and not (link.is_symlink() and os.readlink(link) == self.gen_dir.name):
+                shutil.rmtree(self.gen_dir, ignore_errors=True)
+            raise
         _fsync_path(self.row_dir)
         self.committed = True
         self.store._cleanup_slice(self.key, keep={self.gen_dir.name, previous})
@@ -362,8 +379,12 @@ class TrackStore:
         folder.mkdir(parents=True, exist_ok=True)
         target = folder / f"{validate_name(ids[0], 'run id')}.parquet"
         tmp = folder / f".{target.name}.{uuid.uuid4().hex[:8]}.tmp"
-        pq.write_table(run.replace_schema_metadata(_file_metadata()), tmp)
-        os.replace(tmp, target)
+        try:
+            pq.write_table(run.replace_schema_metadata(_file_metadata()), tmp)
+            os.replace(tmp, target)
+        except BaseException:
+            tmp.unlink(missing_ok=True)  # a full disk must not leave a half-written record behind
+            raise
         return target
 
     def delete_sub_region(self, date: dt.date | str, row: str, sub_region: str, publish: bool = True) -> bool:
@@ -395,6 +416,80 @@ class TrackStore:
                         shutil.rmtree(p, ignore_errors=True)
             except FileNotFoundError:
                 continue
+
+    # ------------------------------------------------------------------ one writer per night
+    @contextlib.contextmanager
+    def night_lock(self, date: dt.date | str, wait_s: float = 0.0, poll_s: float = 0.2) -> Iterator[Path]:
+        """Hold the night's exclusive lock while a nightly run writes it; yields the lock file.
+
+        On entry, removes the night's temp entries left by writers that died (see the module doc).
+        The lock is an ``flock`` on ``locks/date=<date>.lock``: the kernel releases it when the holder
+        exits or is killed, so it never goes stale. The file names the holder (host:pid, since).
+
+        Args:
+            date: the night.
+            wait_s: how long to wait for another run to finish, seconds (0: refuse at once).
+            poll_s: how often to retry while waiting, seconds.
+
+        Raises:
+            StoreError: another run holds the night for longer than ``wait_s``; the message names it.
+        """
+        day = _date_text(date)
+        self.init()
+        folder = self.root / LOCKS_DIR
+        folder.mkdir(exist_ok=True)
+        path = folder / f"date={day}.lock"
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            deadline = time.monotonic() + max(0.0, wait_s)
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() >= deadline:
+                        holder = os.pread(fd, 512, 0).decode("utf-8", "replace").strip() or "another process"
+                        raise StoreError(f"{path}: night {day} is being processed by {holder}; "
+                                         "wait for it to finish (or stop it) and run again") from None
+                    time.sleep(poll_s)
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{host_name()} since {dt.datetime.now(dt.timezone.utc).isoformat()}\n".encode(), 0)
+            removed = self.remove_dead_temp(day)
+            if removed:
+                log.info("night %s: removed %d temp entr%s left by killed writers", day, len(removed),
+                         "y" if len(removed) == 1 else "ies")
+            yield path
+        finally:
+            os.close(fd)  # releases the lock
+
+    def remove_dead_temp(self, date: dt.date | str) -> list[str]:
+        """Remove a night's temp entries (``.tmp~`` / ``.lnk~`` slices and links, ``*.tmp`` attempt
+        records, unfinished published nights). Only safe while holding :meth:`night_lock`.
+
+        Returns:
+            The removed paths, relative to the store root.
+        """
+        day = _date_text(date)
+        found: list[Path] = []
+        ddir = self.root / DATA_DIR / f"date={day}"
+        if ddir.is_dir():
+            found += [p for p in ddir.glob("row=*/.*") if p.name.startswith((".tmp~", ".lnk~"))]
+        adir = self.root / ATTEMPTS_DIR / f"date={day}"
+        if adir.is_dir():
+            found += [p for p in adir.glob("row=*/sub_region=*/.*.tmp")]
+        pdir = self.root / PUBLISHED_DIR
+        found += list(pdir.glob(f".night~{day}~*.tmp")) + list(pdir.glob(f".lnk~{day}~*"))
+        removed = []
+        for p in found:
+            try:
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p)
+                else:
+                    p.unlink()
+                removed.append(str(p.relative_to(self.root)))
+            except FileNotFoundError:
+                continue
+        return sorted(removed)
 
     # ------------------------------------------------------------------ publishing
     def _night_sources(self, date: str) -> dict[str, Any]:
@@ -600,11 +695,19 @@ class TrackStore:
         log.info("store %s: %d views refreshed", self.root, len(views))
         return views
 
-    def connect(self, retries: int = 20, delay_s: float = 0.25) -> duckdb.DuckDBPyConnection:
+    def connect(self, retries: int = 20, delay_s: float = 0.25, snapshot: bool = False) -> duckdb.DuckDBPyConnection:
         """A read-only DuckDB connection with the views, paths resolved against the store root.
 
         Uses ``pepperq.duckdb`` when it exists, else an in-memory database with the views (the
         store is never written by a reader).
+
+        Args:
+            retries, delay_s: how long to wait while a writer holds the database file.
+            snapshot: pin every night as published now, for a reader that runs several queries (a
+                report): TEMP views over the resolved ``.night~`` folders shadow the table views (and
+                so feed the summary views), so a night re-published meanwhile does not mix into later
+                queries. A pinned night stays readable through one more re-publish (the previous
+                generation is kept until the next).
         """
         if self.db_path.is_file():
             con = _connect_with_retry(self.db_path, read_only=True, retries=retries, delay_s=delay_s)
@@ -616,8 +719,23 @@ class TrackStore:
             con.execute("SET file_search_path = ?", [str(self.root)])
             for f in self.sql_files():
                 con.execute(f.read_text(encoding="utf-8"))
+        if snapshot:
+            self._pin_published(con)
         con.execute("SET lock_configuration = true")
         return con
+
+    def _pin_published(self, con: duckdb.DuckDBPyConnection) -> None:
+        """Shadow the table views with TEMP views over the night generations published right now."""
+        pub = self.root / PUBLISHED_DIR
+        folders = [pub / os.readlink(p) if p.is_symlink() else p for p in sorted(pub.glob("date=*"))]
+        if not folders:
+            return  # nothing published (the plain views then fail as they would anyway)
+        # The night is the date in the file's folder name (.night~<date>~<id> or the seed's date=<date>).
+        date = r"regexp_extract(filename, '(\d{4}-\d{2}-\d{2})[^/]*/[^/]+$', 1)::DATE"
+        for name in PUBLISHED:
+            files = ", ".join("'" + str(f / f"{name}.parquet").replace("'", "''") + "'" for f in folders)
+            con.execute(f"CREATE OR REPLACE TEMP VIEW {name} AS SELECT {date} AS date, * EXCLUDE (filename) "
+                        f"FROM read_parquet([{files}], filename = true)")
 
     def query(self, sql: str, params: Sequence[Any] | dict | None = None) -> pa.Table:
         """Run one read-only query (SELECT / WITH / DESCRIBE / SHOW / EXPLAIN); returns a pyarrow Table.

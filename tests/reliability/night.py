@@ -8,7 +8,6 @@ the tests assert it is empty after each fault or bad input.
 
 from __future__ import annotations
 
-import datetime as dt
 import json
 import os
 from pathlib import Path
@@ -17,7 +16,7 @@ from typing import Any
 from pepperq import pipeline
 from pepperq.store import TrackStore
 from pepperq.store.track_store import new_run_id
-from tests.store.captures import QUALITIES, make_night
+from tests.store.captures import make_night
 
 DATE = "2026-12-01"
 #: Frames per sub-region of the tiny test nights (160x120 px, fruit cross in ~30 frames).
@@ -32,7 +31,8 @@ def tiny_night(captures: Path, date: str = DATE, night: dict | None = None, fram
 def run_night(captures: str | Path, date: str, store: str | Path, *, rows: list[str] | None = None,
               model: str | None = "oracle", night_run_id: str | None = None, summarise: bool = False,
               batch_size: int = 8) -> dict[str, Any]:
-    """One night through the library functions the nightly flow's tasks call, in the flow's order.
+    """One night through the library functions the nightly flow's tasks call, in the flow's order,
+    holding the night's lock as the flow does.
 
     Returns:
         ``{"night_run_id", "plan", "results", "failures", "removed", "views", "summary"}``; a sub-region
@@ -40,6 +40,12 @@ def run_night(captures: str | Path, date: str, store: str | Path, *, rows: list[
     """
     night_run_id = night_run_id or new_run_id()
     captures, store = str(Path(captures).absolute()), str(Path(store).absolute())
+    with pipeline.night_lock(store, date):
+        return _run_locked(captures, date, store, rows, model, night_run_id, summarise, batch_size)
+
+
+def _run_locked(captures: str, date: str, store: str, rows, model, night_run_id: str, summarise: bool,
+                batch_size: int) -> dict[str, Any]:
     plan = pipeline.plan_night(captures, date, store, rows, night_run_id)
     results, failures = [], [dict(i) for i in plan["invalid"]]
     for item in plan["valid"]:
@@ -120,7 +126,8 @@ def store_problems(root: str | Path) -> list[str]:
     for table in ("detections", "tracks", "counts"):
         mixed = q(f"SELECT date::VARCHAR AS d, row, sub_region, list(DISTINCT run_id) AS ids FROM {table} "
                   "GROUP BY ALL HAVING count(DISTINCT run_id) > 1")
-        problems += [f"{table} of {r['d']}/{r['row']}/{r['sub_region']} mixes runs {r['ids']}" for r in mixed.to_pylist()]
+        problems += [f"{table} of {r['d']}/{r['row']}/{r['sub_region']} mixes runs {r['ids']}"
+                     for r in mixed.to_pylist()]
         for r in q(f"SELECT date::VARCHAR AS d, row, sub_region, any_value(run_id) AS id FROM {table} "
                    "GROUP BY ALL").to_pylist():
             want = published.get((r["d"], r["row"], r["sub_region"]))
@@ -135,7 +142,7 @@ def store_problems(root: str | Path) -> list[str]:
                  [k.date, k.row, k.sub_region]).column("n").to_pylist()[0]
         if int(sum(own.column("count").to_pylist())) != (view or 0):
             problems.append(f"slice {k}: the views count {view}, its own file {sum(own.column('count').to_pylist())}")
-    days = {p.name[5:] for p in (root / "data").glob("date=*")} | {p.name[5:] for p in (root / "attempts").glob("date=*")}
+    days = {p.name[5:] for sub in ("data", "attempts") for p in (root / sub).glob("date=*")}
     for day in sorted(days):
         src = store.published_dir(day) / "sources.json"
         wanted = store._night_sources(day)
@@ -143,26 +150,6 @@ def store_problems(root: str | Path) -> list[str]:
         if have != wanted:
             problems.append(f"night {day}: published copy is stale (built from {have}, disk has {wanted})")
     return problems
-
-
-def expected_counts(expected: dict, drop: tuple[str, str] | None = None, night: dict | None = None) -> dict:
-    """The true per-row counts without sub-region ``drop`` (whose data should be absent or old)."""
-    from tests.store.captures import NIGHT
-
-    night = night or NIGHT
-    out: dict[str, dict[str, int]] = {}
-    for row, srs in night.items():
-        for sr, quals in srs.items():
-            if drop == (row, sr):
-                continue
-            for qn in quals:
-                out.setdefault(row, {n: 0 for n in QUALITIES})[qn] += 1
-            out.setdefault(row, {n: 0 for n in QUALITIES})
-    return {r: c for r, c in out.items() if any(c.values()) or r in {k for k in night}}
-
-
-def now_iso() -> str:
-    return dt.datetime.now(dt.timezone.utc).isoformat()
 
 
 def clone(template: Path, dest: Path) -> Path:

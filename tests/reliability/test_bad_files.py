@@ -7,8 +7,6 @@ whole night (``model=<file>``), configs through the tracker overrides of a night
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
 import pytest

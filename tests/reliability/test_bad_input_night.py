@@ -287,7 +287,8 @@ def _check_failed_alone(captures: Path, store: Path, out: dict, words: list[str]
     assert s.query("SELECT status FROM night_runs WHERE night_run_id = ?", [out["night_run_id"]]).column(
         "status").to_pylist() == ["partial"]
     # The rest of the night is processed by this run; the failed one keeps the earlier published result.
-    runs = {(r["row"], r["sub_region"]): r["night_run_id"] for r in s.query("SELECT row, sub_region, night_run_id FROM runs").to_pylist()}
+    runs = {(r["row"], r["sub_region"]): r["night_run_id"]
+            for r in s.query("SELECT row, sub_region, night_run_id FROM runs").to_pylist()}
     assert runs[("r01", "s01")] == runs[("r02", "s01")] == out["night_run_id"] != runs[BAD]
     assert per_slice(store) == TRUTH
     assert store_problems(store) == []
@@ -301,11 +302,15 @@ def test_a_bad_sub_region_fails_alone_named_and_keeps_its_previous_data(night, s
     _check_failed_alone(captures, store, out, words)
 
 
-NO_FRAMES = {"empty-sub-region": empty_frames_folder, "every-frame-corrupt": all_frames_corrupt}
+def video_of_another_size(f: Path) -> None:
+    to_video(f)
+    _rewrite_manifest(f, frame_size=[320, 240])  # the camera was set to another resolution
 
 
-@pytest.mark.xfail(strict=True, reason="finding F1: a sub-region with no readable frame is stored as ok with zero "
-                                       "fruit, replacing the night's earlier counts (pepperq/pipeline.py)")
+NO_FRAMES = {"empty-sub-region": empty_frames_folder, "every-frame-corrupt": all_frames_corrupt,
+             "video-of-another-size": video_of_another_size}
+
+
 @pytest.mark.parametrize("spoil", list(NO_FRAMES.values()), ids=list(NO_FRAMES))
 def test_a_sub_region_without_readable_frames_fails_instead_of_counting_zero(night, spoil: Callable) -> None:
     captures, store = night
@@ -347,8 +352,8 @@ def test_hostile_folder_names_are_refused_and_the_rest_is_processed(night) -> No
     assert out["failures"] == [] and per_slice(store) == TRUTH
     names = list(HOSTILE_NAMES.values())
     s = TrackStore(store)
-    assert s.query("SELECT count(*)::INT AS n FROM attempts WHERE list_contains(?, row) OR list_contains(?, sub_region)",
-                   [names, names]).column("n").to_pylist() == [0]
+    hostile = "SELECT count(*)::INT AS n FROM attempts WHERE list_contains(?, row) OR list_contains(?, sub_region)"
+    assert s.query(hostile, [names, names]).column("n").to_pylist() == [0]
     assert not [p for p in store.rglob("*") if any(n in str(p) for n in names)]
     assert not (Path.cwd() / "pwned").exists()
     assert store_problems(store) == []

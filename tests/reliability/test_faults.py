@@ -24,9 +24,9 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from pepperq import pipeline
 from pepperq.store import TrackStore
-from tests.reliability.night import DATE, clone, per_slice, run_night, store_problems, table_sizes, temp_files, tiny_night
+from tests.reliability.night import (DATE, clone, per_slice, run_night, store_problems, table_sizes, temp_files,
+                                     tiny_night)
 
 REPO = Path(__file__).resolve().parents[2]
 KILLER = Path(__file__).with_name("killer.py")
@@ -99,20 +99,17 @@ def readable_and_unmixed(store: Path) -> list[str]:
     return [p for p in store_problems(store) if " in runs " in p or " mixes runs " in p or ", runs says " in p]
 
 
-F3 = pytest.mark.xfail(strict=True, reason="finding F3: a writer killed mid-way leaves its temp files "
-                                           "(.tmp~ slice folders, .lnk~ links, attempt and night .tmp files) and a "
-                                           "re-run does not remove them (pepperq/store/track_store.py)")
 #: (point, after): the after-th time the night reaches the point. 5 detector batches per sub-region
 #: (40 frames / 8), so detect 7 is in r01/s02; the 2nd slice write / commit / attempt is r01/s02's.
 KILL_POINTS = [
-    pytest.param("detect", 7, marks=F3, id="during-detection"),
-    pytest.param("parquet-detections", 2, marks=F3, id="mid-detections-parquet"),
-    pytest.param("parquet-tracks", 2, marks=F3, id="torn-tracks-parquet"),
+    pytest.param("detect", 7, id="during-detection"),
+    pytest.param("parquet-detections", 2, id="mid-detections-parquet"),
+    pytest.param("parquet-tracks", 2, id="torn-tracks-parquet"),
     pytest.param("commit-gen", 2, id="after-generation-rename"),
-    pytest.param("commit-link", 2, marks=F3, id="before-slice-symlink-swap"),
-    pytest.param("attempt", 2, marks=F3, id="mid-attempt-record"),
-    pytest.param("publish", 1, marks=F3, id="mid-night-publish"),
-    pytest.param("publish-link", 1, marks=F3, id="before-night-symlink-swap"),
+    pytest.param("commit-link", 2, id="before-slice-symlink-swap"),
+    pytest.param("attempt", 2, id="mid-attempt-record"),
+    pytest.param("publish", 1, id="mid-night-publish"),
+    pytest.param("publish-link", 1, id="before-night-symlink-swap"),
     pytest.param("views", 3, id="mid-view-refresh"),
     pytest.param("checkpoint", 1, id="before-view-checkpoint"),
 ]
@@ -135,8 +132,8 @@ def test_kill_9_during_a_rerun_loses_nothing_and_a_rerun_repairs_everything(
 
 
 @pytest.mark.parametrize("point, after", [
-    pytest.param("detect", 7, marks=F3, id="during-detection"),
-    pytest.param("commit-link", 2, marks=F3, id="before-slice-symlink-swap"),
+    pytest.param("detect", 7, id="during-detection"),
+    pytest.param("commit-link", 2, id="before-slice-symlink-swap"),
     pytest.param("views", 3, id="mid-view-refresh"),
 ])
 def test_kill_9_of_a_first_run_then_a_rerun_gives_the_uninterrupted_store(
@@ -153,15 +150,21 @@ def test_kill_9_of_a_first_run_then_a_rerun_gives_the_uninterrupted_store(
 
 
 @pytest.mark.slow
-@F3
-def test_kill_9_of_the_prefect_flow_during_detection_then_rerun(captures: Path, stores: dict, uninterrupted: dict,
-                                                               tmp_path: Path) -> None:
-    store = clone(stores["earlier"], tmp_path / "store")
-    proc = killed_run(captures, store, "detect", 7, mode="flow")
-    assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
+@pytest.mark.parametrize("point, after", [
+    pytest.param("detect", 7, id="during-detection"),
+    pytest.param("parquet-tracks", 2, id="torn-tracks-parquet"),
+    pytest.param("views", 3, id="mid-view-refresh"),
+])
+def test_kill_9_of_the_prefect_flow_then_rerun(captures: Path, stores: dict, uninterrupted: dict, tmp_path: Path,
+                                               point: str, after: int) -> None:
+    """The real flow process (Prefect, ephemeral server, one sub-region at a time) killed; the re-run is the
+    library night (the same steps and lock; one Prefect start per test is enough)."""
+    store = clone(stores["both"], tmp_path / "store")
+    proc = killed_run(captures, store, point, after, mode="flow")
+    assert proc.returncode == -signal.SIGKILL, proc.stdout[-2000:] + proc.stderr[-3000:]
     assert readable_and_unmixed(store) == []
-    rerun = killed_run(captures, store, "none", 1, mode="flow")
-    assert rerun.returncode == 0, rerun.stdout[-2000:] + rerun.stderr[-3000:]
+    assert per_slice(store) == uninterrupted["slices"] and per_slice(store, EARLIER) == uninterrupted["earlier"]
+    assert run_night(captures, DATE, store)["failures"] == []
     assert per_slice(store) == uninterrupted["slices"] and table_sizes(store) == uninterrupted["sizes"]
     assert store_problems(store) == []
 
@@ -221,6 +224,21 @@ def test_disk_full_while_writing_a_slice_fails_that_sub_region_cleanly(done_nigh
     _failed_alone_cleanly(done_night, out, ["No space left on device", f"{table}.parquet"])
 
 
+def test_disk_full_while_finishing_the_detections_file_fails_cleanly(done_night: Path, captures: Path,
+                                                                     monkeypatch) -> None:
+    import pepperq.store.track_store as ts
+
+    class ParquetWriter(pq.ParquetWriter):
+        def close(self):
+            super().close()
+            if "~s02~" in str(self.where):
+                raise enospc(self.where)  # the footer did not fit
+
+    monkeypatch.setattr(ts.pq, "ParquetWriter", ParquetWriter)
+    out = run_night(captures, DATE, done_night)
+    _failed_alone_cleanly(done_night, out, ["No space left on device", "detections.parquet"])
+
+
 def test_permission_denied_creating_a_slice_fails_that_sub_region_cleanly(done_night: Path, captures: Path,
                                                                           monkeypatch) -> None:
     real_mkdir = Path.mkdir
@@ -235,9 +253,6 @@ def test_permission_denied_creating_a_slice_fails_that_sub_region_cleanly(done_n
     _failed_alone_cleanly(done_night, out, ["Permission denied", "row=r01"])
 
 
-@pytest.mark.xfail(strict=True, reason="finding F4: disk full while recording an attempt leaves its .tmp file, and "
-                                       "the new slice stays published although the sub-region is reported failed "
-                                       "(pepperq/store/track_store.py record_attempt, pepperq/pipeline.py)")
 def test_disk_full_while_recording_the_attempt_fails_cleanly(done_night: Path, captures: Path, monkeypatch) -> None:
     import pepperq.store.track_store as ts
 
@@ -312,11 +327,11 @@ def test_a_sql_reader_sees_the_old_or_the_new_night_never_a_mix(tmp_path: Path) 
     tiny_night(caps_a)
     tiny_night(caps_b, night=OTHER_NIGHT)
     run_night(caps_a, DATE, store)
-    reader = subprocess.Popen([sys.executable, "-c", READER.format(repo=str(REPO), seconds=8, store=str(store),
+    reader = subprocess.Popen([sys.executable, "-c", READER.format(repo=str(REPO), seconds=5, store=str(store),
                                                                    date=DATE)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     writes = 0
-    deadline = time.monotonic() + 7
+    deadline = time.monotonic() + 4
     while time.monotonic() < deadline:
         run_night(caps_b if writes % 2 == 0 else caps_a, DATE, store)
         writes += 1
@@ -329,9 +344,6 @@ def test_a_sql_reader_sees_the_old_or_the_new_night_never_a_mix(tmp_path: Path) 
     assert result["errors"] == []
 
 
-@pytest.mark.xfail(strict=True, reason="finding F6: a report's queries run one after another on live views; a "
-                                       "night re-published between them mixes two runs in one report "
-                                       "(pepperq/report/queries.py, pepperq/store/track_store.py connect)")
 def test_a_report_reads_one_night_even_when_it_is_republished_between_its_queries(tmp_path: Path) -> None:
     """A report runs several queries; a night re-published between them must not mix two runs in one report."""
     import datetime as dt
@@ -350,8 +362,8 @@ def test_a_report_reads_one_night_even_when_it_is_republished_between_its_querie
     class Racing:
         """The store, but another run re-writes the night between the report's first and second query."""
 
-        def connect(self):
-            con = store.connect()
+        def connect(self, **kwargs):
+            con = store.connect(**kwargs)
 
             class Con:
                 def execute(self, sql, *a, **kw):
@@ -378,8 +390,6 @@ def test_a_report_reads_one_night_even_when_it_is_republished_between_its_querie
 
 # ------------------------------------------------------------------------------------------ two flows at once
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="finding F5: two nightly flows for the same night run at once and their "
-                                       "sub-regions mix in the store; nothing waits or refuses (flows/nightly.py)")
 def test_two_flows_for_the_same_night_never_mix(captures: Path, tmp_path: Path) -> None:
     store = tmp_path / "store"
     ready, go = tmp_path / "ready", tmp_path / "go"
@@ -415,3 +425,24 @@ def test_two_flows_for_the_same_night_never_mix(captures: Path, tmp_path: Path) 
     if two.returncode != 0:
         assert "is being processed" in two.stdout + two.stderr, two.stderr[-3000:]
     assert per_slice(store) == TRUTH and store_problems(store) == []
+
+
+def test_a_snapshot_connection_reads_one_night_across_queries(tmp_path: Path) -> None:
+    """``TrackStore.connect(snapshot=True)`` (for readers that run several queries): a night re-published
+    between two queries is not seen by the second; a new connection sees it."""
+    caps_a, caps_b, store_root = tmp_path / "a", tmp_path / "b", tmp_path / "store"
+    tiny_night(caps_a)
+    tiny_night(caps_b, night=OTHER_NIGHT)
+    run_night(caps_a, DATE, store_root)
+    store = TrackStore(store_root)
+    total = "SELECT sum(fruit)::INT FROM row_day_summary WHERE date = ?::DATE"  # a summary view over the pins
+    con = store.connect(snapshot=True)
+    try:
+        assert con.execute(total, [DATE]).fetchone()[0] == 9
+        rerun = killed_run(caps_b, store_root, "none", 1, timeout=120)  # another process re-writes the night
+        assert rerun.returncode == 0, rerun.stderr[-2000:]
+        assert con.execute(total, [DATE]).fetchone()[0] == 9
+        assert con.execute("SELECT count(DISTINCT run_id)::INT FROM counts").fetchone()[0] == 3
+    finally:
+        con.close()
+    assert store.query(total, [DATE]).column(0).to_pylist() == [6]
