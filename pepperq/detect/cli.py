@@ -23,9 +23,12 @@ def register(subparsers) -> None:
     p.add_argument("--variant", choices=("parallel", "multiclass"), default="parallel")
     p.add_argument("--qualities", default="green,mixed,red", help="ordered quality class names, comma-separated")
     p.add_argument("--category-map", default="", help="category=quality pairs, e.g. ripe=red,unripe=green")
-    p.add_argument("--backbone", default="convnet_fpn", help="see pepperq.detect.models.BACKBONES")
-    p.add_argument("--min-size", type=int, default=384, help="network input shorter side, px")
-    p.add_argument("--max-size", type=int, default=512, help="network input longer side cap, px")
+    p.add_argument("--backbone", default=None,
+                   help="see pepperq.detect.models.BACKBONES (default: the --init model's, else convnet_fpn)")
+    p.add_argument("--min-size", type=int, default=None,
+                   help="network input shorter side, px (default: the --init model's, else 384)")
+    p.add_argument("--max-size", type=int, default=None,
+                   help="network input longer side cap, px (default: the --init model's, else 512)")
     p.add_argument("--epochs", type=int, default=16)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=2e-3)
@@ -38,7 +41,15 @@ def register(subparsers) -> None:
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads (1 is fastest on a busy 2-core machine: oversubscribed OMP threads stall)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--init", default=None, help="initialise from a model file (fine-tuning)")
+    p.add_argument("--init", nargs="?", const="shipped", default=None, metavar="MODEL",
+                   help="fine-tune: start from a trained pepperq model file (bare --init: the shipped model). "
+                        "With other quality classes the backbone, FPN, RPN and box head are kept and only the "
+                        "class-specific layers start fresh (logged)")
+    p.add_argument("--freeze-backbone-iters", type=int, default=0,
+                   help="fine-tuning: keep the backbone fixed for the first N steps")
+    p.add_argument("--patience", type=int, default=None,
+                   help="early stopping: stop after N validations without a better val F1@0.4 (best.safetensors "
+                        "keeps the best weights either way)")
     p.add_argument("--name", default=None, help="model name stored in the weights")
     p.set_defaults(func=_train)
 
@@ -58,6 +69,9 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--min-score", type=float, default=0.5, help="draw/keep detections with score >= this")
     p.add_argument("--no-draw", action="store_true", help="write the json only")
+    p.add_argument("--coco", default=None,
+                   help="a COCO file of these images: take its image ids (matched by file name), so "
+                        "results_coco.json can be scored against it (pycocotools loadRes / COCOeval)")
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--threads", type=int, default=None)
     p.set_defaults(func=_detect)
@@ -85,13 +99,24 @@ def _train(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "import_report.json").write_text(json.dumps(report.to_dict(), indent=2), encoding="utf-8")
     train, val = split_samples(samples, args.val_fraction, args.seed)
+    init_cfg = None
+    if args.init is not None:
+        from pepperq.detect.inference import DEFAULT_MODEL_PATH
+        from pepperq.detect.weights import read_metadata
+
+        if args.init == "shipped":
+            args.init = str(DEFAULT_MODEL_PATH)
+        init_cfg, _ = read_metadata(args.init)
     config = DetectorConfig(
-        variant=args.variant, qualities=qualities.names, min_size=args.min_size, max_size=args.max_size,
-        backbone=args.backbone,
+        variant=args.variant, qualities=qualities.names,
+        min_size=args.min_size or (init_cfg.min_size if init_cfg else 384),
+        max_size=args.max_size or (init_cfg.max_size if init_cfg else 512),
+        backbone=args.backbone or (init_cfg.backbone if init_cfg else "convnet_fpn"),
     )
     settings = TrainSettings(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, warmup_iters=args.warmup_iters, seed=args.seed,
         max_minutes=args.max_minutes, num_threads=args.threads, crop_px=args.crop or None,
+        freeze_backbone_iters=args.freeze_backbone_iters, patience_vals=args.patience,
     )
     info = {
         "name": args.name or f"{args.variant}_frcnn",
@@ -187,6 +212,17 @@ def _iter_inputs(inputs: list[str]):
             yield f.name, img
 
 
+def _coco_image_ids(path: str) -> dict[str, int]:
+    """file name (without folders) -> image id of a COCO file."""
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+        return {Path(str(im["file_name"])).name: int(im["id"]) for im in doc["images"]}
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: COCO file not found") from None
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: not a COCO file with images [{{id, file_name}}]: {exc}") from None
+
+
 def _detect(args: argparse.Namespace) -> int:
     import cv2
 
@@ -199,11 +235,16 @@ def _detect(args: argparse.Namespace) -> int:
     colours = [(0, 200, 0), (0, 200, 255), (0, 0, 255), (255, 0, 0), (255, 0, 255), (255, 255, 0)]
     images_doc, results = [], []
     batch: list[tuple[str, object]] = []
+    known_ids = _coco_image_ids(args.coco) if args.coco else None
 
     def flush() -> None:
         dets = det.detect_batch([b[1] for b in batch], list(range(len(batch))))
         for (name, img), d in zip(batch, dets):
             image_id = len(images_doc) + 1
+            if known_ids is not None:
+                if name not in known_ids:
+                    raise ValueError(f"{args.coco}: no image with file name {name!r}")
+                image_id = known_ids[name]
             images_doc.append({"id": image_id, "file_name": name, "width": img.shape[1], "height": img.shape[0]})
             d = d.filter(args.min_score)
             for box, s, q, probs in zip(xyxy_to_xywh(d.xyxy), d.scores, d.quality, d.quality_probs):
@@ -227,11 +268,14 @@ def _detect(args: argparse.Namespace) -> int:
             flush()
     if batch:
         flush()
+    # detections.json is itself a COCO dataset (ids, area, iscrowd), loadable with pycocotools COCO().
+    annotations = [{**r, "id": i + 1, "area": round(r["bbox"][2] * r["bbox"][3], 2), "iscrowd": 0}
+                   for i, r in enumerate(results)]
     doc = {
         "model": {"name": det.name, "version": det.version},
         "images": images_doc,
         "categories": [{"id": i + 1, "name": n} for i, n in enumerate(det.qualities.names)],
-        "annotations": results,
+        "annotations": annotations,
     }
     (out / "detections.json").write_text(json.dumps(doc), encoding="utf-8")
     (out / "results_coco.json").write_text(json.dumps(results), encoding="utf-8")

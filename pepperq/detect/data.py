@@ -6,6 +6,20 @@ are ignored and counted. Bad input — a missing or unreadable image, a box of z
 its image, an annotation naming an unknown image or category — is skipped with a message naming the
 file and the annotation, and every skip is counted in the :class:`ImportReport`; nothing is dropped
 silently.
+
+Messy real exports:
+
+- Numbers stored as strings (``"12.5"``, ``"3"``, ``"0"`` for ``iscrowd``) are coerced when they hold
+  exactly one plain decimal number; anything ambiguous (``"abc"``, ``"1,5"``, ``"3.5"`` as an id, a bool,
+  a bbox given as one string) is refused: that annotation (or image) is skipped with a message naming
+  its id, field and value.
+- Black padding (letterbox/pillarbox bars, see :func:`content_box`, found when images are decoded):
+  images are kept as they are (inference sees the same bars), an annotation lying wholly in the
+  padding is skipped and counted (``annotations_in_padding``), and others are clipped to the content.
+- Roboflow's category 0, the super-category of the real ones, is ignored (``super_categories``);
+  annotations of categories that map to no quality are ignored and counted per name.
+- Any image size works: boxes stay in the file's own pixels; the detector's transform and the crop
+  training (see :class:`DetectionDataset`) scale to the network's input size.
 """
 
 from __future__ import annotations
@@ -13,6 +27,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,6 +73,9 @@ class Sample:
         xyxy: (N, 4) float32 boxes, px.
         quality: (N,) int64 quality index per box.
         juvenile: (N,) bool, from an annotation key (or CVAT attribute) ``juvenile`` when present.
+        ignore_xyxy: (G, 4) float32 ignore regions: annotations with ``iscrowd: 1`` or ``ignore: true``
+            (e.g. fruit too hidden to annotate). Not training targets; evaluation neither rewards nor
+            penalises detections on them.
     """
 
     path: Path
@@ -67,6 +85,7 @@ class Sample:
     xyxy: np.ndarray
     quality: np.ndarray
     juvenile: np.ndarray
+    ignore_xyxy: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.float32))
 
 
 @dataclass
@@ -78,7 +97,13 @@ class ImportReport:
     annotations_total: int = 0
     annotations_used: int = 0
     annotations_clipped: int = 0
+    annotations_ignore_regions: int = 0
     images_resized: int = 0
+    #: images with a solid black border (letterbox padding) and annotations lying wholly inside one.
+    images_padded: int = 0
+    annotations_in_padding: int = 0
+    #: category names ignored as Roboflow's category-0 super-category.
+    super_categories: list[str] = field(default_factory=list)
     #: category name -> number of annotations ignored because it maps to no quality.
     ignored_categories: dict[str, int] = field(default_factory=dict)
     #: quality name -> number of boxes used.
@@ -92,7 +117,8 @@ class ImportReport:
             f"{self.images_used}/{self.images_total} images, {self.annotations_used}/{self.annotations_total} "
             f"annotations used; skipped {len(self.skipped_images)} images and {len(self.skipped_annotations)} "
             f"annotations; ignored {ignored} annotations of unmapped categories {self.ignored_categories}; "
-            f"clipped {self.annotations_clipped} boxes to their image; boxes per quality {self.boxes_per_quality}"
+            f"clipped {self.annotations_clipped} boxes to their image; {self.annotations_ignore_regions} ignore "
+            f"regions (iscrowd/ignore); boxes per quality {self.boxes_per_quality}"
         )
 
     def to_dict(self) -> dict:
@@ -102,7 +128,11 @@ class ImportReport:
             "annotations_total": self.annotations_total,
             "annotations_used": self.annotations_used,
             "annotations_clipped": self.annotations_clipped,
+            "annotations_ignore_regions": self.annotations_ignore_regions,
             "images_resized": self.images_resized,
+            "images_padded": self.images_padded,
+            "annotations_in_padding": self.annotations_in_padding,
+            "super_categories": list(self.super_categories),
             "ignored_categories": dict(self.ignored_categories),
             "boxes_per_quality": dict(self.boxes_per_quality),
             "skipped_images": list(self.skipped_images),
@@ -138,6 +168,76 @@ def _skip(report_list: list[str], message: str) -> None:
     elif len(report_list) == _MAX_LOGGED:
         log.warning("further skip messages are not logged; see the import report")
     report_list.append(message)
+
+
+def content_box(bgr: np.ndarray, max_level: int = 10, min_pad_px: int = 2) -> tuple[int, int, int, int]:
+    """The image content inside a solid black border (letterbox/pillarbox padding added by exporters).
+
+    A border row/column is padding when every pixel in it is at most ``max_level`` in all channels
+    (JPEG keeps black bars at 0-few). Borders thinner than ``min_pad_px`` are not padding.
+
+    Args:
+        bgr: (H, W, 3) uint8 image.
+
+    Returns:
+        (x0, y0, x1, y1) px, the content rectangle; the whole image when there is no padding or the
+        image is entirely dark (nothing to tell padding from content).
+    """
+    h, w = bgr.shape[:2]
+    dark = bgr.max(axis=2) <= max_level if bgr.ndim == 3 else bgr <= max_level
+    rows, cols = dark.all(axis=1), dark.all(axis=0)
+    if rows.all():
+        return 0, 0, w, h
+    y0, y1 = int(np.argmin(rows)), h - int(np.argmin(rows[::-1]))
+    x0, x1 = int(np.argmin(cols)), w - int(np.argmin(cols[::-1]))
+    y0, x0 = (y0 if y0 >= min_pad_px else 0), (x0 if x0 >= min_pad_px else 0)
+    y1, x1 = (y1 if h - y1 >= min_pad_px else h), (x1 if w - x1 >= min_pad_px else w)
+    return x0, y0, x1, y1
+
+
+class _BadNumber(ValueError):
+    """A COCO field that is not unambiguously a number (the message says which field and its value)."""
+
+
+#: A plain decimal number, as exporters write numbers they stored as strings ("12.5", "3", "-1e2").
+_NUMBER_RE = re.compile(r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?")
+
+
+def _number(value: object, what: str) -> float:
+    """A COCO number: int/float, or a string holding exactly one plain decimal number.
+
+    Refused (ambiguous): bools, ``"1,5"`` (decimal comma or two numbers?), ``"abc"``, ``""``, lists.
+
+    Raises:
+        _BadNumber: naming ``what`` and the value.
+    """
+    if isinstance(value, bool):
+        raise _BadNumber(f"{what} is {value!r}, not a number")
+    if isinstance(value, (int, float)):
+        return float(value)
+    if isinstance(value, str) and _NUMBER_RE.fullmatch(value.strip()):
+        return float(value)
+    raise _BadNumber(f"{what} is {value!r}, not an unambiguous number")
+
+
+def _integer(value: object, what: str) -> int:
+    """A COCO id or size: a whole number (``3``, ``3.0``, ``"3"``); ``3.5`` or ``"3.5"`` is refused."""
+    v = _number(value, what)
+    if not v.is_integer():
+        raise _BadNumber(f"{what} is {value!r}, not a whole number")
+    return int(v)
+
+
+def _flag(value: object, what: str) -> bool:
+    """A COCO 0/1 flag (``iscrowd``, ``ignore``): 0/1, true/false, or those as strings (``"0"`` is False)."""
+    if isinstance(value, str) and value.strip().lower() in ("true", "false"):
+        return value.strip().lower() == "true"
+    if isinstance(value, bool):
+        return value
+    v = _number(value, what)
+    if v not in (0.0, 1.0):
+        raise _BadNumber(f"{what} is {value!r}, expected 0 or 1")
+    return v == 1.0
 
 
 def load_coco(
@@ -187,20 +287,30 @@ def load_coco(
     cat_name: dict[int, str] = {}
     for c in doc["categories"]:
         try:
-            cid, name = int(c["id"]), str(c["name"])
-        except (KeyError, TypeError, ValueError):
-            raise CocoImportError(f"{json_path}: malformed category {c!r}") from None
+            cid, name = _integer(c["id"], "category id"), str(c["name"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CocoImportError(f"{json_path}: malformed category {c!r}: {exc}") from None
         cat_name[cid] = name
         q = cmap.get(name, name if name in qualities.names else None)
         cat_quality[cid] = None if q is None else qualities.index(q)
+    # Roboflow adds a category 0 that is the super-category of the real ones; it labels no fruit.
+    parents = {str(c.get("supercategory")) for c in doc["categories"] if isinstance(c, dict) and c.get("supercategory")}
+    super_categories = [cat_name[0]] if 0 in cat_name and cat_name[0] in parents and cat_name[0] not in cmap else []
+    if super_categories:
+        cat_quality[0] = None
+        log.info("%s: category 0 %r is the super-category of the others; ignored", json_path, cat_name[0])
 
-    report = ImportReport(images_total=len(doc["images"]), annotations_total=len(doc["annotations"]))
+    report = ImportReport(images_total=len(doc["images"]), annotations_total=len(doc["annotations"]),
+                          super_categories=super_categories)
     images: dict[int, dict] = {}
     for im in doc["images"]:
         try:
-            iid, fname = int(im["id"]), str(im["file_name"])
-            w, h = int(im.get("width", 0) or 0), int(im.get("height", 0) or 0)
-        except (KeyError, TypeError, ValueError):
+            iid, fname = _integer(im["id"], "id"), str(im["file_name"])
+            w, h = _integer(im.get("width", 0) or 0, "width"), _integer(im.get("height", 0) or 0, "height")
+        except _BadNumber as exc:
+            _skip(report.skipped_images, f"{json_path}: image {im.get('file_name', '?')}: {exc}")
+            continue
+        except (KeyError, TypeError, ValueError, AttributeError):
             _skip(report.skipped_images, f"{json_path}: malformed image entry {im!r}")
             continue
         if iid in images:
@@ -216,12 +326,17 @@ def load_coco(
                 _skip(report.skipped_images, f"{path}: image file missing (image id {iid})")
                 continue
         real_wh = (w, h)
+        content = None
         if check_images:
             arr = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if arr is None:
                 _skip(report.skipped_images, f"{path}: image unreadable (image id {iid})")
                 continue
             real_wh = (arr.shape[1], arr.shape[0])
+            content = content_box(arr)
+            if content != (0, 0, *real_wh):
+                report.images_padded += 1
+                log.info("%s: black padding around the content %s; boxes are clipped to it", path, content)
         if real_wh[0] <= 0 or real_wh[1] <= 0:
             _skip(report.skipped_images, f"{path}: image size unknown (no width/height, image id {iid})")
             continue
@@ -230,16 +345,31 @@ def load_coco(
             report.images_resized += 1
             log.warning("%s: json says %dx%d but the file is %dx%d; boxes are rescaled", path, w, h, *real_wh)
             scale = (real_wh[0] / w, real_wh[1] / h)
-        images[iid] = {"path": path, "wh": real_wh, "scale": scale, "boxes": [], "quality": [], "juvenile": []}
+        images[iid] = {"path": path, "wh": real_wh, "scale": scale, "content": content or (0, 0, *real_wh), "boxes": [], "quality": [], "juvenile": [],
+                       "ignore": []}
 
     ignored: Counter[str] = Counter()
     per_quality: Counter[str] = Counter()
+    seen_ids: set[str] = set()
     for ann in doc["annotations"]:
         aid = ann.get("id", "?") if isinstance(ann, dict) else "?"
         where = f"{json_path}: annotation {aid}"
+        # A repeated annotation id is a duplicated export row: using both would count the fruit twice.
+        if aid != "?":
+            key = str(aid).strip()
+            if key in seen_ids:
+                _skip(report.skipped_annotations, f"{where}: duplicate annotation id {key}; the first one is used")
+                continue
+            seen_ids.add(key)
         try:
-            iid, cid = int(ann["image_id"]), int(ann["category_id"])
-            x, y, bw, bh = (float(v) for v in ann["bbox"])
+            iid, cid = _integer(ann["image_id"], "image_id"), _integer(ann["category_id"], "category_id")
+            if not isinstance(ann["bbox"], (list, tuple)) or len(ann["bbox"]) != 4:
+                raise _BadNumber(f"bbox is {ann['bbox']!r}, expected [x, y, width, height]")
+            x, y, bw, bh = (_number(v, "bbox value") for v in ann["bbox"])
+            crowd = _flag(ann.get("iscrowd", 0), "iscrowd") or _flag(ann.get("ignore", False), "ignore")
+        except _BadNumber as exc:
+            _skip(report.skipped_annotations, f"{where}: {exc}; annotation not used")
+            continue
         except (KeyError, TypeError, ValueError):
             _skip(report.skipped_annotations, f"{where}: malformed (needs image_id, category_id, bbox [x,y,w,h])")
             continue
@@ -250,7 +380,7 @@ def load_coco(
             ignored[cat_name[cid]] += 1
             continue
         if iid not in images:
-            known = any(int(im.get("id", -1)) == iid for im in doc["images"] if isinstance(im, dict))
+            known = any(str(im.get("id")).strip() == str(iid) for im in doc["images"] if isinstance(im, dict))
             reason = "its image was skipped" if known else f"unknown image id {iid}"
             _skip(report.skipped_annotations, f"{where}: {reason}")
             continue
@@ -265,9 +395,20 @@ def load_coco(
         if cx2 - cx1 < 1.0 or cy2 - cy1 < 1.0:
             _skip(report.skipped_annotations, f"{where} in {im['path'].name}: box {[x, y, bw, bh]} is outside the {w}x{h} image")
             continue
+        px1, py1, px2, py2 = im["content"]
+        if min(cx2, px2) - max(cx1, px1) < 1.0 or min(cy2, py2) - max(cy1, py1) < 1.0:
+            report.annotations_in_padding += 1
+            _skip(report.skipped_annotations, f"{where} in {im['path'].name}: box {[x, y, bw, bh]} lies in the black "
+                  f"padding, outside the image content {list(im['content'])}")
+            continue
+        cx1, cy1, cx2, cy2 = max(cx1, px1), max(cy1, py1), min(cx2, px2), min(cy2, py2)
         if (cx1, cy1, cx2, cy2) != (x1, y1, x2, y2):
             report.annotations_clipped += 1
         attrs = ann.get("attributes") if isinstance(ann.get("attributes"), dict) else {}
+        if crowd:
+            im["ignore"].append((cx1, cy1, cx2, cy2))
+            report.annotations_ignore_regions += 1
+            continue
         im["boxes"].append((cx1, cy1, cx2, cy2))
         im["quality"].append(cat_quality[cid])
         im["juvenile"].append(bool(ann.get("juvenile", attrs.get("juvenile", False))))
@@ -283,6 +424,7 @@ def load_coco(
             xyxy=np.asarray(im["boxes"], np.float32).reshape(-1, 4),
             quality=np.asarray(im["quality"], np.int64),
             juvenile=np.asarray(im["juvenile"], bool),
+            ignore_xyxy=np.asarray(im["ignore"], np.float32).reshape(-1, 4),
         )
         for iid, im in images.items()
     ]
@@ -386,6 +528,9 @@ class DetectionDataset(torch.utils.data.Dataset):
             costs a fraction of a full frame while fruit keep the scale they have at inference.
             The model's transform must then not resize (see ``pepperq.detect.train``).
         network_min_size: the model's ``min_size`` (px), used with ``crop_px``.
+        network_max_size: the model's ``max_size`` (px): as in the R-CNN transform, the scale is
+            also capped so the longer side fits it (a 1920x1080 frame runs at 512x288, not 683x384,
+            with 384/512), so crops teach the fruit scale seen at inference. ``None``: no cap.
     """
 
     def __init__(
@@ -396,6 +541,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         seed: int = 0,
         crop_px: int | None = None,
         network_min_size: int | None = None,
+        network_max_size: int | None = None,
     ):
         if variant not in ("parallel", "multiclass"):
             raise ValueError(f"variant must be 'parallel' or 'multiclass', got {variant!r}")
@@ -403,6 +549,7 @@ class DetectionDataset(torch.utils.data.Dataset):
             raise ValueError(f"crop_px needs network_min_size and must be >= 32, got {crop_px}, {network_min_size}")
         self.crop_px = crop_px
         self.network_min_size = network_min_size
+        self.network_max_size = network_max_size
         self.samples = list(samples)
         self.variant = variant
         self.augment = augment
@@ -427,7 +574,8 @@ class DetectionDataset(torch.utils.data.Dataset):
         xyxy, quality = s.xyxy.copy(), s.quality.copy()
         if self.crop_px is not None:
             rng = np.random.default_rng([self.seed, self.epoch, index])
-            img, xyxy, quality = _scale_crop(img, xyxy, quality, self.crop_px, self.network_min_size,
+            img, xyxy, quality = _scale_crop(img, xyxy, quality, self.crop_px,
+                                             self.network_min_size, self.network_max_size,
                                              self.augment or AugmentSettings(scale_jitter=(1.0, 1.0)), rng)
             if self.augment is not None:
                 img, xyxy, quality = _augment(img, xyxy, quality,
@@ -443,10 +591,12 @@ class DetectionDataset(torch.utils.data.Dataset):
         return tensor, {"boxes": torch.from_numpy(xyxy.astype(np.float32)).reshape(-1, 4), "labels": labels, "quality": q}
 
 
-def _scale_crop(img, xyxy, quality, crop_px: int, min_size: int, a: AugmentSettings, rng: np.random.Generator):
+def _scale_crop(img, xyxy, quality, crop_px: int, min_size: int, max_size: int | None, a: AugmentSettings,
+                rng: np.random.Generator):
     """Scale to the network's input scale (x jitter), then take a random crop_px square (padded if smaller)."""
     h, w = img.shape[:2]
-    scale = min_size / min(h, w) * rng.uniform(*a.scale_jitter)
+    base = min_size / min(h, w) if max_size is None else min(min_size / min(h, w), max_size / max(h, w))
+    scale = base * rng.uniform(*a.scale_jitter)
     nw, nh = max(1, int(round(w * scale))), max(1, int(round(h * scale)))
     img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
     xyxy = xyxy * np.float32(scale)

@@ -32,7 +32,8 @@ from pepperq.detect.weights import load_weights, save_weights
 from pepperq.evaluate.detection import FrameTruth, evaluate_detections
 from pepperq.types import QualityClasses
 
-__all__ = ["TrainSettings", "TrainResult", "train_detector", "evaluate_model", "predict_samples"]
+__all__ = ["PARAMETER_GROUPS", "TrainSettings", "TrainResult", "init_from_model", "train_detector", "evaluate_model",
+           "predict_samples"]
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +58,11 @@ class TrainSettings:
         augment: augmentation settings.
         crop_px: train on random crop_px squares at the network's input scale (``None``: whole
             frames). A 256 px crop costs about a third of a 512x384 frame.
+        freeze_backbone_iters: fine-tuning: keep the backbone (not the FPN) fixed for the first this
+            many steps, so the fresh layers settle before their gradients reach it (0 = never).
+        patience_vals: early stopping: stop when this many validations in a row did not improve the
+            best validation F1 @ IoU 0.4 (``None`` = never; counted from the start of this session).
+            ``best.safetensors`` keeps the best weights either way.
     """
 
     epochs: int = 12
@@ -73,6 +79,8 @@ class TrainSettings:
     num_threads: int | None = None
     augment: AugmentSettings = field(default_factory=AugmentSettings)
     crop_px: int | None = None
+    freeze_backbone_iters: int = 0
+    patience_vals: int | None = None
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
@@ -124,7 +132,7 @@ def predict_samples(model: torch.nn.Module, config: DetectorConfig, samples: Seq
 def evaluate_model(model, config: DetectorConfig, samples: Sequence[Sample], **kwargs) -> dict:
     """:func:`pepperq.evaluate.detection.evaluate_detections` of ``model`` on ``samples``."""
     preds = predict_samples(model, config, samples)
-    truths = [FrameTruth(s.xyxy, s.quality, s.juvenile) for s in samples]
+    truths = [FrameTruth(s.xyxy, s.quality, s.juvenile, s.ignore_xyxy) for s in samples]
     kwargs.setdefault("per_quality", config.variant == "multiclass")
     return evaluate_detections(preds, truths, QualityClasses(config.qualities), **kwargs)
 
@@ -147,13 +155,80 @@ def _set_transform_size(model, crop_px: int | None, config: DetectorConfig) -> N
         model.transform.min_size, model.transform.max_size = (crop_px,), crop_px
 
 
-def _init_from(model: torch.nn.Module, path: Path) -> int:
-    state, _, _ = load_weights(path)
+#: Parameter groups of a Parallel-/MultiClass-FRCNN, by state-dict prefix, in network order.
+PARAMETER_GROUPS: tuple[tuple[str, str], ...] = (
+    ("backbone", "backbone.body."),
+    ("fpn", "backbone.fpn."),
+    ("rpn", "rpn."),
+    ("box head", "roi_heads.box_head."),
+    ("classifier", "roi_heads.box_predictor.cls_score."),
+    ("box regressor", "roi_heads.box_predictor.bbox_pred."),
+    ("quality layer", "roi_heads.quality_predictor."),
+)
+
+
+def _group_of(key: str) -> str:
+    for name, prefix in PARAMETER_GROUPS:
+        if key.startswith(prefix):
+            return name
+    return "other"
+
+
+def init_from_model(model: torch.nn.Module, config: DetectorConfig, path: str | Path) -> dict[str, str]:
+    """Initialise ``model`` from a trained pepperq model file, keeping what still means the same thing.
+
+    The backbone, FPN, RPN and box head do not depend on the quality classes and are always taken.
+    The classifier and box regressor are per class in MultiClass-FRCNN, and the quality layer is
+    per quality in Parallel-FRCNN: they are taken only when the variant and the quality names (in
+    order) are the same as the init model's, and otherwise start fresh (their tensors would mean
+    other classes, or do not fit). Parallel's fruit/background classifier and box regressor are
+    class-agnostic and are taken from a Parallel init model whatever its qualities.
+
+    Args:
+        model: a freshly built model for ``config``.
+        config: its config.
+        path: the init model (``.safetensors`` from ``pepperq train``).
+
+    Returns:
+        group name -> ``"taken"`` or ``"fresh (why)"``, in network order (see :data:`PARAMETER_GROUPS`).
+
+    Raises:
+        ValueError: the init model has another backbone or input size: nothing but the RPN would fit.
+    """
+    path = Path(path)
+    state, init_cfg, _ = load_weights(path)
+    if init_cfg.backbone != config.backbone:
+        raise ValueError(f"{path}: init model has backbone {init_cfg.backbone!r}, this run {config.backbone!r}; "
+                         f"fine-tune with --backbone {init_cfg.backbone}")
+    same_classes = init_cfg.qualities == config.qualities
+    class_specific = {"quality layer"} if config.variant == "parallel" else {"classifier", "box regressor"}
+    if init_cfg.variant != config.variant:
+        class_specific = {"classifier", "box regressor", "quality layer"}
     own = model.state_dict()
-    usable = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    usable, groups = {}, {}
+    for name, prefix in PARAMETER_GROUPS:
+        keys = [k for k in own if k.startswith(prefix)]
+        if not keys:
+            continue
+        if name in class_specific and not (same_classes and init_cfg.variant == config.variant):
+            why = (f"variant {init_cfg.variant} -> {config.variant}" if init_cfg.variant != config.variant
+                   else f"qualities {list(init_cfg.qualities)} -> {list(config.qualities)}")
+            groups[name] = f"fresh ({why})"
+            continue
+        fits = [k for k in keys if k in state and state[k].shape == own[k].shape]
+        if len(fits) == len(keys):
+            groups[name] = "taken"
+            usable.update({k: state[k] for k in keys})
+        else:
+            groups[name] = f"fresh ({len(keys) - len(fits)}/{len(keys)} tensors missing or of another shape)"
+    other = [k for k in own if _group_of(k) == "other" and k in state and state[k].shape == own[k].shape]
+    usable.update({k: state[k] for k in other})
     model.load_state_dict(usable, strict=False)
-    log.info("initialised %d/%d tensors from %s", len(usable), len(own), path)
-    return len(usable)
+    taken = [g for g, v in groups.items() if v == "taken"]
+    fresh = "; ".join(f"{g} {v[len('fresh '):]}" for g, v in groups.items() if v != "taken")
+    log.info("init from %s (%s, qualities %s): taken %s; started fresh: %s", path, init_cfg.variant,
+             list(init_cfg.qualities), ", ".join(taken) or "nothing", fresh or "nothing")
+    return groups
 
 
 def train_detector(
@@ -203,7 +278,8 @@ def train_detector(
         lr=settings.lr,
     )
     dataset = DetectionDataset(train_samples, config.variant, settings.augment, seed=settings.seed,
-                               crop_px=settings.crop_px, network_min_size=config.min_size)
+                               crop_px=settings.crop_px, network_min_size=config.min_size,
+                               network_max_size=config.max_size)
     steps_per_epoch = math.ceil(len(dataset) / settings.batch_size)
     total_steps = steps_per_epoch * settings.epochs
     step, start_epoch, start_batch = 0, 0, 0
@@ -232,7 +308,7 @@ def train_detector(
         torch.set_rng_state(st["torch_rng"])
         log.info("resumed %s at epoch %d batch %d (step %d)", run_dir, start_epoch, start_batch, step)
     elif init is not None:
-        _init_from(model, Path(init))
+        meta["init"] = {"model": str(init), "groups": init_from_model(model, config, init)}
 
     hist_fh = open(run_dir / "history.jsonl", "a", encoding="utf-8")
 
@@ -258,8 +334,10 @@ def train_detector(
         )
         tmp.replace(state_path)
 
+    stale_vals = 0  # validations since the best one (early stopping)
+
     def _validate(epoch: int) -> None:
-        nonlocal best_f1
+        nonlocal best_f1, stale_vals
         if not val_samples:
             return
         sub = list(val_samples)[: settings.max_val_images]
@@ -269,15 +347,22 @@ def train_detector(
         model.train()
         _log({"type": "val", "epoch": epoch, "step": step, **summary})
         log.info("epoch %d val: F1@0.4 %.3f, quality acc %s", epoch, summary["val_f1_04"], summary["val_quality_acc"])
+        stale_vals += 1
         if best_f1 is None or summary["val_f1_04"] > best_f1:
+            stale_vals = 0
             best_f1 = summary["val_f1_04"]
             save_weights(best_path, model.state_dict(), config, {**meta, "val": summary, "step": step})
 
     _set_transform_size(model, settings.crop_px, config)
+    backbone_params = list(model.backbone.body.parameters())
+    if step < settings.freeze_backbone_iters:
+        for p in backbone_params:
+            p.requires_grad_(False)
+        log.info("backbone frozen for the first %d steps", settings.freeze_backbone_iters)
     t0 = time.monotonic()
     budget_s = None if settings.max_minutes is None else 60.0 * settings.max_minutes
     model.train()
-    stopped = False
+    stopped = early_stopped = False
     epoch = start_epoch
     for epoch in range(start_epoch, settings.epochs):
         dataset.epoch = epoch
@@ -300,6 +385,10 @@ def train_detector(
             torch.nn.utils.clip_grad_norm_(params, settings.grad_clip)
             optimizer.step()
             step += 1
+            if step == settings.freeze_backbone_iters:
+                for p in backbone_params:
+                    p.requires_grad_(True)
+                log.info("backbone unfrozen at step %d", step)
             vals = {k: float(v.detach()) for k, v in losses.items()}
             vals["loss"] = float(loss.detach())
             if on_step is not None:
@@ -319,7 +408,13 @@ def train_detector(
         _checkpoint(epoch + 1, 0)
         if (epoch + 1) % settings.val_every_epochs == 0 and epoch + 1 < settings.epochs:
             _validate(epoch + 1)
-    _validate(epoch + (0 if stopped else 1))
+            if settings.patience_vals and stale_vals >= settings.patience_vals:
+                log.info("early stop after epoch %d: %d validations without a better F1@0.4 than %.3f",
+                         epoch + 1, stale_vals, best_f1)
+                early_stopped = True
+                break
+    if not early_stopped:
+        _validate(epoch + (0 if stopped else 1))
     _set_transform_size(model, None, config)
     final = save_weights(run_dir / "model.safetensors", model.state_dict(), config, {**meta, "step": step}, half=True)
     hist_fh.close()

@@ -13,6 +13,8 @@
   the mean of 94.0, 62.7 and 89.5).
 * MultiClass: the same curves per quality (detections of class q against ground truth of quality q).
 * Juvenile (small) fruit: recall on them at the IoU-0.4 P=R threshold.
+* Optional ignore regions (VOC *difficult* / COCO *iscrowd*): fruit too hidden to annotate; a detection
+  on one is neither a true nor a false positive. Without them such detections count as false positives.
 
 No torch here: IoU is a vectorised numpy matrix.
 """
@@ -21,7 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -32,6 +34,7 @@ from pepperq.types import Detections, QualityClasses
 __all__ = [
     "PAPER_IOU_THRESHOLDS",
     "FrameTruth",
+    "IGNORED",
     "PRCurve",
     "iou_matrix",
     "match_frame",
@@ -57,11 +60,15 @@ class FrameTruth:
         xyxy: (M, 4) float32 boxes, px.
         quality: (M,) int64 quality index.
         juvenile: (M,) bool, small/young fruit (reported separately).
+        ignore_xyxy: (G, 4) "ignore" regions (PASCAL VOC's *difficult*, COCO's *iscrowd*): e.g. fruit
+            too hidden to be annotated. A detection that matches no box but one of these at the IoU
+            threshold is neither a true nor a false positive; they never count as missed.
     """
 
     xyxy: np.ndarray
     quality: np.ndarray
     juvenile: np.ndarray | None = None
+    ignore_xyxy: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         xyxy = np.asarray(self.xyxy, np.float32).reshape(-1, 4)
@@ -71,9 +78,11 @@ class FrameTruth:
         j = np.zeros(len(q), bool) if self.juvenile is None else np.asarray(self.juvenile, bool).reshape(-1)
         if j.shape[0] != xyxy.shape[0]:
             raise ValueError(f"juvenile must be ({xyxy.shape[0]},), got {j.shape}")
+        ign = np.zeros((0, 4), np.float32) if self.ignore_xyxy is None else np.asarray(self.ignore_xyxy, np.float32)
         object.__setattr__(self, "xyxy", xyxy)
         object.__setattr__(self, "quality", q)
         object.__setattr__(self, "juvenile", j)
+        object.__setattr__(self, "ignore_xyxy", ign.reshape(-1, 4))
 
     def __len__(self) -> int:
         return int(self.xyxy.shape[0])
@@ -93,29 +102,49 @@ def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.where(union > 0, inter / union, 0.0)
 
 
-def match_frame(det_xyxy: np.ndarray, det_scores: np.ndarray, gt_xyxy: np.ndarray, iou_threshold: float) -> np.ndarray:
+#: :func:`match_frame` value of a detection absorbed by an ignore region.
+IGNORED = -2
+
+
+def match_frame(
+    det_xyxy: np.ndarray,
+    det_scores: np.ndarray,
+    gt_xyxy: np.ndarray,
+    iou_threshold: float,
+    ignore_xyxy: np.ndarray | None = None,
+) -> np.ndarray:
     """Greedy one-to-one matching, highest score first.
 
     Args:
         det_xyxy: (D, 4) detections; det_scores: (D,) scores.
         gt_xyxy: (M, 4) ground truth.
         iou_threshold: a pair matches when IoU >= this.
+        ignore_xyxy: (G, 4) ignore regions; a detection left unmatched that overlaps one of them
+            with IoU >= the threshold is marked :data:`IGNORED` (any number may).
 
     Returns:
-        (D,) int64: the index of the ground-truth box each detection matched, or -1.
+        (D,) int64: the index of the ground-truth box each detection matched, -1 (false
+        positive) or :data:`IGNORED`.
     """
     d = len(det_scores)
     out = np.full(d, -1, np.int64)
-    if d == 0 or len(gt_xyxy) == 0:
+    if d == 0:
         return out
-    iou = iou_matrix(det_xyxy, gt_xyxy)
-    taken = np.zeros(iou.shape[1], bool)
-    for i in np.argsort(-np.asarray(det_scores), kind="stable"):
-        cand = np.where(taken, -1.0, iou[i])
-        j = int(np.argmax(cand))
-        if cand[j] >= iou_threshold:
-            out[i] = j
-            taken[j] = True
+    if len(gt_xyxy):
+        iou = iou_matrix(det_xyxy, gt_xyxy)
+        taken = np.zeros(iou.shape[1], bool)
+        for i in np.argsort(-np.asarray(det_scores), kind="stable"):
+            cand = np.where(taken, -1.0, iou[i])
+            j = int(np.argmax(cand))
+            if cand[j] >= iou_threshold:
+                out[i] = j
+                taken[j] = True
+    if ignore_xyxy is not None and len(ignore_xyxy):
+        free = out == -1
+        if free.any():
+            hit = iou_matrix(det_xyxy[free], ignore_xyxy).max(axis=1) >= iou_threshold
+            idx = np.where(free)[0][hit]
+            out[idx] = IGNORED
     return out
 
 
@@ -184,7 +213,10 @@ class PRCurve:
 
 
 def pr_curve(
-    predictions: Sequence[tuple[np.ndarray, np.ndarray]], truths: Sequence[np.ndarray], iou_threshold: float
+    predictions: Sequence[tuple[np.ndarray, np.ndarray]],
+    truths: Sequence[np.ndarray],
+    iou_threshold: float,
+    ignores: Sequence[np.ndarray] | None = None,
 ) -> tuple[PRCurve, list[np.ndarray]]:
     """P-R curve over a set of images.
 
@@ -192,6 +224,7 @@ def pr_curve(
         predictions: per image (xyxy (D, 4), scores (D,)).
         truths: per image ground-truth xyxy (M, 4).
         iou_threshold: match threshold.
+        ignores: per image ignore regions (G, 4), or ``None``; ignored detections leave the curve.
 
     Returns:
         (curve, matches): ``matches[i]`` is :func:`match_frame`'s result for image i.
@@ -203,11 +236,12 @@ def pr_curve(
         raise ValueError(f"{len(predictions)} predicted images but {len(truths)} ground-truth images")
     matches, all_scores, all_tp = [], [], []
     num_gt = 0
-    for (xyxy, scores), gt in zip(predictions, truths):
-        m = match_frame(xyxy, scores, gt, iou_threshold)
+    for k, ((xyxy, scores), gt) in enumerate(zip(predictions, truths)):
+        m = match_frame(xyxy, scores, gt, iou_threshold, None if ignores is None else ignores[k])
         matches.append(m)
-        all_scores.append(np.asarray(scores, np.float64).reshape(-1))
-        all_tp.append(m >= 0)
+        counted = m != IGNORED
+        all_scores.append(np.asarray(scores, np.float64).reshape(-1)[counted])
+        all_tp.append(m[counted] >= 0)
         num_gt += len(gt)
     scores = np.concatenate(all_scores) if all_scores else np.zeros(0)
     tp = np.concatenate(all_tp) if all_tp else np.zeros(0, bool)
@@ -275,12 +309,14 @@ def evaluate_detections(
             raise ValueError(f"image {i}: detections have {d.num_qualities} quality classes, expected {k}")
     preds = [(d.xyxy, d.scores) for d in predictions]
     gts = [t.xyxy for t in truths]
+    ignores = [t.ignore_xyxy for t in truths]
     result: dict = {"num_images": len(truths), "num_gt": int(sum(len(t) for t in truths)),
+                    "num_ignore_regions": int(sum(len(t.ignore_xyxy) for t in truths)),
                     "qualities": list(qualities.names), "detection": {}, "curves": {}}
     matches_at_q = None
     curve_at_q = None
     for thr in iou_thresholds:
-        curve, matches = pr_curve(preds, gts, float(thr))
+        curve, matches = pr_curve(preds, gts, float(thr), ignores)
         key = f"{float(thr):.1f}"
         result["detection"][key] = {"f1_equal_pr": curve.equal_point(), "best_f1": curve.best_point(),
                                     "ap_coco": curve.average_precision_coco()}
@@ -288,7 +324,7 @@ def evaluate_detections(
         if abs(float(thr) - quality_iou) < 1e-9:
             matches_at_q, curve_at_q = matches, curve
     if matches_at_q is None:
-        curve_at_q, matches_at_q = pr_curve(preds, gts, quality_iou)
+        curve_at_q, matches_at_q = pr_curve(preds, gts, quality_iou, ignores)
 
     cm = quality_confusion(predictions, truths, k, matches_at_q, min_score)
     pct = _row_percent(cm)
@@ -333,7 +369,7 @@ def evaluate_detections(
             result["per_quality"][qname] = {}
             result["per_quality_curves"][qname] = {}
             for thr in iou_thresholds:
-                curve, _ = pr_curve(p_q, g_q, float(thr))
+                curve, _ = pr_curve(p_q, g_q, float(thr), ignores)
                 key = f"{float(thr):.1f}"
                 result["per_quality"][qname][key] = {"f1_equal_pr": curve.equal_point(), "best_f1": curve.best_point()}
                 result["per_quality_curves"][qname][key] = curve.to_dict()

@@ -176,3 +176,15 @@ def test_crop_training_items_are_at_network_scale(tiny_coco):
     assert seen > 0
     with pytest.raises(ValueError, match="network_min_size"):
         DetectionDataset(samples, "parallel", crop_px=48)
+
+
+def test_iscrowd_and_ignore_annotations_become_ignore_regions(tmp_path):
+    def crowd(doc):
+        doc["annotations"].append({"id": 900, "image_id": 1, "category_id": 1, "bbox": [60, 2, 10, 8], "iscrowd": 1})
+        doc["annotations"].append({"id": 901, "image_id": 1, "category_id": 3, "bbox": [70, 2, 10, 8], "ignore": True})
+
+    js = write_coco(tmp_path, extra=crowd)
+    samples, rep = load_coco(js, tmp_path / "images", Q)
+    s = [x for x in samples if x.image_id == 1][0]
+    assert len(s.xyxy) == 2 and rep.annotations_ignore_regions == 2
+    np.testing.assert_allclose(s.ignore_xyxy, [[60, 2, 70, 10], [70, 2, 80, 10]])

@@ -173,3 +173,22 @@ def test_cross_check_with_pycocotools():
     # COCOeval's max recall at IoU 0.5 (100 dets per image) equals our final recall.
     curve, _ = pr_curve(preds, truths, 0.5)
     assert curve.recall[-1] == pytest.approx(ev.eval["recall"][0, 0, 0, 2], abs=1e-9)
+
+
+def test_ignore_regions_neither_reward_nor_penalise():
+    from pepperq.evaluate.detection import IGNORED
+
+    gt = np.array([[0, 0, 10, 10]], float)
+    ignore = np.array([[50, 50, 60, 60]], float)
+    dets = np.array([[0, 0, 10, 10], [50, 50, 60, 61], [0, 0, 10, 10], [80, 80, 90, 90]], float)
+    scores = np.array([0.9, 0.8, 0.7, 0.6])
+    m = match_frame(dets, scores, gt, 0.5, ignore)
+    # the duplicate of the matched gt is a false positive even if it also... it does not overlap the ignore region
+    assert m.tolist() == [0, IGNORED, -1, -1]
+    curve, _ = pr_curve([(dets, scores)], [gt], 0.5, [ignore])
+    np.testing.assert_allclose(curve.precision, [1, 1 / 2, 1 / 3])  # the ignored detection left the curve
+    np.testing.assert_allclose(curve.recall, [1, 1, 1])
+    t = FrameTruth(gt, [0], ignore_xyxy=ignore)
+    r = evaluate_detections([_det(dets, scores, [0, 0, 0, 0])], [t], Q, iou_thresholds=(0.5,))
+    assert r["num_gt"] == 1 and r["num_ignore_regions"] == 1
+    assert r["curves"]["0.5"]["num_detections"] == 3

@@ -51,9 +51,6 @@ def test_a_coco_file_with_every_problem_at_once_names_and_counts_each(tmp_path: 
     assert all(str(js) in m or "gone.png" in m for m in msgs)  # each names the file
 
 
-@pytest.mark.xfail(strict=True, reason="finding F7: two annotations with the same id are both used (a duplicated "
-                                       "export doubles a fruit); nothing is skipped or counted "
-                                       "(pepperq/detect/data.py load_coco)")
 def test_duplicate_annotation_ids_are_skipped_and_named(tmp_path: Path) -> None:
     from pepperq.detect.data import load_coco
 
