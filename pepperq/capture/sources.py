@@ -117,6 +117,14 @@ class FrameSource:
         else:
             yield from self._iter_video()
 
+    def _wrong_size(self, index: int, path: Path, image: np.ndarray) -> bool:
+        """Skip (and log) a frame whose size is not the manifest's."""
+        width, height = self.manifest.frame_size
+        if image.shape[:2] == (height, width):
+            return False
+        self.skips.add(index, path, f"wrong size: expected {width}x{height}, got {image.shape[1]}x{image.shape[0]}")
+        return True
+
     # -- image folders -------------------------------------------------------------------------------------------
     def _list_images(self) -> list[tuple[int, Path]]:
         pattern = self.manifest.source_path
@@ -158,7 +166,6 @@ class FrameSource:
         elif expected_n:
             self.skips.missing = list(range(expected_n))
             log.warning("%s: no frames found, manifest expects %d", self.folder, expected_n)
-        width, height = self.manifest.frame_size
         for idx, path in items:
             if idx < self.start:
                 continue
@@ -178,10 +185,7 @@ class FrameSource:
             if image is None:
                 self.skips.add(idx, path, "undecodable: OpenCV could not decode the image")
                 continue
-            if image.shape[:2] != (height, width):
-                self.skips.add(
-                    idx, path, f"wrong size: expected {width}x{height}, got {image.shape[1]}x{image.shape[0]}"
-                )
+            if self._wrong_size(idx, path, image):
                 continue
             self.frames_read += 1
             yield Frame(idx, image, str(path))
@@ -197,7 +201,6 @@ class FrameSource:
         try:
             if not cap.isOpened():
                 raise CaptureError(f"{path}: video cannot be opened (corrupt or unsupported codec)")
-            width, height = self.manifest.frame_size
             idx = -1
             while True:
                 ok, image = cap.read()
@@ -206,10 +209,7 @@ class FrameSource:
                 idx += 1
                 if idx < self.start:
                     continue
-                if image.shape[:2] != (height, width):
-                    self.skips.add(
-                        idx, path, f"wrong size: expected {width}x{height}, got {image.shape[1]}x{image.shape[0]}"
-                    )
+                if self._wrong_size(idx, path, image):
                     continue
                 self.frames_read += 1
                 yield Frame(idx, image, f"{path}#{idx}")
