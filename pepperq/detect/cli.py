@@ -17,8 +17,11 @@ _VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm"}
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a Parallel- or MultiClass-FRCNN on a COCO detection export")
-    p.add_argument("--coco", required=True, help="COCO detection json (CVAT, Roboflow, Label Studio export)")
-    p.add_argument("--images", required=True, help="folder the json's file_names are relative to")
+    p.add_argument("--coco", required=True, action="append",
+                   help="COCO detection json (CVAT, Roboflow, Label Studio export); repeat with --images to "
+                        "train on several exports at once")
+    p.add_argument("--images", required=True, action="append",
+                   help="folder the json's file_names are relative to (one per --coco, in the same order)")
     p.add_argument("--out", required=True, help="run directory (checkpoints, history, model.safetensors)")
     p.add_argument("--variant", choices=("parallel", "multiclass"), default="parallel")
     p.add_argument("--qualities", default="green,mixed,red", help="ordered quality class names, comma-separated")
@@ -50,6 +53,10 @@ def register(subparsers) -> None:
     p.add_argument("--patience", type=int, default=None,
                    help="early stopping: stop after N validations without a better val F1@0.4 (best.safetensors "
                         "keeps the best weights either way)")
+    p.add_argument("--quality-weights", default="none",
+                   help="Parallel only: class weights of the quality loss. 'none' (the paper's plain "
+                        "cross-entropy), 'auto' (inverse square root of each quality's box count, mean 1: "
+                        "helps a rare class such as mixed), or one number per quality, e.g. 1,2,1")
     p.add_argument("--name", default=None, help="model name stored in the weights")
     p.set_defaults(func=_train)
 
@@ -89,15 +96,39 @@ def _train(args: argparse.Namespace) -> int:
 
     from pepperq.config import DetectorConfig
     from pepperq.detect.data import load_coco, parse_category_map, split_samples
-    from pepperq.detect.train import TrainSettings, train_detector
+    from pepperq.detect.train import TrainSettings, parse_quality_weights, train_detector
 
     qualities = _qualities(args.qualities)
     cmap = parse_category_map(args.category_map)
-    samples, report = load_coco(args.coco, args.images, qualities, cmap)
-    print(f"import: {report.summary()}", file=sys.stderr)
+    if len(args.coco) != len(args.images):
+        print(f"error: {len(args.coco)} --coco file(s) but {len(args.images)} --images folder(s); give one "
+              "--images per --coco, in the same order", file=sys.stderr)
+        return 2
+    samples, reports = [], []
+    for coco, images in zip(args.coco, args.images):
+        got, report = load_coco(coco, images, qualities, cmap)
+        print(f"import {coco}: {report.summary()}", file=sys.stderr)
+        samples.extend(got)
+        reports.append(report)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "import_report.json").write_text(json.dumps(report.to_dict(), indent=2), encoding="utf-8")
+    report_doc = reports[0].to_dict() if len(reports) == 1 else {c: r.to_dict() for c, r in zip(args.coco, reports)}
+    (out / "import_report.json").write_text(json.dumps(report_doc, indent=2), encoding="utf-8")
+    boxes_per_quality = {q: sum(r.boxes_per_quality.get(q, 0) for r in reports) for q in qualities.names}
+    ignored: dict[str, int] = {}
+    for r in reports:
+        for k, v in r.ignored_categories.items():
+            ignored[k] = ignored.get(k, 0) + v
+    try:
+        quality_weights = parse_quality_weights(args.quality_weights, qualities.names, boxes_per_quality)
+    except ValueError as exc:
+        print(f"error: --quality-weights: {exc}", file=sys.stderr)
+        return 2
+    if quality_weights is not None:
+        if args.variant != "parallel":
+            print("error: --quality-weights applies to the parallel variant only", file=sys.stderr)
+            return 2
+        log.info("quality loss weights: %s", dict(zip(qualities.names, quality_weights)))
     train, val = split_samples(samples, args.val_fraction, args.seed)
     init_cfg = None
     if args.init is not None:
@@ -117,13 +148,14 @@ def _train(args: argparse.Namespace) -> int:
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, warmup_iters=args.warmup_iters, seed=args.seed,
         max_minutes=args.max_minutes, num_threads=args.threads, crop_px=args.crop or None,
         freeze_backbone_iters=args.freeze_backbone_iters, patience_vals=args.patience,
+        quality_weights=quality_weights,
     )
     info = {
         "name": args.name or f"{args.variant}_frcnn",
         "command": "pepperq " + " ".join(sys.argv[1:]) if sys.argv and "pepperq" in sys.argv[0] else None,
-        "data": {"coco": str(args.coco), "images": str(args.images), "train_images": len(train),
-                 "val_images": len(val), "boxes_per_quality": report.boxes_per_quality,
-                 "ignored_categories": report.ignored_categories},
+        "data": {"coco": [str(c) for c in args.coco], "images": [str(i) for i in args.images],
+                 "train_images": len(train), "val_images": len(val), "boxes_per_quality": boxes_per_quality,
+                 "ignored_categories": ignored},
     }
     bar = tqdm(unit="step", dynamic_ncols=True, mininterval=2.0)
 

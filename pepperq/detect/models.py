@@ -128,13 +128,16 @@ def _backbone(spec: BackboneSpec) -> BackboneWithFPN:
     )
 
 
-def quality_loss(quality_logits: Tensor, quality_targets: Tensor, labels: Tensor) -> Tensor:
+def quality_loss(
+    quality_logits: Tensor, quality_targets: Tensor, labels: Tensor, weight: Tensor | None = None
+) -> Tensor:
     """Cross-entropy on the quality layer over fruit regions only (paper: L_q "only if the region contains the crop").
 
     Args:
         quality_logits: (R, K) logits for the R sampled regions.
         quality_targets: (R,) int64 quality of each region's matched ground-truth box (ignored for background).
         labels: (R,) int64 region labels, 0 = background.
+        weight: optional (K,) class weights (a weighted mean, as in ``F.cross_entropy``).
 
     Returns:
         A scalar; ``quality_logits.sum() * 0`` (still connected to the graph) when no region is fruit.
@@ -142,19 +145,23 @@ def quality_loss(quality_logits: Tensor, quality_targets: Tensor, labels: Tensor
     positive = labels > 0
     if not bool(positive.any()):
         return quality_logits.sum() * 0.0
-    return F.cross_entropy(quality_logits[positive], quality_targets[positive])
+    if weight is not None:
+        weight = weight.to(quality_logits.device, quality_logits.dtype)
+    return F.cross_entropy(quality_logits[positive], quality_targets[positive], weight=weight)
 
 
 class QualityRoIHeads(RoIHeads):
     """torchvision's RoIHeads plus a parallel quality layer on the box-head features.
 
     Targets carry ``quality`` (int64 per box, index into the quality classes). Results carry
-    ``quality_probs`` (D, K), row-aligned with ``boxes``.
+    ``quality_probs`` (D, K), row-aligned with ``boxes``. ``quality_weight`` (a (K,) tensor or ``None``)
+    weights the quality loss per class; it is a training setting, not saved with the weights.
     """
 
     def __init__(self, *args: Any, quality_predictor: nn.Module, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.quality_predictor = quality_predictor
+        self.quality_weight: Tensor | None = None
 
     def forward(self, features, proposals, image_shapes, targets=None):  # noqa: D401 - torchvision signature
         if self.training:
@@ -175,7 +182,7 @@ class QualityRoIHeads(RoIHeads):
                     # A fruitless image: matched_idxs are all 0 (torchvision pads empty gt the same way).
                     q = torch.zeros((1,), dtype=torch.int64, device=idx.device)
                 q_targets.append(q[idx])
-            loss_q = quality_loss(quality_logits, torch.cat(q_targets), torch.cat(labels))
+            loss_q = quality_loss(quality_logits, torch.cat(q_targets), torch.cat(labels), self.quality_weight)
             losses = {"loss_classifier": loss_classifier, "loss_box_reg": loss_box_reg, "loss_quality": loss_q}
             return [], losses
 

@@ -33,7 +33,7 @@ from pepperq.evaluate.detection import FrameTruth, evaluate_detections
 from pepperq.types import QualityClasses
 
 __all__ = ["PARAMETER_GROUPS", "TrainSettings", "TrainResult", "init_from_model", "train_detector", "evaluate_model",
-           "predict_samples"]
+           "predict_samples", "parse_quality_weights"]
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +63,8 @@ class TrainSettings:
         patience_vals: early stopping: stop when this many validations in a row did not improve the
             best validation F1 @ IoU 0.4 (``None`` = never; counted from the start of this session).
             ``best.safetensors`` keeps the best weights either way.
+        quality_weights: Parallel-FRCNN: per-quality class weights of the quality cross-entropy (one per
+            quality, in order; ``None`` = unweighted, the paper's loss). See :func:`parse_quality_weights`.
     """
 
     epochs: int = 12
@@ -81,12 +83,51 @@ class TrainSettings:
     crop_px: int | None = None
     freeze_backbone_iters: int = 0
     patience_vals: int | None = None
+    quality_weights: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.quality_weights is not None:
+            w = tuple(float(v) for v in self.quality_weights)
+            if not w or any(not math.isfinite(v) or v <= 0 for v in w):
+                raise ValueError(f"quality_weights must be positive finite numbers, got {self.quality_weights}")
+            object.__setattr__(self, "quality_weights", w)
+
+
+def parse_quality_weights(
+    text: str, qualities: Sequence[str], boxes_per_quality: Mapping[str, int]
+) -> tuple[float, ...] | None:
+    """The ``--quality-weights`` option: ``none``, ``auto`` or one number per quality.
+
+    ``auto`` weights each quality by the inverse square root of its training box count, scaled to
+    mean 1 (a class 4x rarer gets twice the weight; milder than inverse frequency, which over-corrects
+    and costs the common classes accuracy). A quality with no boxes gets the largest weight.
+
+    Raises:
+        ValueError: not ``none``/``auto``, wrong count, or a non-positive number.
+    """
+    text = text.strip().lower()
+    if text in ("", "none"):
+        return None
+    if text == "auto":
+        counts = np.array([float(boxes_per_quality.get(q, 0)) for q in qualities])
+        if not (counts > 0).any():
+            raise ValueError("'auto' needs training boxes, found none")
+        counts[counts == 0] = counts[counts > 0].min()
+        w = 1.0 / np.sqrt(counts)
+        return tuple(float(v) for v in w / w.mean())
+    try:
+        w = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"expected 'none', 'auto' or {len(qualities)} comma-separated numbers, got {text!r}") from None
+    if len(w) != len(qualities):
+        raise ValueError(f"got {len(w)} weights for {len(qualities)} qualities {list(qualities)}")
+    if any(not math.isfinite(v) or v <= 0 for v in w):
+        raise ValueError(f"weights must be positive numbers, got {text!r}")
+    return w
 
 
 @dataclass
@@ -270,6 +311,13 @@ def train_detector(
     _seed_everything(settings.seed)
 
     model = build_model(config)
+    if settings.quality_weights is not None:
+        if config.variant != "parallel":
+            raise ValueError("quality_weights apply to the parallel variant only")
+        if len(settings.quality_weights) != len(config.qualities):
+            raise ValueError(f"quality_weights has {len(settings.quality_weights)} values for "
+                             f"{len(config.qualities)} qualities {list(config.qualities)}")
+        model.roi_heads.quality_weight = torch.tensor(settings.quality_weights, dtype=torch.float32)
     params = [p for p in model.parameters() if p.requires_grad]
     decay = [p for p in params if p.ndim > 1]
     no_decay = [p for p in params if p.ndim <= 1]

@@ -54,7 +54,7 @@ from typing import Sequence
 import numpy as np
 
 from pepperq.config import TrackerConfig
-from pepperq.track.boxes import centres_x, intersection_matrix
+from pepperq.track.kernel import associate
 from pepperq.track.motion import ImageShiftEstimator
 from pepperq.types import Detections, QualityClasses
 
@@ -66,6 +66,7 @@ __all__ = [
     "fuse_quality",
     "greedy_match",
     "greedy_match_fast",
+    "filter_tracks",
     "mark_centre_line_crossings",
     "track_velocities_x",
 ]
@@ -114,6 +115,14 @@ class Track:
                 raise ValueError(f"track {self.track_id}: {name} must be {shape}, got {getattr(self, name).shape}")
         if self.quality_probs.ndim != 2 or self.quality_probs.shape[0] != f:
             raise ValueError(f"track {self.track_id}: quality_probs must be ({f}, K), got {self.quality_probs.shape}")
+
+    @classmethod
+    def _trusted(cls, **fields) -> "Track":
+        """Build without the shape checks, for arrays the tracker made itself (finish() builds
+        hundreds of tracks per run; the checked constructor was a fifth of its time)."""
+        track = object.__new__(cls)
+        track.__dict__.update(fields)
+        return track
 
     @property
     def num_detections(self) -> int:
@@ -391,20 +400,12 @@ class PaperTracker:
         self._frame += 1
         xyxy = dets.xyxy
         n = xyxy.shape[0]
-        out = np.full(n, -1, np.int64)
-        scores = dets.scores
-        if n and scores.min() >= cfg.min_score:
-            cand = np.arange(n)
-            boxes = xyxy
-        else:
-            cand = np.flatnonzero(scores >= cfg.min_score)
-            boxes = xyxy[cand]
-        wh = boxes[:, 2:] - boxes[:, :2]
-        areas = wh[:, 0] * wh[:, 1]
-
         if frame == 0:
-            new_ids = self._add_tracks(frame, boxes, areas)
-            out[cand] = new_ids
+            out = np.full(n, -1, np.int64)
+            cand = np.flatnonzero(dets.scores >= cfg.min_score)
+            boxes = xyxy[cand]
+            wh = boxes[:, 2:] - boxes[:, :2]
+            out[cand] = self._add_tracks(frame, boxes, wh[:, 0] * wh[:, 1])
             self._log.append((frame, self._act_ids, self._act_boxes.copy(), cand, dets))
             if cfg.motion_compensation and image is not None:
                 self._shift_estimator.update(image)
@@ -419,58 +420,29 @@ class PaperTracker:
             if gone.any():
                 self._keep(~gone)
 
-        # Detections in the stop zone are removed from consideration.
-        u = self._travel(boxes)
-        keep = u < self._stop_u
-        if not keep.all():
-            cand, boxes, areas, u = cand[keep], boxes[keep], areas[keep], u[keep]
-
-        # Stage 1: greedy IoU association.
-        tracks = self._act_boxes
-        m = tracks.shape[0]
-        if m and cand.size:
-            inter = intersection_matrix(tracks, boxes)
-            iou = inter / (self._act_area[:, None] + areas[None, :] - inter + 1e-9)
-            rows, cols = greedy_match_fast(iou, cfg.min_match_iou)
-        else:
-            rows = cols = np.zeros(0, np.int64)
-        det_row = np.full(m, -1, np.int64)
-        if rows.size:
-            if cfg.motion_compensation:
-                self._measure_velocity(frame, rows, boxes[cols])
-            tracks[rows] = boxes[cols]
-            self._act_area[rows] = areas[cols]
-            det_row[rows] = cand[cols]
-            out[cand[cols]] = self._act_ids[rows]
-        self._act_unseen += 1
-        self._act_unseen[rows] = 0
-
-        # Stage 2: the left-over detections outside Z_start start tracks unless an active track
-        # (at its updated box) explains them: IoU > gamma_merge or S_bndry > gamma_bndry.
-        left = u > self._start_u
-        left[cols] = False
-        if left.any():
-            rest, rest_boxes, rest_areas = cand[left], boxes[left], areas[left]
-            if m:
-                inter = intersection_matrix(tracks, rest_boxes)
-                iou = inter / (self._act_area[:, None] + rest_areas[None, :] - inter + 1e-9)
-                explained = (iou > cfg.merge_iou) | (inter > cfg.boundary_containment * rest_areas[None, :])
-                born = ~explained.any(axis=0)
-                rest, rest_boxes, rest_areas = rest[born], rest_boxes[born], rest_areas[born]
-        else:
-            rest = cand[:0]
+        # Score and stop-zone filtering, stage 1 (greedy IoU association) and stage 2 (new-track
+        # suppression by gamma_merge and gamma_bndry against every active track at its updated
+        # box), compiled: see track/kernel.py.
+        track_row, det_row, born = associate(
+            self._act_boxes, self._act_area, self._act_unseen, xyxy, dets.scores, cfg.min_score,
+            self._sign, self._start_u, self._stop_u, cfg.min_match_iou, cfg.merge_iou, cfg.boundary_containment)
+        matched = track_row >= 0
+        out = np.where(matched, self._act_ids[track_row], -1) if self._act_ids.size else track_row
+        if cfg.motion_compensation and matched.any():
+            self._measure_velocity(frame, track_row[matched], xyxy[matched])
         # Death after max_unseen_frames consecutive misses.
         dead = self._act_unseen >= cfg.max_unseen_frames
         if dead.any():
             keep = ~dead
-            det_row_kept = det_row[keep]
+            det_row = det_row[keep]
             self._keep(keep)
-        else:
-            det_row_kept = det_row
-        if rest.size:
-            out[rest] = self._add_tracks(frame, rest_boxes, rest_areas)
-            det_row_kept = np.concatenate([det_row_kept, rest])
-        self._log.append((frame, self._act_ids, self._act_boxes.copy(), det_row_kept, dets))
+        if born.any():
+            rest = np.flatnonzero(born)
+            boxes = xyxy[rest]
+            wh = boxes[:, 2:] - boxes[:, :2]
+            out[rest] = self._add_tracks(frame, boxes, wh[:, 0] * wh[:, 1])
+            det_row = np.concatenate([det_row, rest])
+        self._log.append((frame, self._act_ids, self._act_boxes.copy(), det_row, dets))
         return out
 
     # ------------------------------------------------------------------ finish
@@ -494,7 +466,7 @@ class PaperTracker:
             boxes = np.concatenate([e[2] for e in self._log]).reshape(-1, 4)
             # Detection rows -> rows of all frames' detections stacked.
             sizes = np.array([len(e[4]) for e in self._log], np.int64)
-            offset = np.repeat(np.cumsum(sizes) - sizes, [e[1].size for e in self._log])
+            offset = np.repeat(np.cumsum(sizes) - sizes, np.array([e[1].size for e in self._log], np.int64))
             local = np.concatenate([e[3] for e in self._log])
             detected = local >= 0
             flat = np.where(detected, offset + local, 0)
@@ -508,18 +480,22 @@ class PaperTracker:
             scores = np.zeros(0, np.float32)
             probs = np.zeros((0, k), np.float32)
             detected = np.zeros(0, bool)
-        tracks = tracks_from_log(frame, ids, boxes, scores, probs, detected, fusion=self.cfg.quality_fusion)
         self._log = []
-        if self.cfg.relink_max_gap_frames > 0:
+        cfg = self.cfg
+        line_x = self.frame_size[0] * cfg.count_line_frac if cfg.count_rule == "centre_line" else None
+        if cfg.relink_max_gap_frames > 0:
             from pepperq.track.relink import relink_tracks
 
-            tracks = relink_tracks(tracks, self.cfg, direction=self.direction)
-        if self.cfg.min_track_detections > 1:
-            tracks = [t for t in tracks if t.num_detections >= self.cfg.min_track_detections]
-        if self.cfg.min_track_mean_score > 0:
-            tracks = [t for t in tracks if t.mean_score >= self.cfg.min_track_mean_score]
-        if self.cfg.count_rule == "centre_line":
-            tracks = mark_centre_line_crossings(tracks, self._frame, self.frame_size[0] * self.cfg.count_line_frac)
+            tracks = tracks_from_log(frame, ids, boxes, scores, probs, detected, fusion=cfg.quality_fusion)
+            tracks = relink_tracks(tracks, cfg, direction=self.direction)
+            tracks = filter_tracks(tracks, cfg.min_track_detections, cfg.min_track_mean_score)
+            if line_x is not None:
+                tracks = mark_centre_line_crossings(tracks, self._frame, line_x)
+        else:
+            tracks = tracks_from_log(frame, ids, boxes, scores, probs, detected, fusion=cfg.quality_fusion,
+                                     min_detections=cfg.min_track_detections,
+                                     min_mean_score=cfg.min_track_mean_score, count_line_x=line_x,
+                                     num_frames=self._frame)
         self._keep(np.zeros(self._act_ids.size, bool))
         self._finished = tracks
         log.debug("tracker finished after %d frames: %d tracks", self._frame, len(tracks))
@@ -531,6 +507,11 @@ def centres_2d(xyxy: np.ndarray) -> np.ndarray:
     return 0.5 * (xyxy[:, :2] + xyxy[:, 2:])
 
 
+def filter_tracks(tracks: Sequence[Track], min_detections: int = 1, min_mean_score: float = 0.0) -> list[Track]:
+    """Tracks matched in at least ``min_detections`` frames with a mean score of at least ``min_mean_score``."""
+    return [t for t in tracks if t.num_detections >= min_detections and (min_mean_score <= 0 or t.mean_score >= min_mean_score)]
+
+
 def tracks_from_log(
     frame: np.ndarray,
     track_id: np.ndarray,
@@ -539,6 +520,10 @@ def tracks_from_log(
     probs: np.ndarray,
     detected: np.ndarray,
     fusion: str = "majority",
+    min_detections: int = 1,
+    min_mean_score: float = 0.0,
+    count_line_x: float | None = None,
+    num_frames: int = 0,
 ) -> list[Track]:
     """Group per-(frame, track) rows into :class:`Track` objects.
 
@@ -555,6 +540,10 @@ def tracks_from_log(
         probs: (R, K) float32.
         detected: (R,) bool.
         fusion: quality fusion method (see :func:`fuse_quality`).
+        min_detections, min_mean_score: keep only tracks that pass :func:`filter_tracks`.
+        count_line_x: when given, set ``counted`` by :func:`mark_centre_line_crossings` with
+            ``num_frames`` (over the kept tracks).
+        num_frames: frames of the run (for ``count_line_x``).
 
     Returns:
         list[Track] sorted by track_id.
@@ -565,58 +554,84 @@ def tracks_from_log(
     frame, track_id, xyxy = frame[order], track_id[order], xyxy[order]
     scores, probs, detected = scores[order], probs[order], np.asarray(detected, bool)[order]
     probs = np.where(detected[:, None], probs, 0.0).astype(np.float32)
+    n = track_id.size
     starts = np.flatnonzero(np.r_[True, track_id[1:] != track_id[:-1]])
-    ends = np.r_[starts[1:], track_id.size]
+    ends = np.r_[starts[1:], n]
     # Trim leading / trailing undetected rows of every track (vectorised over tracks).
-    idx = np.arange(track_id.size)
-    seg = np.repeat(np.arange(starts.size), ends - starts)
-    hit_idx = np.where(detected, idx, -1)
-    last_hit = np.maximum.reduceat(hit_idx, starts)
-    first_hit = -np.maximum.reduceat(np.where(detected, -idx, -(track_id.size + 1)), starts)
+    idx = np.arange(n)
+    last_hit = np.maximum.reduceat(np.where(detected, idx, -1), starts)
+    first_hit = -np.maximum.reduceat(np.where(detected, -idx, -(n + 1)), starts)
     ok = last_hit >= 0
     starts, ends, first_hit, last_hit = starts[ok], ends[ok], first_hit[ok], last_hit[ok] + 1
     if starts.size == 0:
         return []
-    if np.any((np.diff(track_id) == 0) & (np.diff(frame) == 0)):  # sorted: duplicates are adjacent
+    same_track = track_id[1:] == track_id[:-1]
+    if np.any(same_track & (frame[1:] == frame[:-1])):  # sorted: duplicates are adjacent
         raise ValueError("a track has two rows for one frame")
-    contiguous = bool(np.all((np.diff(frame) == 1) | (np.diff(seg) != 0)))
+    contiguous = bool(np.all((frame[1:] - frame[:-1] == 1) | ~same_track))
+    if not contiguous:
+        tracks = _tracks_with_gaps(frame, track_id, xyxy, scores, probs, detected, first_hit, last_hit, fusion)
+        tracks = filter_tracks(tracks, min_detections, min_mean_score)
+        if count_line_x is not None:
+            tracks = mark_centre_line_crossings(tracks, num_frames, count_line_x)
+        return tracks
+    # Fuse every track's quality at once: votes per (track, class) and summed probabilities.
     k = probs.shape[1]
-    if contiguous:
-        # Fuse every track's quality at once: votes per (track, class) and summed probabilities.
-        keep_rows = np.zeros(track_id.size + 1, np.int64)
-        np.add.at(keep_rows, first_hit, 1)
-        np.add.at(keep_rows, last_hit, -1)
-        inside = np.cumsum(keep_rows)[:-1] > 0
-        rows = np.flatnonzero(inside)
-        seg_of = np.repeat(np.arange(first_hit.size), last_hit - first_hit)
-        det_rows = detected[rows]
-        am = probs[rows].argmax(axis=1)
-        votes = np.zeros((first_hit.size, k), np.int64)
-        np.add.at(votes, (seg_of[det_rows], am[det_rows]), 1)
-        summed = np.zeros((first_hit.size, k), np.float64)
-        np.add.at(summed, seg_of, probs[rows])
-        if fusion == "majority":
-            n_det = votes.sum(axis=1, keepdims=True).astype(np.float64)
-            quality = np.argmax(votes + summed / (n_det + 1.0), axis=1)
-        elif fusion == "mean_probs":
-            quality = np.argmax(summed, axis=1)
-        else:
-            raise ValueError(f"quality fusion must be 'majority' or 'mean_probs', got {fusion!r}")
-        return [
-            Track(
-                track_id=int(track_id[s]),
-                first_frame=int(frame[s]),
-                last_frame=int(frame[e - 1]),
-                frames=frame[s:e],
-                xyxy=np.ascontiguousarray(xyxy[s:e], np.float32),
-                detected=detected[s:e],
-                scores=np.ascontiguousarray(scores[s:e], np.float32),
-                quality_probs=probs[s:e],
-                quality=int(quality[i]),
-                quality_votes=votes[i],
-            )
-            for i, (s, e) in enumerate(zip(first_hit.tolist(), last_hit.tolist()))
-        ]
+    lengths = last_hit - first_hit
+    inside = np.cumsum(np.bincount(first_hit, minlength=n + 1) - np.bincount(last_hit, minlength=n + 1))[:-1] > 0
+    rows = np.flatnonzero(inside)
+    seg_start = np.cumsum(lengths) - lengths  # each track's first position in `rows`
+    num = first_hit.size
+    seg_of = np.repeat(np.arange(num), lengths)
+    det_rows = detected[rows]
+    votes = np.bincount(seg_of[det_rows] * k + probs[rows[det_rows]].argmax(axis=1),
+                        minlength=num * k).reshape(num, k).astype(np.int64)
+    summed = np.add.reduceat(probs[rows].astype(np.float64), seg_start, axis=0)
+    n_det = votes.sum(axis=1)
+    if fusion == "majority":
+        quality = np.argmax(votes + summed / (n_det[:, None] + 1.0), axis=1)
+    elif fusion == "mean_probs":
+        quality = np.argmax(summed, axis=1)
+    else:
+        raise ValueError(f"quality fusion must be 'majority' or 'mean_probs', got {fusion!r}")
+    keep = n_det >= min_detections
+    if min_mean_score > 0:
+        score_sum = np.add.reduceat(scores[rows].astype(np.float64), seg_start)
+        keep &= score_sum / n_det >= min_mean_score
+    counted = np.ones(num, bool)
+    if count_line_x is not None and keep.any():
+        # The kept tracks' detected rows, grouped by track, for the centre-line rule.
+        det_pos = rows[det_rows]
+        det_seg = seg_of[det_rows]
+        sel = keep[det_seg]
+        det_pos, det_seg = det_pos[sel], det_seg[sel]
+        kept_n = n_det[keep]
+        d_ends = np.cumsum(kept_n)
+        cx = 0.5 * (xyxy[det_pos, 0] + xyxy[det_pos, 2]).astype(np.float64)
+        counted[keep] = _crosses_line(frame[det_pos], cx, d_ends - kept_n, d_ends, num_frames, count_line_x)
+    first_l, last_l, quality_l, counted_l = first_hit.tolist(), last_hit.tolist(), quality.tolist(), counted.tolist()
+    xyxy = np.ascontiguousarray(xyxy, np.float32)
+    scores = np.ascontiguousarray(scores, np.float32)
+    return [
+        Track._trusted(
+            track_id=int(track_id[first_l[i]]),
+            first_frame=int(frame[first_l[i]]),
+            last_frame=int(frame[last_l[i] - 1]),
+            frames=frame[first_l[i]:last_l[i]],
+            xyxy=xyxy[first_l[i]:last_l[i]],
+            detected=detected[first_l[i]:last_l[i]],
+            scores=scores[first_l[i]:last_l[i]],
+            quality_probs=probs[first_l[i]:last_l[i]],
+            quality=quality_l[i],
+            quality_votes=votes[i],
+            counted=counted_l[i],
+        )
+        for i in np.flatnonzero(keep).tolist()
+    ]
+
+
+def _tracks_with_gaps(frame, track_id, xyxy, scores, probs, detected, first_hit, last_hit, fusion) -> list[Track]:
+    """:func:`tracks_from_log` for rows with missing frames inside a track (filled, track by track)."""
     tracks: list[Track] = []
     for s, e in zip(first_hit.tolist(), last_hit.tolist()):
         f = frame[s:e]
@@ -662,18 +677,39 @@ def _detected_centres(tracks: Sequence[Track]) -> tuple[np.ndarray, np.ndarray, 
     return np.concatenate(frames), 0.5 * (boxes[:, 0] + boxes[:, 2]).astype(np.float64), starts, ends
 
 
+def _velocities_x(frames: np.ndarray, cx: np.ndarray, starts: np.ndarray, ends: np.ndarray,
+                  min_detections: int = 3) -> np.ndarray:
+    """:func:`track_velocities_x` on detected rows grouped by track (segments ``starts:ends``)."""
+    span = (frames[ends - 1] - frames[starts]).astype(np.float64)
+    ok = ((ends - starts) >= min_detections) & (span > 0)
+    v = np.divide(cx[ends - 1] - cx[starts], span, out=np.zeros(starts.size), where=ok)
+    v[~ok] = np.median(v[ok]) if ok.any() else 0.0
+    return v
+
+
+def _crosses_line(frames: np.ndarray, cx: np.ndarray, starts: np.ndarray, ends: np.ndarray, num_frames: int,
+                  line_x: float) -> np.ndarray:
+    """:func:`mark_centre_line_crossings` on detected rows grouped by track: (T,) bool counted."""
+    vel = _velocities_x(frames, cx, starts, ends)
+    seg = np.repeat(np.arange(starts.size), ends - starts)
+    dist = np.abs(cx - line_x)
+    order = np.lexsort((dist, seg))  # by track, nearest detection first
+    nearest = order[starts]
+    moving = np.abs(vel) >= 1e-6
+    crossing = frames[nearest] + np.divide(line_x - cx[nearest], vel, out=np.zeros_like(vel), where=moving)
+    # The centre is at the line at `crossing`; it crossed during the run if that lies in
+    # [0, num_frames - 1] (+/- half a frame for sampling). Static tracks: do their centres span it?
+    spans = (np.minimum.reduceat(cx, starts) <= line_x) & (np.maximum.reduceat(cx, starts) >= line_x)
+    return np.where(moving, (crossing >= -0.5) & (crossing < num_frames - 0.5), spans)
+
+
 def track_velocities_x(tracks: Sequence[Track], min_detections: int = 3) -> np.ndarray:
     """(T,) px/frame horizontal centre velocity per track: its own (first to last detection) when it
     has ``min_detections`` detections, else the median of those that have (the scene moves as one),
     else 0."""
     if not tracks:
         return np.zeros(0)
-    frames, cx, starts, ends = _detected_centres(tracks)
-    span = (frames[ends - 1] - frames[starts]).astype(np.float64)
-    ok = ((ends - starts) >= min_detections) & (span > 0)
-    v = np.divide(cx[ends - 1] - cx[starts], span, out=np.zeros(len(tracks)), where=ok)
-    v[~ok] = np.median(v[ok]) if ok.any() else 0.0
-    return v
+    return _velocities_x(*_detected_centres(tracks), min_detections=min_detections)
 
 
 def mark_centre_line_crossings(tracks: Sequence[Track], num_frames: int, line_x: float) -> list[Track]:
@@ -695,18 +731,7 @@ def mark_centre_line_crossings(tracks: Sequence[Track], num_frames: int, line_x:
     """
     if not tracks:
         return []
-    vel = track_velocities_x(tracks)
-    frames, cx, starts, ends = _detected_centres(tracks)
-    seg = np.repeat(np.arange(len(tracks)), ends - starts)
-    dist = np.abs(cx - line_x)
-    order = np.lexsort((dist, seg))  # by track, nearest detection first
-    nearest = order[starts]
-    moving = np.abs(vel) >= 1e-6
-    crossing = frames[nearest] + np.divide(line_x - cx[nearest], vel, out=np.zeros_like(vel), where=moving)
-    # The centre is at the line at `crossing`; it crossed during the run if that lies in
-    # [0, num_frames - 1] (+/- half a frame for sampling). Static tracks: do their centres span it?
-    spans = (np.minimum.reduceat(cx, starts) <= line_x) & (np.maximum.reduceat(cx, starts) >= line_x)
-    counted = np.where(moving, (crossing >= -0.5) & (crossing < num_frames - 0.5), spans)
+    counted = _crosses_line(*_detected_centres(tracks), num_frames, line_x)
     return [t if bool(c) == t.counted else dataclasses.replace(t, counted=bool(c)) for t, c in zip(tracks, counted)]
 
 

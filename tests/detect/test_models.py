@@ -28,6 +28,17 @@ def test_quality_loss_masks_background_regions():
     assert torch.all(logits.grad[1:] == 0) and torch.any(logits.grad[0] != 0)
 
 
+def test_quality_weights_scale_each_class_and_still_mask_background():
+    logits = torch.tensor([[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 3.0], [9.0, 0.0, 0.0]], requires_grad=True)
+    targets = torch.tensor([1, 1, 0, 2])
+    labels = torch.tensor([1, 1, 1, 0])  # the last region is background: its target must not count
+    w = torch.tensor([1.0, 3.0, 1.0])
+    per_region = torch.nn.functional.cross_entropy(logits[:3], targets[:3], reduction="none")
+    expected = (per_region * w[targets[:3]]).sum() / w[targets[:3]].sum()
+    assert torch.isclose(quality_loss(logits, targets, labels, w), expected)
+    assert not torch.isclose(quality_loss(logits, targets, labels), expected)  # the weights changed something
+
+
 def test_quality_loss_is_zero_and_connected_without_fruit():
     logits = torch.randn(4, 3, requires_grad=True)
     loss = quality_loss(logits, torch.zeros(4, dtype=torch.int64), torch.zeros(4, dtype=torch.int64))

@@ -51,6 +51,37 @@ def test_train_resume_evaluate_detect(tmp_path, capsys):
         assert len(a["quality_probs"]) == 3 and a["quality"] in ("green", "mixed", "red")
 
 
+def test_two_exports_train_together_with_auto_quality_weights(tmp_path, capsys):
+    a = write_coco(tmp_path / "a", n_images=3)
+    b = write_coco(tmp_path / "b", n_images=2)
+    run = tmp_path / "run"
+    assert main(["train", "--coco", str(a), "--images", str(tmp_path / "a" / "images"), "--coco", str(b),
+                 "--images", str(tmp_path / "b" / "images"), "--out", str(run), "--epochs", "1",
+                 "--val-fraction", "0", "--quality-weights", "auto", *TINY_ARGS]) == 0
+    _, info = read_metadata(run / "model.safetensors")
+    assert info["data"]["train_images"] == 5
+    per_file = json.loads((run / "import_report.json").read_text())
+    assert set(per_file) == {str(a), str(b)}
+    weights = info["train_settings"]["quality_weights"]
+    counts = [info["data"]["boxes_per_quality"][q] for q in ("green", "mixed", "red")]
+    assert len(weights) == 3 and abs(sum(weights) / 3 - 1) < 1e-6
+    assert np.argmax(weights) == np.argmin(counts)  # the rarest quality weighs most
+
+
+def test_mismatched_coco_and_images_and_bad_weights_are_refused(tmp_path, capsys):
+    a = write_coco(tmp_path / "a", n_images=2)
+    base = ["train", "--coco", str(a), "--images", str(tmp_path / "a" / "images"), "--out", str(tmp_path / "run"),
+            *TINY_ARGS]
+    assert main(base + ["--coco", str(a)]) == 2
+    assert "2 --coco file(s) but 1 --images" in capsys.readouterr().err
+    assert main(base + ["--quality-weights", "1,2"]) == 2
+    assert "2 weights for 3 qualities" in capsys.readouterr().err
+    assert main(base + ["--quality-weights", "1,0,1"]) == 2
+    assert "positive" in capsys.readouterr().err
+    assert main(base + ["--quality-weights", "auto", "--variant", "multiclass"]) == 2
+    assert "parallel variant only" in capsys.readouterr().err
+
+
 def test_resume_without_a_run_is_refused(tmp_path, capsys):
     js = write_coco(tmp_path / "data", n_images=2)
     rc = main(["train", "--coco", str(js), "--images", str(tmp_path / "data" / "images"), "--out",
