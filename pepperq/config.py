@@ -82,6 +82,11 @@ class TrackerConfig:
     relink_max_distance: float = 1.0
     #: Re-linking: the two boxes' areas may differ by at most this factor.
     relink_max_area_ratio: float = 2.0
+    #: Offline forward-backward pass (beyond the paper): also track the run's detections in reverse
+    #: (frames backwards, zones swapped) and merge every forward and backward track that share at
+    #: least this many detections (a fruit the forward pass split in two is usually one backward
+    #: track, and the other way round); 0 disables it (paper).
+    backward_min_shared: int = 0
 
     def __post_init__(self) -> None:
         src = "TrackerConfig"
@@ -95,6 +100,7 @@ class TrackerConfig:
         _check_range(src, "relink_max_gap_frames", self.relink_max_gap_frames, 0, 10000)
         _check_range(src, "relink_max_distance", self.relink_max_distance, 0.0, 100.0)
         _check_range(src, "relink_max_area_ratio", self.relink_max_area_ratio, 1.0, 100.0)
+        _check_range(src, "backward_min_shared", self.backward_min_shared, 0, 10000)
         _check_range(src, "count_line_frac", self.count_line_frac, 0.0, 1.0)
         if self.count_rule not in ("centre_line", "all_tracks"):
             raise ConfigError(f"{src}: count_rule must be 'centre_line' or 'all_tracks', got {self.count_rule!r}")

@@ -61,7 +61,8 @@ class TrainSettings:
         freeze_backbone_iters: fine-tuning: keep the backbone (not the FPN) fixed for the first this
             many steps, so the fresh layers settle before their gradients reach it (0 = never).
         patience_vals: early stopping: stop when this many validations in a row did not improve the
-            best validation F1 @ IoU 0.4 (``None`` = never; counted from the start of this session).
+            best validation F1 @ IoU 0.4 (``None`` = never; the count is saved with the checkpoint, so
+            it carries across ``--resume``).
             ``best.safetensors`` keeps the best weights either way.
         quality_weights: Parallel-FRCNN: per-quality class weights of the quality cross-entropy (one per
             quality, in order; ``None`` = unweighted, the paper's loss). See :func:`parse_quality_weights`.
@@ -331,6 +332,7 @@ def train_detector(
     steps_per_epoch = math.ceil(len(dataset) / settings.batch_size)
     total_steps = steps_per_epoch * settings.epochs
     step, start_epoch, start_batch = 0, 0, 0
+    stale_vals = 0  # validations since the best one (early stopping); saved in state.pt
     elapsed_before = 0.0  # wall time of earlier sessions of a resumed run, s
     best_f1: float | None = None
     history: list[dict] = []
@@ -353,6 +355,7 @@ def train_detector(
         elapsed_before = float(st["elapsed_s"])
         step, start_epoch, start_batch = int(st["step"]), int(st["epoch"]), int(st["batch_in_epoch"])
         best_f1 = None if float(st["best_f1"]) < 0 else float(st["best_f1"])
+        stale_vals = int(st.get("stale_vals", 0))  # runs saved before this key start again at 0
         torch.set_rng_state(st["torch_rng"])
         log.info("resumed %s at epoch %d batch %d (step %d)", run_dir, start_epoch, start_batch, step)
     elif init is not None:
@@ -365,7 +368,10 @@ def train_detector(
         hist_fh.write(json.dumps(entry) + "\n")
         hist_fh.flush()
 
+    last_position = [start_epoch, start_batch]
+
     def _checkpoint(epoch: int, batch_in_epoch: int) -> None:
+        last_position[:] = [epoch, batch_in_epoch]
         save_weights(last_path, model.state_dict(), config, meta)
         tmp = state_path.with_suffix(".tmp")
         torch.save(
@@ -376,13 +382,13 @@ def train_detector(
                 "epoch": epoch,
                 "batch_in_epoch": batch_in_epoch,
                 "best_f1": -1.0 if best_f1 is None else best_f1,
+                "stale_vals": stale_vals,
                 "torch_rng": torch.get_rng_state(),
             },
             tmp,
         )
         tmp.replace(state_path)
 
-    stale_vals = 0  # validations since the best one (early stopping)
 
     def _validate(epoch: int) -> None:
         nonlocal best_f1, stale_vals
@@ -453,9 +459,11 @@ def train_detector(
                 break
         if stopped:
             break
-        _checkpoint(epoch + 1, 0)
-        if (epoch + 1) % settings.val_every_epochs == 0 and epoch + 1 < settings.epochs:
+        validate = (epoch + 1) % settings.val_every_epochs == 0 and epoch + 1 < settings.epochs
+        if validate:
             _validate(epoch + 1)
+        _checkpoint(epoch + 1, 0)  # after validation: best F1 and the patience count are saved with it
+        if validate:
             if settings.patience_vals and stale_vals >= settings.patience_vals:
                 log.info("early stop after epoch %d: %d validations without a better F1@0.4 than %.3f",
                          epoch + 1, stale_vals, best_f1)
@@ -463,6 +471,7 @@ def train_detector(
                 break
     if not early_stopped:
         _validate(epoch + (0 if stopped else 1))
+        _checkpoint(*last_position)  # the same position, with this validation's best F1 and patience count
     _set_transform_size(model, None, config)
     final = save_weights(run_dir / "model.safetensors", model.state_dict(), config, {**meta, "step": step}, half=True)
     hist_fh.close()

@@ -138,6 +138,7 @@ _GRIDS = {
         "stop_zone_frac": (0.1, 0.15),
         "relink_max_gap_frames": (0, 60),
         "relink_max_distance": (0.5, 1.0, 1.5),
+        "backward_min_shared": (0, 3),
     },
     # For a noisy detector: also the track-confirmation length that discards short spurious tracks.
     "noisy": {
@@ -150,6 +151,7 @@ _GRIDS = {
         "relink_max_distance": (1.0,),
         "min_track_detections": (1, 3, 6),
         "min_track_mean_score": (0.0, 0.7),
+        "backward_min_shared": (0, 3),
     },
     # For a real detector's detections (--detections model): its score threshold matters too.
     "detector": {
@@ -163,6 +165,7 @@ _GRIDS = {
         "min_track_detections": (3, 6, 10),
         "min_track_mean_score": (0.0, 0.7, 0.8),
         "min_score": (0.5, 0.7),
+        "backward_min_shared": (0, 3),
     },
 }
 

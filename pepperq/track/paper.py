@@ -446,6 +446,33 @@ class PaperTracker:
         return out
 
     # ------------------------------------------------------------------ finish
+    def _flat_log(self, local: bool = False):
+        """The run so far as one row per (frame, active track): frame, track id, held box, score,
+        quality probabilities and detected flag (score and probabilities 0 when not detected), and
+        the detection matched in that row (-1 if none): its index among all the run's detections
+        stacked in frame order, or with ``local`` its row in its frame's Detections."""
+        k = self.num_qualities
+        if not self._log:
+            z = np.zeros(0, np.int64)
+            return z, z, np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros((0, k), np.float32), \
+                np.zeros(0, bool), z
+        counts = np.array([e[1].size for e in self._log], np.int64)
+        frame = np.repeat(np.array([e[0] for e in self._log], np.int64), counts)
+        ids = np.concatenate([e[1] for e in self._log])
+        boxes = np.concatenate([e[2] for e in self._log]).reshape(-1, 4)
+        # Detection rows -> rows of all frames' detections stacked.
+        sizes = np.array([len(e[4]) for e in self._log], np.int64)
+        offset = np.repeat(np.cumsum(sizes) - sizes, counts)
+        row = np.concatenate([e[3] for e in self._log]).astype(np.int64)
+        detected = row >= 0
+        flat = np.where(detected, offset + row, 0)
+        all_scores = np.concatenate([e[4].scores for e in self._log] + [np.zeros(1, np.float32)])
+        all_probs = np.concatenate([e[4].quality_probs for e in self._log] + [np.zeros((1, k), np.float32)])
+        scores = np.where(detected, all_scores[flat], 0.0).astype(np.float32)
+        probs = np.where(detected[:, None], all_probs[flat], 0.0).astype(np.float32)
+        index = row if local else np.where(detected, flat, -1)
+        return frame, ids, boxes, scores, probs, detected, index
+
     def finish(self) -> list[Track]:
         """Close every track and return all tracks of the run, sorted by ``track_id``.
 
@@ -459,29 +486,26 @@ class PaperTracker:
         """
         if self._finished is not None:
             return self._finished
-        k = self.num_qualities
-        if self._log:
-            frame = np.concatenate([np.full(e[1].size, e[0], np.int64) for e in self._log])
-            ids = np.concatenate([e[1] for e in self._log])
-            boxes = np.concatenate([e[2] for e in self._log]).reshape(-1, 4)
-            # Detection rows -> rows of all frames' detections stacked.
-            sizes = np.array([len(e[4]) for e in self._log], np.int64)
-            offset = np.repeat(np.cumsum(sizes) - sizes, np.array([e[1].size for e in self._log], np.int64))
-            local = np.concatenate([e[3] for e in self._log])
-            detected = local >= 0
-            flat = np.where(detected, offset + local, 0)
-            all_scores = np.concatenate([e[4].scores for e in self._log] + [np.zeros(1, np.float32)])
-            all_probs = np.concatenate([e[4].quality_probs for e in self._log] + [np.zeros((1, k), np.float32)])
-            scores = np.where(detected, all_scores[flat], 0.0).astype(np.float32)
-            probs = np.where(detected[:, None], all_probs[flat], 0.0).astype(np.float32)
-        else:
-            frame = ids = np.zeros(0, np.int64)
-            boxes = np.zeros((0, 4), np.float32)
-            scores = np.zeros(0, np.float32)
-            probs = np.zeros((0, k), np.float32)
-            detected = np.zeros(0, bool)
-        self._log = []
+        frame, ids, boxes, scores, probs, detected, det_index = self._flat_log()
         cfg = self.cfg
+        if cfg.backward_min_shared > 0 and self._log:
+            from pepperq.track.relink import merge_forward_backward
+
+            back = PaperTracker(
+                dataclasses.replace(cfg, backward_min_shared=0, relink_max_gap_frames=0, min_track_detections=1,
+                                    min_track_mean_score=0.0, count_rule="all_tracks"),
+                self.frame_size, "left_to_right" if self.direction == "right_to_left" else "right_to_left",
+                self.num_qualities)
+            for entry in reversed(self._log):
+                back.update(entry[4])
+            b_frame, b_ids, b_boxes, b_scores, b_probs, b_detected, b_local = back._flat_log(local=True)
+            b_frame = self._frame - 1 - b_frame  # back to forward frame numbers
+            offsets = np.cumsum([0] + [len(e[4]) for e in self._log])[:-1]
+            b_index = np.where(b_detected, offsets[b_frame] + b_local, -1)
+            frame, ids, boxes, scores, probs, detected = merge_forward_backward(
+                (frame, ids, boxes, scores, probs, detected, det_index),
+                (b_frame, b_ids, b_boxes, b_scores, b_probs, b_detected, b_index), cfg.backward_min_shared)
+        self._log = []
         line_x = self.frame_size[0] * cfg.count_line_frac if cfg.count_rule == "centre_line" else None
         if cfg.relink_max_gap_frames > 0:
             from pepperq.track.relink import relink_tracks

@@ -13,11 +13,13 @@ import logging
 from typing import Sequence
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from pepperq.config import TrackerConfig
 from pepperq.track.paper import Track, centres_2d, tracks_from_log
 
-__all__ = ["relink_tracks", "track_velocities"]
+__all__ = ["merge_forward_backward", "relink_tracks", "track_velocities"]
 
 log = logging.getLogger(__name__)
 
@@ -138,3 +140,61 @@ def relink_tracks(tracks: Sequence[Track], cfg: TrackerConfig, direction: str = 
     )
     log.debug("re-linking joined %d fragments: %d -> %d tracks", int(tail_used.sum()), n, len(linked))
     return linked
+
+
+#: One pass's rows: (frame, track id, box, score, quality probs, detected, detection index or -1).
+PassRows = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def merge_forward_backward(forward: PassRows, backward: PassRows, min_shared: int) -> tuple[np.ndarray, ...]:
+    """Join forward tracks that one backward track connects (the backward pass of the tracker).
+
+    Forward and backward tracks are the nodes of a graph; a forward and a backward track are joined
+    when they took at least ``min_shared`` of the same detections. Each connected component is one
+    fruit: a fruit the forward pass split into two tracks (a leaf hid it for longer than the tracker
+    waits, then it re-appeared outside the merge tests) is usually a single backward track, which
+    joins the two. A component keeps its smallest forward id and is built from its forward rows
+    only: a backward track that shares nothing with a forward track adds nothing (it is typically a
+    duplicate detection the forward pass suppressed, and counting it would double-count the fruit).
+    Where a component has two rows in one frame the detected one with the higher score is kept.
+
+    Args:
+        forward, backward: each pass's rows (see :data:`PassRows`), frames numbered forward;
+            detection indices refer to the same stacking of the run's detections.
+        min_shared: detections two tracks must share to be joined (>= 1).
+
+    Returns:
+        (frame, track id, box, score, quality probs, detected) rows of the merged forward tracks,
+        ready for :func:`pepperq.track.paper.tracks_from_log`.
+
+    Raises:
+        ValueError: ``min_shared`` < 1.
+    """
+    if min_shared < 1:
+        raise ValueError(f"min_shared must be >= 1, got {min_shared}")
+    frame, ids, boxes, scores, probs, detected, f_index = forward
+    _, b_ids, _, _, _, b_det, b_index = backward
+    if ids.size == 0 or b_ids.size == 0:
+        return frame, ids, boxes, scores, probs, detected
+    f_uniq, f_node = np.unique(ids, return_inverse=True)
+    b_uniq, b_node = np.unique(b_ids, return_inverse=True)
+    n_f, n_b = f_uniq.size, b_uniq.size
+    n_det = int(max(f_index.max(), b_index.max())) + 1
+    fwd_of = np.full(n_det, -1, np.int64)
+    bwd_of = np.full(n_det, -1, np.int64)
+    fwd_of[f_index[detected]] = f_node[detected]
+    bwd_of[b_index[b_det]] = b_node[b_det]
+    both = (fwd_of >= 0) & (bwd_of >= 0)
+    pair, shared = np.unique(fwd_of[both] * n_b + bwd_of[both], return_counts=True)
+    pair = pair[shared >= min_shared]
+    graph = coo_matrix((np.ones(pair.size), (pair // n_b, n_f + pair % n_b)), shape=(n_f + n_b, n_f + n_b))
+    n_comp, comp = connected_components(graph, directed=False)
+    comp_id = np.full(n_comp, np.iinfo(np.int64).max, np.int64)
+    np.minimum.at(comp_id, comp[:n_f], f_uniq)
+    ids = comp_id[comp[f_node]]
+    # One row per (track, frame): detected first, then the higher score.
+    order = np.lexsort((-scores, ~detected, frame, ids))
+    first = np.r_[True, (ids[order][1:] != ids[order][:-1]) | (frame[order][1:] != frame[order][:-1])]
+    keep = order[first]
+    log.debug("forward-backward pass: %d forward tracks -> %d", n_f, np.unique(ids).size)
+    return frame[keep], ids[keep], boxes[keep], scores[keep], probs[keep], detected[keep]

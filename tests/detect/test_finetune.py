@@ -156,3 +156,19 @@ def test_early_stopping_on_the_validation_split(tmp_path):
     res = train_detector(samples[:1], samples[1:], cfg, settings, tmp_path / "run", init=_init_file(tmp_path))
     vals = [h for h in res.history if h["type"] == "val"]
     assert res.epochs_done == 3 and len(vals) == 3 and res.best_model is not None
+
+
+def test_early_stopping_patience_carries_across_resume(tmp_path):
+    js = write_coco(tmp_path / "data", n_images=2)
+    samples, _ = load_coco(js, tmp_path / "data" / "images", QualityClasses())
+    cfg = DetectorConfig(variant="parallel", **TINY)
+    init = _init_file(tmp_path)
+    base = dict(batch_size=2, lr=1e-12, warmup_iters=1, num_threads=1, crop_px=48, patience_vals=3)
+    # Session 1: 3 epochs -> validations after epochs 1, 2 and 3 (the first sets the best, two are stale).
+    train_detector(samples[:1], samples[1:], cfg, TrainSettings(epochs=3, **base), tmp_path / "run", init=init)
+    # Session 2 (resumed, up to 50 epochs): the stale count goes on from 2, so the third validation without
+    # improvement comes after epoch 4 (a count restarted from zero would stop after epoch 6).
+    res = train_detector(samples[:1], samples[1:], cfg, TrainSettings(epochs=50, **base), tmp_path / "run",
+                         resume=True)
+    vals = [h for h in (tmp_path / "run" / "history.jsonl").read_text().splitlines() if '"val"' in h]
+    assert res.epochs_done == 4 and len(vals) == 4

@@ -54,3 +54,65 @@ def test_relink_is_a_no_op_without_candidates_and_keeps_order():
     tracks = run(occluded_fruit(gap=(0, 0)))
     assert relink_tracks(tracks, TrackerConfig(relink_max_gap_frames=10)) == tracks
     assert relink_tracks([], TrackerConfig(relink_max_gap_frames=10)) == []
+
+
+def _rows(tracks):
+    """(frame, id, detection index) rows of hand-built passes: tracks = {id: [(frame, det_index or -1), ...]}."""
+    frame, ids, index = [], [], []
+    for tid, rows in tracks.items():
+        for f, d in rows:
+            frame.append(f), ids.append(tid), index.append(d)
+    n = len(frame)
+    frame, ids, index = np.array(frame, np.int64), np.array(ids, np.int64), np.array(index, np.int64)
+    boxes = np.tile(np.array([[0, 0, 10, 10]], np.float32), (n, 1)) + index[:, None].astype(np.float32)
+    scores = np.where(index >= 0, 0.5 + 0.01 * index, 0).astype(np.float32)
+    probs = np.zeros((n, 3), np.float32)
+    probs[:, 2] = index >= 0
+    return frame, ids, boxes, scores, probs, index >= 0, index
+
+
+def test_a_backward_track_joins_the_two_forward_fragments_it_spans():
+    from pepperq.track.relink import merge_forward_backward
+
+    fwd = _rows({1: [(f, f) for f in range(5)], 2: [(f, f) for f in range(5, 10)], 3: [(f, 20 + f) for f in range(10)]})
+    bwd = _rows({7: [(f, f) for f in range(2, 8)], 8: [(f, 20 + f) for f in range(10)]})
+    frame, ids, boxes, scores, probs, detected = merge_forward_backward(fwd, bwd, min_shared=3)
+    assert sorted(set(ids.tolist())) == [1, 3]  # 1 and 2 share 3 detections each with backward track 7
+    assert frame[ids == 1].tolist() == list(range(10)) and detected[ids == 1].all()
+    # Sharing fewer than min_shared detections joins nothing.
+    _, ids4, *_ = merge_forward_backward(fwd, bwd, min_shared=4)
+    assert sorted(set(ids4.tolist())) == [1, 2, 3]
+
+
+def test_joined_fragments_overlapping_in_time_keep_one_row_per_frame_the_detected_higher_score():
+    from pepperq.track.relink import merge_forward_backward
+
+    # Forward track 2 was born while 1 was still alive (frames 3-4 of both); 1 missed frame 4.
+    fwd = _rows({1: [(0, 0), (1, 1), (2, 2), (3, 3), (4, -1)], 2: [(3, 10), (4, 11), (5, 12), (6, 13)]})
+    bwd = _rows({5: [(0, 0), (1, 1), (2, 2), (3, 10), (4, 11), (5, 12), (6, 13)]})
+    frame, ids, boxes, scores, probs, detected = merge_forward_backward(fwd, bwd, min_shared=2)
+    assert ids.tolist() == [1] * 7 and frame.tolist() == list(range(7))
+    assert detected.all()
+    assert scores[3] == np.float32(0.5 + 0.1)  # frame 3: detection 10 (score 0.60) beats detection 3 (0.53)
+
+
+def test_backward_pass_keeps_every_detection_and_never_adds_tracks():
+    rng = np.random.default_rng(3)
+    frames = []
+    for f in range(120):
+        boxes = []
+        for k in range(12):
+            cx = 700 + 70 * k - 9 * f
+            if 0 < cx < 640 and rng.random() > 0.35:  # many misses: fragments
+                boxes.append((cx - 22, 100 + 25 * (k % 5), cx + 22, 150 + 25 * (k % 5)))
+        frames.append(boxes)
+    plain = run(frames)
+    both = run(frames, backward_min_shared=2)
+    assert 0 < len(both) <= len(plain)
+
+    def covered(tracks):
+        return sorted((int(f), tuple(np.round(b, 3))) for t in tracks for f, b, d in zip(t.frames, t.xyxy, t.detected) if d)
+
+    assert covered(both) == covered(plain)
+    ids = [t.track_id for t in both]
+    assert len(ids) == len(set(ids))
