@@ -26,6 +26,7 @@ import pyarrow as pa
 from pepperq.capture.manifest import CaptureError, Manifest, SubRegionRef, find_sub_regions, load_manifest, parse_date
 from pepperq.capture.sources import batched, open_frames
 from pepperq.config import TrackerConfig, from_mapping, load_farm_config
+from pepperq.report import build_night_reports
 from pepperq.store.schema import COUNTS, DETECTIONS, RUNS, SCHEMA_VERSION, TRACKS
 from pepperq.store.track_store import StoreError, TrackStore, host_name, new_run_id
 from pepperq.types import Detections, FrameDetector, QualityClasses
@@ -548,9 +549,9 @@ def summarise_night(
     """The night's summary: per-row counts from SQL, failures, and the reports.
 
     Builds the night's reports with ``pepperq.report.build_night_reports(store, date, out_dir,
-    captures=captures)`` (into ``<out_dir>/<date>/``) when that module exists, else writes a
-    Markdown summary table there. Also writes the summary as
-    JSON to ``<store>/nights/<date>/<night_run_id>.json``.
+    captures=captures)`` (into ``<out_dir>/<date>/``); if that fails, the error is kept in the
+    summary and a Markdown summary table (``summary.md``) is written there instead. Also writes the
+    summary as JSON to ``<store>/nights/<date>/<night_run_id>.json``.
 
     Args:
         store_root: the track store.
@@ -589,23 +590,16 @@ def summarise_night(
         "processing_s": round(float(sum(r.get("durations_s", {}).get("total_s", 0.0) for r in results)), 3),
     }
     summary["summary_markdown"] = night_markdown(summary)
-    try:
-        from pepperq.report import build_night_reports  # the report stage; optional here
-    except ImportError:
-        build_night_reports = None
     made = None
-    if build_night_reports is not None:
-        try:
-            made = build_night_reports(store, day, reports_root, captures=captures,
-                                       farm=load_farm_config(farm_config))
-        except Exception as exc:  # noqa: BLE001 - the counts are stored; a report bug must not lose the night
-            log.exception("%s: building the night's reports failed; writing the summary table instead", day)
-            summary["report_error"] = f"{type(exc).__name__}: {exc}"[:2000]
+    try:
+        made = build_night_reports(store, day, reports_root, captures=captures, farm=load_farm_config(farm_config))
+    except Exception as exc:  # noqa: BLE001 - the counts are stored; a report bug must not lose the night
+        log.exception("%s: building the night's reports failed; writing the summary table instead", day)
+        summary["report_error"] = f"{type(exc).__name__}: {exc}"[:2000]
     if made is not None:
-        report_dir = Path(getattr(made, "out_dir", reports_root / day))
-        paths = [getattr(made, a, None) for a in ("index_html", "markdown_path", "pdf_path")]
-        reports = [str(p) for p in paths if p]
-        if getattr(made, "markdown", None):
+        report_dir = Path(made.out_dir)
+        reports = [str(p) for p in (made.index_html, made.markdown_path, made.pdf_path) if p]
+        if made.markdown:
             summary["report_markdown"] = made.markdown
     else:
         report_dir = reports_root / day

@@ -177,3 +177,38 @@ def test_skipped_frames_keep_tracker_frame_numbers_equal_to_the_capture_s(tmp_pa
     # The constant box is matched in every frame it is seen; the 2-frame hole is shorter than the 3 the paper
     # allows, so one track spans the whole capture and ends on the capture's last frame number.
     assert tracks == [{"first_frame": 0, "last_frame": 39}]
+
+
+def test_summary_reports_come_from_the_report_stage_and_a_failing_one_falls_back_to_a_table(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    make_capture(tmp_path / "cap" / DATE / "r01" / "s01", ["red", "green"], 60)
+    store = tmp_path / "store"
+    results = [pipeline.run_sub_region(tmp_path / "cap", DATE, "r01", "s01", store, model="oracle")]
+    pipeline.refresh_store(store)
+    summary = pipeline.summarise_night(store, DATE, "n1", results, [])
+    assert "report_error" not in summary and summary["status"] == "complete"
+    assert summary["report_dir"] == str(store / "reports" / DATE)
+    assert Path(summary["reports"][0]).name == "index.html" and summary["report_markdown"]
+    assert all(Path(p).is_file() for p in summary["reports"])
+
+    def broken_report(*args, **kwargs):
+        raise RuntimeError("report stage broke")
+
+    monkeypatch.setattr(pipeline, "build_night_reports", broken_report)
+    fallback = pipeline.summarise_night(store, DATE, "n2", results, [], out_dir=tmp_path / "out")
+    assert fallback["report_error"] == "RuntimeError: report stage broke"
+    assert fallback["reports"] == [str(tmp_path / "out" / DATE / "summary.md")]
+    assert Path(fallback["reports"][0]).read_text(encoding="utf-8") == fallback["summary_markdown"]
+    assert "| r01 |" in fallback["summary_markdown"] and "report_markdown" not in fallback
+
+
+def test_pipeline_imports_the_report_stage_but_never_prefect() -> None:
+    import subprocess
+    import sys
+
+    code = ("import sys, pepperq.pipeline; "
+            "assert 'pepperq.report' in sys.modules; "
+            "bad = sorted(m for m in sys.modules if m == 'prefect' or m.startswith('prefect.')); "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

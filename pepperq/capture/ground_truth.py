@@ -13,19 +13,27 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import json
+import logging
 import os
+import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterable, Iterator
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pepperq.capture.manifest import CaptureError, Manifest
+from pepperq.capture.manifest import CaptureError, Manifest, SubRegionRef, find_sub_regions, iter_dates, load_manifest
 
-__all__ = ["GT_SCHEMA", "GroundTruth", "load_ground_truth", "write_ground_truth"]
+__all__ = ["GT_SCHEMA", "GroundTruth", "iter_ground_truth", "load_ground_truth", "write_ground_truth"]
+
+log = logging.getLogger(__name__)
+
+_DATE_RE = re.compile(r"^\d{4}-\d{2}-\d{2}$")
 
 GT_SCHEMA = pa.schema(
     [
@@ -120,3 +128,58 @@ def load_ground_truth(folder: str | Path, manifest: Manifest) -> GroundTruth | N
         counted_ids=counted,
         rule=str(counts_doc.get("rule", "")),
     )
+
+
+def _night(captures: Path, day: dt.date | str) -> dt.date:
+    """``day`` as a date; a string must be ``YYYY-MM-DD`` (the error names the folder it would be)."""
+    if isinstance(day, dt.date):
+        return day
+    if not isinstance(day, str) or not _DATE_RE.fullmatch(day):
+        raise CaptureError(f"{captures / str(day)}: {day!r} is not a date folder (expected YYYY-MM-DD)")
+    try:
+        return dt.date.fromisoformat(day)
+    except ValueError as exc:
+        raise CaptureError(f"{captures / day}: {day!r} is not a valid date: {exc}") from None
+
+
+def iter_ground_truth(
+    captures: str | Path,
+    dates: Iterable[dt.date | str] | None = None,
+    rows: Iterable[str] | None = None,
+) -> Iterator[tuple[SubRegionRef, Manifest, GroundTruth]]:
+    """Walk the captures night by night and yield every sub-region that has ground truth.
+
+    Nights are taken in the order given (default: every date folder, oldest first); within a night,
+    sub-regions come sorted by row then name (:func:`~pepperq.capture.manifest.find_sub_regions`).
+    Folders refused by discovery (bad names, links leaving the tree) and sub-regions without ground
+    truth are skipped with a warning. Files are read lazily, one sub-region at a time.
+
+    Args:
+        captures: the captures folder (``<date>/<row>/<sub_region>/``).
+        dates: only these nights (``datetime.date`` or ``YYYY-MM-DD``); ``None`` = every date folder.
+            A named night without a folder is an error.
+        rows: only these rows; ``None`` = all.
+
+    Yields:
+        ``(ref, manifest, ground_truth)`` per sub-region with ground truth.
+
+    Raises:
+        CaptureError: the captures folder or a named night is missing, a date is malformed, or a
+            manifest / ground-truth file is invalid; the message names the folder or file.
+    """
+    captures = Path(captures)
+    if not captures.is_dir():
+        raise CaptureError(f"{captures}: captures folder not found")
+    days = list(iter_dates(captures)) if dates is None else [_night(captures, d) for d in dates]
+    wanted_rows = None if rows is None else list(rows)
+    for day in days:
+        report = find_sub_regions(captures, day, wanted_rows)
+        for path, reason in report.refused:
+            log.warning("skipped %s: %s", path, reason)
+        for ref in report.found:
+            manifest = load_manifest(ref.path)
+            gt = load_ground_truth(ref.path, manifest)
+            if gt is None:
+                log.warning("%s: no ground truth; skipped", ref.path)
+                continue
+            yield ref, manifest, gt

@@ -6,7 +6,7 @@ oracle (``pepperq.detect.oracle``) does not import torch.
 
 from __future__ import annotations
 
-__all__ = ["load_detector", "TorchDetector", "GroundTruthDetector", "OracleNoise", "DEFAULT_MODEL_PATH"]
+__all__ = ["load_detector", "TorchDetector", "GroundTruthDetector", "DetectionNoise", "DEFAULT_MODEL_PATH"]
 
 
 def __getattr__(name: str):
@@ -14,7 +14,7 @@ def __getattr__(name: str):
         from pepperq.detect import inference
 
         return getattr(inference, name)
-    if name in ("GroundTruthDetector", "OracleNoise"):
+    if name in ("GroundTruthDetector", "DetectionNoise"):
         from pepperq.detect import oracle
 
         return getattr(oracle, name)

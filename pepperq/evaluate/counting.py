@@ -3,7 +3,8 @@ per day and combined, with percent errors (the paper's Table of tracking results
 by grid search on a train split; frame-rate sweeps and tracker comparisons.
 
 The library takes per-sub-region detection sequences from any source: the ground-truth oracle
-(:func:`gt_detections`), degraded ground truth as a detector stand-in (:func:`degrade_detections`),
+(:func:`gt_detections`), degraded ground truth as a detector stand-in (:func:`degrade_detections`, the
+noise model of :mod:`pepperq.detect.oracle`, re-exported here),
 or a real detector's saved detections — wrap each as a :class:`SubRegionSequence`.
 
 Which ground-truth count: the simulator's ``counts.json`` (``GroundTruth.counts``, the fruit in
@@ -15,7 +16,6 @@ estimate is not 0; 0 when both are 0); the signed error is kept beside it.
 from __future__ import annotations
 
 import dataclasses
-import datetime as dt
 import itertools
 import logging
 import time
@@ -25,9 +25,10 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from pepperq.capture.ground_truth import GroundTruth, load_ground_truth
-from pepperq.capture.manifest import CaptureError, Manifest, SubRegionRef, find_sub_regions, iter_dates, load_manifest
+from pepperq.capture.ground_truth import GroundTruth, iter_ground_truth
+from pepperq.capture.manifest import CaptureError, Manifest, SubRegionRef
 from pepperq.config import TrackerConfig
+from pepperq.detect.oracle import DetectionNoise, degrade_detections, scene_shift_from_gt
 from pepperq.track.baselines import make_tracker
 from pepperq.track.boxes import centres_x
 from pepperq.track.paper import Track, count_by_quality
@@ -77,31 +78,6 @@ class SubRegionSequence:
     images: ImageFactory | None = None
 
 
-@dataclass(frozen=True)
-class DetectionNoise:
-    """How :func:`degrade_detections` turns ground-truth boxes into a detector stand-in.
-
-    Attributes:
-        jitter_frac: std-dev of each box edge's noise, as a fraction of the box width / height.
-        drop_prob: chance a true box is missed in a frame.
-        false_positives_per_frame: mean (Poisson) number of spurious boxes per frame.
-        fp_score_range: their fruit scores, uniform (some fall under the tracker's min_score).
-        fp_mean_frames: mean number of consecutive frames a false positive persists.
-        score_range: fruit scores of true detections, uniform.
-        quality_flip_prob: chance a detection's quality is a random other class.
-        quality_confidence: probability mass on the reported class (the rest spread evenly).
-    """
-
-    jitter_frac: float = 0.04
-    drop_prob: float = 0.1
-    false_positives_per_frame: float = 0.1
-    fp_score_range: tuple[float, float] = (0.3, 0.75)
-    fp_mean_frames: float = 3.0
-    score_range: tuple[float, float] = (0.6, 1.0)
-    quality_flip_prob: float = 0.1
-    quality_confidence: float = 0.8
-
-
 def _frame_count(gt: GroundTruth, manifest: Manifest) -> int:
     if manifest.num_frames is not None:
         return int(manifest.num_frames)
@@ -145,89 +121,6 @@ def gt_detections(
     return [Detections.from_labels(xyxy[bounds[f]:bounds[f + 1]], q[bounds[f]:bounds[f + 1]], k) for f in range(n)]
 
 
-def degrade_detections(
-    dets: Sequence[Detections],
-    frame_size: tuple[int, int],
-    noise: DetectionNoise = DetectionNoise(),
-    seed: int = 0,
-    scene_shift_px: float = 0.0,
-) -> list[Detections]:
-    """A detector stand-in: jittered, dropped, spurious and mis-graded copies of clean detections.
-
-    False positives behave like a detector firing on a leaf: each appears at a random place, lives
-    for 1 + Geometric(1 / fp_mean_frames) frames and moves with the scene (``scene_shift_px`` per
-    frame, with the same jitter as true boxes).
-
-    Args:
-        dets: clean per-frame detections (e.g. :func:`gt_detections`).
-        frame_size: (width, height) px; boxes are clipped to it.
-        noise: the degradation.
-        seed: random seed (deterministic output).
-        scene_shift_px: apparent horizontal motion per frame, px (negative for right_to_left).
-
-    Returns:
-        list of per-frame :class:`Detections`, same length.
-    """
-    rng = np.random.default_rng(seed)
-    w, h = frame_size
-    out = []
-    all_sizes = np.concatenate([d.xyxy[:, 2:] - d.xyxy[:, :2] for d in dets]) if dets else np.zeros((0, 2))
-    typical = np.median(all_sizes, axis=0) if all_sizes.size else np.array([40.0, 40.0])
-    k = dets[0].num_qualities if dets else 1
-    fp_boxes = np.zeros((0, 4))
-    fp_life = np.zeros(0, np.int64)
-    fp_q = np.zeros(0, np.int64)
-    fp_s = np.zeros(0)
-    for d in dets:
-        keep = rng.random(len(d)) >= noise.drop_prob
-        b = d.xyxy[keep].astype(np.float64)
-        wh = b[:, 2:] - b[:, :2]
-        b = b + rng.normal(0.0, noise.jitter_frac, size=b.shape) * np.concatenate([wh, wh], axis=1)
-        q = d.quality[keep]
-        # Persistent false positives: age the living ones, then spawn new ones.
-        fp_boxes = fp_boxes + np.array([scene_shift_px, 0.0, scene_shift_px, 0.0])
-        alive = (fp_life > 0) & (fp_boxes[:, 2] > 0) & (fp_boxes[:, 0] < w)
-        fp_boxes, fp_life, fp_q, fp_s = fp_boxes[alive], fp_life[alive], fp_q[alive], fp_s[alive]
-        n_new = int(rng.poisson(noise.false_positives_per_frame)) if noise.false_positives_per_frame > 0 else 0
-        new_wh = typical * rng.uniform(0.6, 1.4, size=(n_new, 2))
-        new_xy = rng.uniform(0, 1, size=(n_new, 2)) * np.maximum(np.array([w, h]) - new_wh, 1)
-        fp_boxes = np.concatenate([fp_boxes, np.concatenate([new_xy, new_xy + new_wh], axis=1)])
-        fp_life = np.concatenate([fp_life, rng.geometric(1.0 / noise.fp_mean_frames, size=n_new)])
-        fp_q = np.concatenate([fp_q, rng.integers(0, k, size=n_new)])
-        fp_s = np.concatenate([fp_s, rng.uniform(*noise.fp_score_range, size=n_new)])
-        fwh = fp_boxes[:, 2:] - fp_boxes[:, :2]
-        fb = fp_boxes + rng.normal(0.0, noise.jitter_frac, size=fp_boxes.shape) * np.concatenate([fwh, fwh], axis=1)
-        fp_life = fp_life - 1
-        b = np.concatenate([b, fb])
-        q = np.concatenate([q, fp_q])
-        if k > 1:
-            flip = rng.random(q.size) < noise.quality_flip_prob
-            q[flip] = (q[flip] + rng.integers(1, k, size=int(flip.sum()))) % k
-            probs = np.full((q.size, k), (1.0 - noise.quality_confidence) / (k - 1), np.float32)
-            probs[np.arange(q.size), q] = noise.quality_confidence
-        else:
-            probs = np.ones((q.size, 1), np.float32)
-        scores = np.concatenate([rng.uniform(*noise.score_range, size=int(keep.sum())), fp_s]).astype(np.float32)
-        b[:, [0, 2]] = np.clip(b[:, [0, 2]], 0, w)
-        b[:, [1, 3]] = np.clip(b[:, [1, 3]], 0, h)
-        b[:, 2:] = np.maximum(b[:, 2:], b[:, :2])
-        out.append(Detections(b.astype(np.float32), scores, probs))
-    return out
-
-
-def scene_shift_from_gt(gt: GroundTruth) -> float:
-    """Median horizontal displacement per frame of the ground-truth fruit boxes, px (signed)."""
-    if gt.frame.size < 2:
-        return 0.0
-    order = np.lexsort((gt.frame, gt.fruit_id))
-    fid, frame = gt.fruit_id[order], gt.frame[order]
-    cx = 0.5 * (gt.xyxy[order, 0] + gt.xyxy[order, 2])
-    same = (fid[1:] == fid[:-1]) & (frame[1:] == frame[:-1] + 1)
-    if not same.any():
-        return 0.0
-    return float(np.median((cx[1:] - cx[:-1])[same]))
-
-
 def load_sub_regions(captures: str | Path, dates: Sequence[str] | None = None) -> list[tuple[SubRegionRef, Manifest, GroundTruth]]:
     """Every sub-region with ground truth under ``captures`` (optionally only some dates).
 
@@ -237,22 +130,7 @@ def load_sub_regions(captures: str | Path, dates: Sequence[str] | None = None) -
         CaptureError: a manifest or ground-truth file is invalid (the message names it), or no
             sub-region with ground truth was found.
     """
-    captures = Path(captures)
-    if not captures.is_dir():
-        raise CaptureError(f"{captures}: captures folder not found")
-    days = [dt.date.fromisoformat(d) for d in dates] if dates else list(iter_dates(captures))
-    out = []
-    for day in days:
-        report = find_sub_regions(captures, day)
-        for path, reason in report.refused:
-            log.warning("skipped %s: %s", path, reason)
-        for ref in report.found:
-            manifest = load_manifest(ref.path)
-            gt = load_ground_truth(ref.path, manifest)
-            if gt is None:
-                log.warning("%s: no ground truth; skipped", ref.path)
-                continue
-            out.append((ref, manifest, gt))
+    out = list(iter_ground_truth(captures, dates or None))
     if not out:
         raise CaptureError(f"{captures}: no sub-region with ground truth found")
     return out

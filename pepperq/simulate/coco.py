@@ -26,8 +26,8 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from pepperq.capture.ground_truth import load_ground_truth
-from pepperq.capture.manifest import CaptureError, find_sub_regions, iter_dates, load_manifest
+from pepperq.capture.ground_truth import iter_ground_truth
+from pepperq.capture.manifest import CaptureError, iter_dates
 from pepperq.simulate.farm import QUALITY_NAMES
 
 __all__ = ["COCO_CATEGORIES", "DEFAULT_MIN_VISIBLE_FRACTION", "export_coco"]
@@ -88,48 +88,41 @@ def export_coco(
     wanted_dates = None if dates is None else {str(d) for d in dates}
     images, annotations = [], []
     n_skipped_faint = 0
-    for date in iter_dates(captures):
-        if wanted_dates is not None and date.isoformat() not in wanted_dates:
-            continue
-        report = find_sub_regions(captures, date, list(rows) if rows is not None else None)
-        for ref in report.found:
-            manifest = load_manifest(ref.path)
-            gt = load_ground_truth(ref.path, manifest)
-            if gt is None:
-                log.warning("%s: no ground truth, skipped", ref.path)
+    # Named nights without a folder are passed over here (they simply match nothing).
+    nights = [d for d in iter_dates(captures) if wanted_dates is None or d.isoformat() in wanted_dates]
+    for ref, manifest, gt in iter_ground_truth(captures, nights, rows):
+        n = manifest.num_frames if manifest.num_frames is not None else int(gt.frame.max(initial=-1)) + 1
+        wanted = list(range(0, n, every_nth_frame))
+        frames = _read_frames(ref.path, manifest, wanted)
+        for index in wanted:
+            name = f"{ref.date.isoformat()}_{ref.row}_{ref.sub_region}_{index:06d}.jpg"
+            src = frames.get(index)
+            if src is None:
+                log.warning("%s: frame %d missing, skipped", ref.path, index)
                 continue
-            n = manifest.num_frames if manifest.num_frames is not None else int(gt.frame.max(initial=-1)) + 1
-            wanted = list(range(0, n, every_nth_frame))
-            frames = _read_frames(ref.path, manifest, wanted)
-            for index in wanted:
-                name = f"{ref.date.isoformat()}_{ref.row}_{ref.sub_region}_{index:06d}.jpg"
-                src = frames.get(index)
-                if src is None:
-                    log.warning("%s: frame %d missing, skipped", ref.path, index)
+            if isinstance(src, Path):
+                _place_image(src, img_dir / name)
+            else:
+                cv2.imwrite(str(img_dir / name), src, [cv2.IMWRITE_JPEG_QUALITY, 95])
+            image_id = len(images) + 1
+            w, h = manifest.frame_size
+            images.append(
+                {"id": image_id, "file_name": f"images/{name}", "width": w, "height": h,
+                 "date": ref.date.isoformat(), "row": ref.row, "sub_region": ref.sub_region, "frame": index}
+            )
+            for r in gt.frame_rows(index):
+                x1, y1, x2, y2 = (float(v) for v in gt.xyxy[r])
+                vf = float(gt.visible_fraction[r])
+                if vf < min_visible_fraction or x2 - x1 < min_box_px or y2 - y1 < min_box_px:
+                    n_skipped_faint += 1
                     continue
-                if isinstance(src, Path):
-                    _place_image(src, img_dir / name)
-                else:
-                    cv2.imwrite(str(img_dir / name), src, [cv2.IMWRITE_JPEG_QUALITY, 95])
-                image_id = len(images) + 1
-                w, h = manifest.frame_size
-                images.append(
-                    {"id": image_id, "file_name": f"images/{name}", "width": w, "height": h,
-                     "date": ref.date.isoformat(), "row": ref.row, "sub_region": ref.sub_region, "frame": index}
+                q = str(gt.quality[r])
+                annotations.append(
+                    {"id": len(annotations) + 1, "image_id": image_id, "category_id": QUALITY_NAMES.index(q) + 1,
+                     "bbox": [x1, y1, x2 - x1, y2 - y1], "area": (x2 - x1) * (y2 - y1), "iscrowd": 0,
+                     "fruit_id": int(gt.fruit_id[r]), "quality": q, "visible_fraction": round(vf, 4),
+                     "juvenile": bool(gt.juvenile[r])}
                 )
-                for r in gt.frame_rows(index):
-                    x1, y1, x2, y2 = (float(v) for v in gt.xyxy[r])
-                    vf = float(gt.visible_fraction[r])
-                    if vf < min_visible_fraction or x2 - x1 < min_box_px or y2 - y1 < min_box_px:
-                        n_skipped_faint += 1
-                        continue
-                    q = str(gt.quality[r])
-                    annotations.append(
-                        {"id": len(annotations) + 1, "image_id": image_id, "category_id": QUALITY_NAMES.index(q) + 1,
-                         "bbox": [x1, y1, x2 - x1, y2 - y1], "area": (x2 - x1) * (y2 - y1), "iscrowd": 0,
-                         "fruit_id": int(gt.fruit_id[r]), "quality": q, "visible_fraction": round(vf, 4),
-                         "juvenile": bool(gt.juvenile[r])}
-                    )
     if not images:
         raise ValueError(f"{captures}: no capture with ground truth matched rows={rows} dates={dates}")
     doc = {

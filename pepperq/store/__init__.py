@@ -15,6 +15,6 @@ See :mod:`pepperq.store.track_store` for the layout and the atomicity guarantees
 """
 
 from pepperq.store.schema import SCHEMA_VERSION
-from pepperq.store.track_store import SliceKey, SliceWriter, StoreError, TrackStore, new_run_id
+from pepperq.store.track_store import FileAccessError, SliceKey, SliceWriter, StoreError, TrackStore, new_run_id
 
-__all__ = ["SCHEMA_VERSION", "SliceKey", "SliceWriter", "StoreError", "TrackStore", "new_run_id"]
+__all__ = ["SCHEMA_VERSION", "FileAccessError", "SliceKey", "SliceWriter", "StoreError", "TrackStore", "new_run_id"]

@@ -1,4 +1,9 @@
-"""``pepperq sql``: read-only SQL over the track store, printed as a table, CSV or JSON."""
+"""``pepperq sql``: read-only SQL over the track store, printed as a table, CSV or JSON.
+
+The query may read only the store's own folder unless ``--allow-files`` is given: DuckDB's table
+functions (``read_csv('/etc/passwd')``, ``glob``, ...) would otherwise read any local file the user
+running it can read.
+"""
 
 from __future__ import annotations
 
@@ -13,7 +18,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from pepperq.store.track_store import StoreError, TrackStore
+from pepperq.store.track_store import FileAccessError, StoreError, TrackStore
 
 __all__ = ["register", "format_table"]
 
@@ -28,7 +33,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Run one read-only query (SELECT, WITH, DESCRIBE, SHOW, EXPLAIN) over the store's views: "
             "detections, tracks, counts, runs, attempts, quality_by_row_day, row_day_summary, "
-            "sub_region_summary, night_runs, failures. Writes are refused."
+            "sub_region_summary, night_runs, failures. Writes are refused, and files outside the store "
+            "cannot be read unless --allow-files is given."
         ),
     )
     p.add_argument("query", help='the SQL, e.g. "SELECT row, sum(count) FROM counts GROUP BY row"')
@@ -37,12 +43,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--param", action="append", default=[], metavar="VALUE",
                    help="a value bound to the next '?' in the query (repeatable)")
     p.add_argument("--max-rows", type=int, default=200, help="rows shown in table format (default 200)")
+    p.add_argument("--allow-files", action="store_true",
+                   help="let the query read any local file (read_csv, read_parquet, glob, ...); "
+                        "by default only the store's own folder is readable")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     try:
-        result = TrackStore(args.store).query(args.query, list(args.param) if args.param else None)
+        result = TrackStore(args.store).query(args.query, list(args.param) if args.param else None,
+                                              allow_files=args.allow_files)
+    except FileAccessError as exc:
+        print(f"pepperq sql: error: {exc}\n(--allow-files lets a query read local files)", file=sys.stderr)
+        return 2
     except StoreError as exc:
         print(f"pepperq sql: error: {exc}", file=sys.stderr)
         return 2

@@ -61,7 +61,9 @@ import pyarrow.parquet as pq
 from pepperq.store.schema import PUBLISHED, RUNS, SCHEMA_VERSION, SLICE_TABLES, TABLES
 from pepperq.types import validate_name
 
-__all__ = ["StoreError", "TrackStore", "SliceWriter", "SliceKey", "new_run_id", "default_sql_dir"]
+__all__ = [
+    "FileAccessError", "StoreError", "TrackStore", "SliceWriter", "SliceKey", "new_run_id", "default_sql_dir",
+]
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +83,10 @@ _READ_STATEMENTS = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN}
 
 class StoreError(RuntimeError):
     """The store is unusable (wrong schema version, locked, a bad query); the message names the path."""
+
+
+class FileAccessError(StoreError):
+    """A query tried to read a file outside the store while file access was limited to the store."""
 
 
 def new_run_id(now: dt.datetime | None = None) -> str:
@@ -695,7 +701,9 @@ class TrackStore:
         log.info("store %s: %d views refreshed", self.root, len(views))
         return views
 
-    def connect(self, retries: int = 20, delay_s: float = 0.25, snapshot: bool = False) -> duckdb.DuckDBPyConnection:
+    def connect(
+        self, retries: int = 20, delay_s: float = 0.25, snapshot: bool = False, allow_files: bool = True
+    ) -> duckdb.DuckDBPyConnection:
         """A read-only DuckDB connection with the views, paths resolved against the store root.
 
         Uses ``pepperq.duckdb`` when it exists, else an in-memory database with the views (the
@@ -708,6 +716,12 @@ class TrackStore:
                 so feed the summary views), so a night re-published meanwhile does not mix into later
                 queries. A pinned night stays readable through one more re-publish (the previous
                 generation is kept until the next).
+            allow_files: ``False`` limits the connection to the store's own folder: DuckDB's
+                ``enable_external_access`` is switched off with ``allowed_directories`` = the store root,
+                so ``read_csv('/etc/passwd')``, ``glob``, ``ATTACH`` of other files and extensions are
+                refused. The views read the published nights through absolute paths pinned as in
+                ``snapshot`` (DuckDB checks a relative path before ``file_search_path`` resolves it).
+                The configuration is then locked, so a query cannot switch access back on.
         """
         if self.db_path.is_file():
             con = _connect_with_retry(self.db_path, read_only=True, retries=retries, delay_s=delay_s)
@@ -719,14 +733,18 @@ class TrackStore:
             con.execute("SET file_search_path = ?", [str(self.root)])
             for f in self.sql_files():
                 con.execute(f.read_text(encoding="utf-8"))
-        if snapshot:
+        if snapshot or not allow_files:
             self._pin_published(con)
+        if not allow_files:
+            # Order matters: the allowed folder must be set while access is still on.
+            con.execute("SET allowed_directories = ?", [[os.path.abspath(self.root)]])
+            con.execute("SET enable_external_access = false")
         con.execute("SET lock_configuration = true")
         return con
 
     def _pin_published(self, con: duckdb.DuckDBPyConnection) -> None:
         """Shadow the table views with TEMP views over the night generations published right now."""
-        pub = self.root / PUBLISHED_DIR
+        pub = Path(os.path.abspath(self.root)) / PUBLISHED_DIR  # absolute, no "..": see connect(allow_files)
         folders = [pub / os.readlink(p) if p.is_symlink() else p for p in sorted(pub.glob("date=*"))]
         if not folders:
             return  # nothing published (the plain views then fail as they would anyway)
@@ -737,17 +755,20 @@ class TrackStore:
             con.execute(f"CREATE OR REPLACE TEMP VIEW {name} AS SELECT {date} AS date, * EXCLUDE (filename) "
                         f"FROM read_parquet([{files}], filename = true)")
 
-    def query(self, sql: str, params: Sequence[Any] | dict | None = None) -> pa.Table:
+    def query(self, sql: str, params: Sequence[Any] | dict | None = None, allow_files: bool = True) -> pa.Table:
         """Run one read-only query (SELECT / WITH / DESCRIBE / SHOW / EXPLAIN); returns a pyarrow Table.
 
         Args:
             sql: one SQL statement; values should be bound with ``?`` or ``$name`` parameters.
             params: the bound values.
+            allow_files: ``False`` lets the query read only the store's own folder (see :meth:`connect`);
+                use it for SQL typed by a user (``pepperq sql``).
 
         Raises:
+            FileAccessError: with ``allow_files=False``, the query reads a file outside the store.
             StoreError: the SQL is not a single read-only statement, or it fails.
         """
-        con = self.connect()
+        con = self.connect(allow_files=allow_files)
         try:
             try:
                 statements = con.extract_statements(sql)
@@ -763,6 +784,13 @@ class TrackStore:
             try:
                 return con.execute(sql, params).to_arrow_table() if params is not None else \
                     con.execute(sql).to_arrow_table()
+            except duckdb.PermissionException as exc:
+                if allow_files:
+                    raise StoreError(f"query failed: {exc}") from None
+                raise FileAccessError(
+                    f"query refused: it reads a file outside the store {os.path.abspath(self.root)}, and file access "
+                    f"is limited to the store: {exc}"
+                ) from None
             except duckdb.Error as exc:
                 raise StoreError(f"query failed: {exc}") from None
         finally:

@@ -48,3 +48,69 @@ def test_writes_are_refused(store: Path, capsys) -> None:
 def test_missing_store_is_a_clear_error(tmp_path: Path, capsys) -> None:
     assert main(["sql", "SELECT 1", "--store", str(tmp_path / "nope")]) == 2
     assert "not a pepperq store" in capsys.readouterr().err
+
+
+@pytest.fixture
+def outside_file(tmp_path: Path) -> Path:
+    path = tmp_path / "outside" / "secret.csv"
+    path.parent.mkdir()
+    path.write_text("name,value\nsecret,42\n", encoding="utf-8")
+    return path
+
+
+def test_reading_local_files_is_refused_by_default(store: Path, outside_file: Path, capsys) -> None:
+    for sql in (f"SELECT * FROM read_csv('{outside_file}')", f"SELECT * FROM glob('{outside_file.parent}/*')",
+                f"WITH x AS (SELECT * FROM read_text('{outside_file}')) SELECT * FROM x",
+                f"SELECT * FROM read_csv('{store}/../outside/secret.csv')"):
+        assert main(["sql", sql, "--store", str(store)]) == 2, sql
+        captured = capsys.readouterr()
+        assert "secret" not in captured.out
+        assert "reads a file outside the store" in captured.err and "--allow-files" in captured.err
+        assert str(outside_file.parent) in captured.err or "outside/secret.csv" in captured.err
+
+
+def test_allow_files_reads_local_files(store: Path, outside_file: Path, capsys) -> None:
+    sql = f"SELECT name, value FROM read_csv('{outside_file}')"
+    assert main(["sql", sql, "--store", str(store), "--format", "csv", "--allow-files"]) == 0
+    assert capsys.readouterr().out.splitlines() == ["name,value", "secret,42"]
+
+
+def test_the_store_itself_stays_readable_without_allow_files(store: Path, capsys, monkeypatch) -> None:
+    sql = f"SELECT count(*) AS n FROM read_parquet('{store}/published/date=2026-12-01/counts.parquet')"
+    assert main(["sql", sql, "--store", str(store), "--format", "json"]) == 0
+    assert json.loads(capsys.readouterr().out) == [{"n": 6}]
+    monkeypatch.chdir(store.parent)  # a relative --store, as in the default ./store
+    sql = "SELECT row, sum(count)::INT AS fruit FROM counts GROUP BY row ORDER BY row"
+    assert main(["sql", sql, "--store", store.name, "--format", "csv"]) == 0
+    assert capsys.readouterr().out.splitlines() == ["row,fruit", "r01,3", "r02,2"]
+
+
+@pytest.mark.parametrize(
+    "sql",
+    ["SELECT * FROM counts", "SELECT * FROM detections", "SELECT * FROM tracks", "SELECT * FROM runs",
+     "SELECT * FROM attempts", "SELECT * FROM quality_by_row_day", "SELECT * FROM row_day_summary",
+     "SELECT * FROM sub_region_summary", "SELECT * FROM night_runs", "SELECT * FROM failures", "DESCRIBE tracks"],
+    ids=["counts", "detections", "tracks", "runs", "attempts", "quality-by-row-day", "row-day-summary",
+         "sub-region-summary", "night-runs", "failures", "describe"],
+)
+def test_every_view_reads_the_same_with_file_access_limited(store: Path, sql: str) -> None:
+    s = TrackStore(store)
+    ordered = sql if sql.startswith("DESCRIBE") else f"SELECT * FROM ({sql}) ORDER BY ALL"
+    limited = s.query(ordered, allow_files=False)
+    assert limited.equals(s.query(ordered))
+    if sql == "SELECT * FROM counts":
+        assert limited.num_rows == 6
+
+
+def test_limited_connection_cannot_switch_file_access_back_on(store: Path, outside_file: Path) -> None:
+    import duckdb
+
+    con = TrackStore(store).connect(allow_files=False)
+    try:
+        with pytest.raises(duckdb.Error, match="locked"):
+            con.execute("SET enable_external_access = true")
+        with pytest.raises(duckdb.PermissionException):
+            con.execute(f"SELECT * FROM read_csv('{outside_file}')")
+        assert con.execute("SELECT sum(count)::INT FROM counts").fetchone() == (5,)
+    finally:
+        con.close()
