@@ -3,7 +3,8 @@
 Synthetic boxes sliding across a 640x480 frame, ~30 detections per frame, with misses and jitter.
 Each tracker runs the whole sequence `--repeats` times, interleaved; the best run is reported (per-frame time).
 The baselines get pre-built `supervision.Detections` (their native input), so conversion is not
-charged to them; the paper tracker's time includes `finish()` (building the Track objects).
+charged to them; the paper tracker's time includes `finish()` (building the Track objects) and the
+compilation-free steady state of its Numba kernel (compiled, or loaded from the cache, before timing).
 
     .venv/bin/python benchmarks/bench_tracker.py            # writes benchmarks/results/tracker.json
 """
@@ -62,11 +63,13 @@ def main() -> int:
         "paper (update only)": lambda: run_paper(TrackerConfig(), finish=False),
         "paper+motion": lambda: run_paper(TrackerConfig(motion_compensation=True)),
         "paper+motion+relink": lambda: run_paper(TrackerConfig(motion_compensation=True, relink_max_gap_frames=60)),
+        "paper+backward pass": lambda: run_paper(TrackerConfig(backward_min_shared=3)),
         "bytetrack": lambda: run_baseline(ByteTrackTracker),
         "sort": lambda: run_baseline(SORTTracker),
         "ocsort": lambda: run_baseline(OCSORTTracker),
     }
     warnings.simplefilter("ignore")
+    run_paper(TrackerConfig())  # compile (or load) the Numba kernel outside the timed rounds
     # Interleaved repeats (every tracker once per round) so that load from other processes on the
     # shared machine hits all of them alike; the best round of each is reported.
     best = {name: float("inf") for name in candidates}
