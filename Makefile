@@ -34,6 +34,8 @@ browser:
 	  else echo "note: chromium not installed and cannot apt-get; browser tests will be skipped"; fi; }
 
 demo: $(STAMP)
+	@# Prefect creates its home folder but not the parents: on a fresh clone work/ does not exist yet.
+	@mkdir -p "$${PREFECT_HOME:-$(CURDIR)/work/prefect-home}"
 	PREFECT_HOME=$${PREFECT_HOME:-$(CURDIR)/work/prefect-home} $(PY) -m flows.demo
 
 test: $(STAMP) browser
