@@ -17,7 +17,6 @@ import datetime as dt
 import json
 import logging
 import os
-import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,13 +26,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pepperq.capture.manifest import CaptureError, Manifest, SubRegionRef, find_sub_regions, iter_dates, load_manifest
+from pepperq.capture.manifest import (
+    CaptureError, Manifest, SubRegionRef, find_sub_regions, iter_dates, load_manifest, parse_date,
+)
 
 __all__ = ["GT_SCHEMA", "GroundTruth", "iter_ground_truth", "load_ground_truth", "write_ground_truth"]
 
 log = logging.getLogger(__name__)
-
-_DATE_RE = re.compile(r"^\d{4}-\d{2}-\d{2}$")
 
 GT_SCHEMA = pa.schema(
     [
@@ -130,18 +129,6 @@ def load_ground_truth(folder: str | Path, manifest: Manifest) -> GroundTruth | N
     )
 
 
-def _night(captures: Path, day: dt.date | str) -> dt.date:
-    """``day`` as a date; a string must be ``YYYY-MM-DD`` (the error names the folder it would be)."""
-    if isinstance(day, dt.date):
-        return day
-    if not isinstance(day, str) or not _DATE_RE.fullmatch(day):
-        raise CaptureError(f"{captures / str(day)}: {day!r} is not a date folder (expected YYYY-MM-DD)")
-    try:
-        return dt.date.fromisoformat(day)
-    except ValueError as exc:
-        raise CaptureError(f"{captures / day}: {day!r} is not a valid date: {exc}") from None
-
-
 def iter_ground_truth(
     captures: str | Path,
     dates: Iterable[dt.date | str] | None = None,
@@ -170,7 +157,8 @@ def iter_ground_truth(
     captures = Path(captures)
     if not captures.is_dir():
         raise CaptureError(f"{captures}: captures folder not found")
-    days = list(iter_dates(captures)) if dates is None else [_night(captures, d) for d in dates]
+    days = list(iter_dates(captures)) if dates is None else [
+        d if isinstance(d, dt.date) else parse_date(d, str(captures / str(d))) for d in dates]
     wanted_rows = None if rows is None else list(rows)
     for day in days:
         report = find_sub_regions(captures, day, wanted_rows)

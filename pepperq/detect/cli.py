@@ -7,6 +7,7 @@ import json
 import logging
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -115,10 +116,7 @@ def _train(args: argparse.Namespace) -> int:
     report_doc = reports[0].to_dict() if len(reports) == 1 else {c: r.to_dict() for c, r in zip(args.coco, reports)}
     (out / "import_report.json").write_text(json.dumps(report_doc, indent=2), encoding="utf-8")
     boxes_per_quality = {q: sum(r.boxes_per_quality.get(q, 0) for r in reports) for q in qualities.names}
-    ignored: dict[str, int] = {}
-    for r in reports:
-        for k, v in r.ignored_categories.items():
-            ignored[k] = ignored.get(k, 0) + v
+    ignored = dict(sum((Counter(r.ignored_categories) for r in reports), Counter()))
     try:
         quality_weights = parse_quality_weights(args.quality_weights, qualities.names, boxes_per_quality)
     except ValueError as exc:

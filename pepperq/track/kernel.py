@@ -7,8 +7,9 @@ S = Area(T & D) / Area(D) > gamma_bndry against any active track at its updated 
 
 Why compiled: with ~30 boxes a frame the arithmetic is tiny and numpy's per-call overhead
 (~1-3 us per array operation, ~40 operations a frame) was most of the tracker's time. The numpy
-formulation stays in :mod:`pepperq.track.paper` (:func:`~pepperq.track.paper.greedy_match`,
-:func:`~pepperq.track.boxes.intersection_matrix`) as the reference the tests compare this with.
+formulation (:func:`~pepperq.track.paper.greedy_match` over :func:`~pepperq.track.boxes.iou_matrix`
+and :func:`~pepperq.track.boxes.containment_matrix`) is the reference tests/track/test_kernel.py
+compares this with.
 """
 
 from __future__ import annotations
@@ -61,12 +62,13 @@ def associate(
     det_of_track = np.empty(m, np.int64)
     born = np.empty(n, np.bool_)
     cand = np.empty(n, np.bool_)
+    u = np.empty(n, np.float64)
     areas = np.empty(n, np.float32)
     for j in range(n):
         track_row[j] = -1
         born[j] = False
-        u = sign * (xyxy[j, 0] + xyxy[j, 2])
-        cand[j] = scores[j] >= min_score and u < stop_u
+        u[j] = sign * (xyxy[j, 0] + xyxy[j, 2])
+        cand[j] = scores[j] >= min_score and u[j] < stop_u
         areas[j] = (xyxy[j, 2] - xyxy[j, 0]) * (xyxy[j, 3] - xyxy[j, 1])
     for i in range(m):
         det_of_track[i] = -1
@@ -110,7 +112,7 @@ def associate(
                 track_areas[i] = areas[j]
                 track_unseen[i] = 0
     for j in range(n):
-        if not cand[j] or track_row[j] >= 0 or sign * (xyxy[j, 0] + xyxy[j, 2]) <= start_u:
+        if not cand[j] or track_row[j] >= 0 or u[j] <= start_u:
             continue
         explained = False
         bx1, by1, bx2, by2 = xyxy[j, 0], xyxy[j, 1], xyxy[j, 2], xyxy[j, 3]

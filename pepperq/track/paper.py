@@ -10,9 +10,9 @@ Choices where the paper is silent or ambiguous (each pinned by a test in tests/t
 * **Frame 0** initialises a track from every detection with score >= ``min_score``; the start and
   stop zones do not apply to it ("all detected fruit within that frame are treated as unique").
 * **Stage 1** takes pairs greedily by highest IoU and accepts a pair only when IoU > gamma_dt
-  (strictly); it stops at the first pair that is not above it. The tracker computes the same pairs
-  with the uncontested ones taken in one vectorised step (:func:`greedy_match_fast`; a property
-  test checks it against the literal loop :func:`greedy_match`).
+  (strictly); it stops at the first pair that is not above it; equal IoUs are taken in row-major
+  order. The tracker runs this compiled (:func:`pepperq.track.kernel.associate`); a property test
+  checks it against the literal loop :func:`greedy_match` on boxes with exact ties.
 * **"Unseen for three frames"** means three *consecutive* frames without a match: the unseen
   counter resets whenever the track takes a detection, and after the ``max_unseen_frames``-th
   consecutive miss the track is inactive at the end of that frame (so gaps of up to
@@ -39,8 +39,9 @@ Choices where the paper is silent or ambiguous (each pinned by a test in tests/t
   vertical centre line during the run (extrapolated at its velocity), which is also the simulator's
   ground-truth rule. ``all_tracks`` restores the paper's behaviour.
 
-Vectorised: active tracks are held as arrays; IoU / containment are matrices; per-frame history is
-appended as one block per frame and split into tracks once in :meth:`PaperTracker.finish`.
+Active tracks are held as arrays; each frame's association is one compiled call
+(:mod:`pepperq.track.kernel`); per-frame history is appended as one block per frame and split into
+tracks once, vectorised, in :meth:`PaperTracker.finish`.
 """
 
 from __future__ import annotations
@@ -65,7 +66,6 @@ __all__ = [
     "count_by_quality",
     "fuse_quality",
     "greedy_match",
-    "greedy_match_fast",
     "filter_tracks",
     "mark_centre_line_crossings",
     "track_velocities_x",
@@ -194,47 +194,6 @@ def greedy_match(similarity: np.ndarray, threshold: float) -> tuple[np.ndarray, 
         cols.append(c)
         sim[r, :] = -1.0
         sim[:, c] = -1.0
-    return np.asarray(rows, np.int64), np.asarray(cols, np.int64)
-
-
-def greedy_match_fast(similarity: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
-    """Same pairs as :func:`greedy_match`, with the work vectorised.
-
-    A candidate pair (similarity > threshold) whose track and detection are in no other candidate
-    pair is taken by the greedy loop whatever the order, so all of those are accepted at once; the
-    literal highest-first loop runs only over the few pairs that compete for a track or a detection.
-    With exactly equal similarities the order among them follows a stable sort (as the loop's
-    row-major ``argmax`` does).
-
-    Args:
-        similarity: (M, K) similarities.
-        threshold: accept a pair only when its similarity is strictly greater.
-
-    Returns:
-        (rows, cols) int64 arrays of the accepted pairs (not in greedy order).
-    """
-    m, k = similarity.shape
-    if m == 0 or k == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    r, c = np.nonzero(similarity > threshold)
-    if r.size <= 1:
-        return r.astype(np.int64), c.astype(np.int64)
-    solo = (np.bincount(r, minlength=m)[r] == 1) & (np.bincount(c, minlength=k)[c] == 1)
-    if solo.all():
-        return r.astype(np.int64), c.astype(np.int64)
-    rows = r[solo].tolist()
-    cols = c[solo].tolist()
-    rc, cc = r[~solo], c[~solo]
-    order = np.argsort(-similarity[rc, cc], kind="stable")
-    used_r: set[int] = set()
-    used_c: set[int] = set()
-    for i, j in zip(rc[order].tolist(), cc[order].tolist()):
-        if i in used_r or j in used_c:
-            continue
-        used_r.add(i)
-        used_c.add(j)
-        rows.append(i)
-        cols.append(j)
     return np.asarray(rows, np.int64), np.asarray(cols, np.int64)
 
 
@@ -446,11 +405,10 @@ class PaperTracker:
         return out
 
     # ------------------------------------------------------------------ finish
-    def _flat_log(self, local: bool = False):
+    def _flat_log(self):
         """The run so far as one row per (frame, active track): frame, track id, held box, score,
         quality probabilities and detected flag (score and probabilities 0 when not detected), and
-        the detection matched in that row (-1 if none): its index among all the run's detections
-        stacked in frame order, or with ``local`` its row in its frame's Detections."""
+        the row in that frame's Detections of the detection the track took (-1 if none)."""
         k = self.num_qualities
         if not self._log:
             z = np.zeros(0, np.int64)
@@ -470,8 +428,7 @@ class PaperTracker:
         all_probs = np.concatenate([e[4].quality_probs for e in self._log] + [np.zeros((1, k), np.float32)])
         scores = np.where(detected, all_scores[flat], 0.0).astype(np.float32)
         probs = np.where(detected[:, None], all_probs[flat], 0.0).astype(np.float32)
-        index = row if local else np.where(detected, flat, -1)
-        return frame, ids, boxes, scores, probs, detected, index
+        return frame, ids, boxes, scores, probs, detected, row
 
     def finish(self) -> list[Track]:
         """Close every track and return all tracks of the run, sorted by ``track_id``.
@@ -486,7 +443,7 @@ class PaperTracker:
         """
         if self._finished is not None:
             return self._finished
-        frame, ids, boxes, scores, probs, detected, det_index = self._flat_log()
+        frame, ids, boxes, scores, probs, detected, det_row = self._flat_log()
         cfg = self.cfg
         if cfg.backward_min_shared > 0 and self._log:
             from pepperq.track.relink import merge_forward_backward
@@ -498,13 +455,10 @@ class PaperTracker:
                 self.num_qualities)
             for entry in reversed(self._log):
                 back.update(entry[4])
-            b_frame, b_ids, b_boxes, b_scores, b_probs, b_detected, b_local = back._flat_log(local=True)
-            b_frame = self._frame - 1 - b_frame  # back to forward frame numbers
-            offsets = np.cumsum([0] + [len(e[4]) for e in self._log])[:-1]
-            b_index = np.where(b_detected, offsets[b_frame] + b_local, -1)
+            b_frame, b_ids, _, _, _, _, b_row = back._flat_log()
             frame, ids, boxes, scores, probs, detected = merge_forward_backward(
-                (frame, ids, boxes, scores, probs, detected, det_index),
-                (b_frame, b_ids, b_boxes, b_scores, b_probs, b_detected, b_index), cfg.backward_min_shared)
+                (frame, ids, boxes, scores, probs, detected, det_row),
+                (self._frame - 1 - b_frame, b_ids, b_row), cfg.backward_min_shared)  # back to forward frame numbers
         self._log = []
         line_x = self.frame_size[0] * cfg.count_line_frac if cfg.count_rule == "centre_line" else None
         if cfg.relink_max_gap_frames > 0:

@@ -142,11 +142,9 @@ def relink_tracks(tracks: Sequence[Track], cfg: TrackerConfig, direction: str = 
     return linked
 
 
-#: One pass's rows: (frame, track id, box, score, quality probs, detected, detection index or -1).
-PassRows = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
-
-
-def merge_forward_backward(forward: PassRows, backward: PassRows, min_shared: int) -> tuple[np.ndarray, ...]:
+def merge_forward_backward(
+    forward: tuple[np.ndarray, ...], backward: tuple[np.ndarray, np.ndarray, np.ndarray], min_shared: int
+) -> tuple[np.ndarray, ...]:
     """Join forward tracks that one backward track connects (the backward pass of the tracker).
 
     Forward and backward tracks are the nodes of a graph; a forward and a backward track are joined
@@ -159,8 +157,10 @@ def merge_forward_backward(forward: PassRows, backward: PassRows, min_shared: in
     Where a component has two rows in one frame the detected one with the higher score is kept.
 
     Args:
-        forward, backward: each pass's rows (see :data:`PassRows`), frames numbered forward;
-            detection indices refer to the same stacking of the run's detections.
+        forward: the forward pass's rows, one per (frame, track): (frame, track id, box, score,
+            quality probs, detected, detection row), the detection row being the detection's index
+            in its frame's Detections or -1 (:meth:`PaperTracker._flat_log`).
+        backward: the backward pass's (frame, track id, detection row), frames numbered forward.
         min_shared: detections two tracks must share to be joined (>= 1).
 
     Returns:
@@ -172,18 +172,23 @@ def merge_forward_backward(forward: PassRows, backward: PassRows, min_shared: in
     """
     if min_shared < 1:
         raise ValueError(f"min_shared must be >= 1, got {min_shared}")
-    frame, ids, boxes, scores, probs, detected, f_index = forward
-    _, b_ids, _, _, _, b_det, b_index = backward
+    frame, ids, boxes, scores, probs, detected, f_row = forward
+    b_frame, b_ids, b_row = backward
+    b_det = b_row >= 0
     if ids.size == 0 or b_ids.size == 0:
         return frame, ids, boxes, scores, probs, detected
+    # A detection is (frame, row in that frame): one integer key for both passes.
+    width = int(max(f_row.max(), b_row.max())) + 1
+    f_key = frame * width + f_row
+    b_key = b_frame * width + b_row
     f_uniq, f_node = np.unique(ids, return_inverse=True)
     b_uniq, b_node = np.unique(b_ids, return_inverse=True)
     n_f, n_b = f_uniq.size, b_uniq.size
-    n_det = int(max(f_index.max(), b_index.max())) + 1
+    n_det = int(max(frame.max(), b_frame.max()) + 1) * width
     fwd_of = np.full(n_det, -1, np.int64)
     bwd_of = np.full(n_det, -1, np.int64)
-    fwd_of[f_index[detected]] = f_node[detected]
-    bwd_of[b_index[b_det]] = b_node[b_det]
+    fwd_of[f_key[detected]] = f_node[detected]
+    bwd_of[b_key[b_det]] = b_node[b_det]
     both = (fwd_of >= 0) & (bwd_of >= 0)
     pair, shared = np.unique(fwd_of[both] * n_b + bwd_of[both], return_counts=True)
     pair = pair[shared >= min_shared]

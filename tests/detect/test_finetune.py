@@ -172,3 +172,20 @@ def test_early_stopping_patience_carries_across_resume(tmp_path):
                          resume=True)
     vals = [h for h in (tmp_path / "run" / "history.jsonl").read_text().splitlines() if '"val"' in h]
     assert res.epochs_done == 4 and len(vals) == 4
+
+
+def test_quality_weights_reach_the_training_loss(tmp_path):
+    js = write_coco(tmp_path / "data", n_images=2)
+    samples, _ = load_coco(js, tmp_path / "data" / "images", QualityClasses())
+    cfg = DetectorConfig(variant="parallel", **TINY)
+
+    def first_quality_loss(weights, name):
+        seen = []
+        settings = TrainSettings(epochs=1, batch_size=2, lr=1e-3, warmup_iters=1, num_threads=1, crop_px=None,
+                                 quality_weights=weights)
+        train_detector(samples, [], cfg, settings, tmp_path / name, on_step=lambda s, n, losses: seen.append(losses))
+        return seen[0]["loss_quality"]
+
+    plain = first_quality_loss(None, "plain")
+    assert first_quality_loss((1.0, 1.0, 1.0), "ones") == pytest.approx(plain, rel=1e-5)  # same seed, same batch
+    assert first_quality_loss((1.0, 5.0, 1.0), "mixed_x5") != pytest.approx(plain, rel=1e-3)

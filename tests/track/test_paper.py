@@ -11,7 +11,6 @@ from hypothesis import strategies as st
 
 from pepperq.config import ConfigError, TrackerConfig
 from pepperq.track import PaperTracker, Track, count_by_quality, fuse_quality, greedy_match
-from pepperq.track.paper import greedy_match_fast
 from pepperq.track.synthetic import synthetic_sequence
 from pepperq.types import Detections, QualityClasses
 
@@ -375,15 +374,6 @@ def test_centre_line_counting_rule(cxs, counted):
 def test_centre_line_rule_mirrors_for_left_to_right():
     assert _run_line([300, 310, 320, 330], direction="left_to_right").counted is True
     assert _run_line([330, 340, 350], direction="left_to_right").counted is False
-
-
-@settings(max_examples=200, deadline=None)
-@given(st.integers(0, 8), st.integers(0, 8), st.integers(0, 10_000), st.floats(0.0, 0.9, allow_subnormal=False))
-def test_property_fast_greedy_equals_the_paper_loop(m, k, seed, threshold):
-    sim = np.random.default_rng(seed).random((m, k))  # distinct values almost surely
-    slow = set(zip(*(a.tolist() for a in greedy_match(sim, threshold))))
-    fast = set(zip(*(a.tolist() for a in greedy_match_fast(sim, threshold))))
-    assert fast == slow
 
 
 @pytest.mark.parametrize("fusion", ["majority", "mean_probs"])

@@ -57,7 +57,7 @@ def test_relink_is_a_no_op_without_candidates_and_keeps_order():
 
 
 def _rows(tracks):
-    """(frame, id, detection index) rows of hand-built passes: tracks = {id: [(frame, det_index or -1), ...]}."""
+    """Hand-built pass rows: tracks = {id: [(frame, detection row in that frame or -1), ...]}."""
     frame, ids, index = [], [], []
     for tid, rows in tracks.items():
         for f, d in rows:
@@ -71,16 +71,21 @@ def _rows(tracks):
     return frame, ids, boxes, scores, probs, index >= 0, index
 
 
+def _back(rows):
+    """A backward pass needs only (frame, track id, detection row)."""
+    return rows[0], rows[1], rows[6]
+
+
 def test_a_backward_track_joins_the_two_forward_fragments_it_spans():
     from pepperq.track.relink import merge_forward_backward
 
     fwd = _rows({1: [(f, f) for f in range(5)], 2: [(f, f) for f in range(5, 10)], 3: [(f, 20 + f) for f in range(10)]})
     bwd = _rows({7: [(f, f) for f in range(2, 8)], 8: [(f, 20 + f) for f in range(10)]})
-    frame, ids, boxes, scores, probs, detected = merge_forward_backward(fwd, bwd, min_shared=3)
+    frame, ids, boxes, scores, probs, detected = merge_forward_backward(fwd, _back(bwd), min_shared=3)
     assert sorted(set(ids.tolist())) == [1, 3]  # 1 and 2 share 3 detections each with backward track 7
     assert frame[ids == 1].tolist() == list(range(10)) and detected[ids == 1].all()
     # Sharing fewer than min_shared detections joins nothing.
-    _, ids4, *_ = merge_forward_backward(fwd, bwd, min_shared=4)
+    _, ids4, *_ = merge_forward_backward(fwd, _back(bwd), min_shared=4)
     assert sorted(set(ids4.tolist())) == [1, 2, 3]
 
 
@@ -90,29 +95,43 @@ def test_joined_fragments_overlapping_in_time_keep_one_row_per_frame_the_detecte
     # Forward track 2 was born while 1 was still alive (frames 3-4 of both); 1 missed frame 4.
     fwd = _rows({1: [(0, 0), (1, 1), (2, 2), (3, 3), (4, -1)], 2: [(3, 10), (4, 11), (5, 12), (6, 13)]})
     bwd = _rows({5: [(0, 0), (1, 1), (2, 2), (3, 10), (4, 11), (5, 12), (6, 13)]})
-    frame, ids, boxes, scores, probs, detected = merge_forward_backward(fwd, bwd, min_shared=2)
+    frame, ids, boxes, scores, probs, detected = merge_forward_backward(fwd, _back(bwd), min_shared=2)
     assert ids.tolist() == [1] * 7 and frame.tolist() == list(range(7))
     assert detected.all()
     assert scores[3] == np.float32(0.5 + 0.1)  # frame 3: detection 10 (score 0.60) beats detection 3 (0.53)
 
 
-def test_backward_pass_keeps_every_detection_and_never_adds_tracks():
-    rng = np.random.default_rng(3)
-    frames = []
-    for f in range(120):
-        boxes = []
-        for k in range(12):
-            cx = 700 + 70 * k - 9 * f
-            if 0 < cx < 640 and rng.random() > 0.35:  # many misses: fragments
-                boxes.append((cx - 22, 100 + 25 * (k % 5), cx + 22, 150 + 25 * (k % 5)))
-        frames.append(boxes)
-    plain = run(frames)
-    both = run(frames, backward_min_shared=2)
-    assert 0 < len(both) <= len(plain)
+def test_backward_pass_joins_fragments_without_new_detections_or_mixing_fruit():
+    from pepperq.track.synthetic import synthetic_sequence
+
+    # Jittered, often-missed fruit: some fragments of the forward pass are one backward track.
+    seq = synthetic_sequence(num_frames=60, num_fruit=25, speed_px=10.0, box_size_px=(30, 50), miss_prob=0.3,
+                             jitter_px=4.0, seed=5)
+
+    def track(**cfg):
+        t = PaperTracker(TrackerConfig(count_rule="all_tracks", **cfg), frame_size=seq.frame_size)
+        for d in seq.detections:
+            t.update(d)
+        return t.finish()
+
+    plain = track()
+    both = track(backward_min_shared=2)
+    assert 0 < len(both) < len(plain)
 
     def covered(tracks):
         return sorted((int(f), tuple(np.round(b, 3))) for t in tracks for f, b, d in zip(t.frames, t.xyxy, t.detected) if d)
 
-    assert covered(both) == covered(plain)
+    # Every detection a joined track holds is one the forward pass had; where two joined fragments
+    # were both detected in one frame only one row stays (a track holds one detection per frame).
+    assert set(covered(both)) <= set(covered(plain))
     ids = [t.track_id for t in both]
     assert len(ids) == len(set(ids))
+    # Joining never puts two fruit into one track that the forward pass kept apart.
+    fruit_of = {(f, tuple(np.round(b, 3))): int(fid) for f, (d, fids) in enumerate(zip(seq.detections, seq.fruit_ids))
+                for b, fid in zip(d.xyxy, fids)}
+
+    def mixed_tracks(tracks):
+        return sum(len({fruit_of[(int(f), tuple(np.round(b, 3)))] for f, b, d in zip(t.frames, t.xyxy, t.detected)
+                        if d}) > 1 for t in tracks)
+
+    assert mixed_tracks(both) <= mixed_tracks(plain)
