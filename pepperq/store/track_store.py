@@ -706,13 +706,14 @@ class TrackStore:
     ) -> duckdb.DuckDBPyConnection:
         """A read-only DuckDB connection with the views, paths resolved against the store root.
 
-        Uses ``pepperq.duckdb`` when it exists, else an in-memory database with the views (the
-        store is never written by a reader).
+        Uses ``pepperq.duckdb`` when it exists, else (and always when pinned: ``snapshot`` or not
+        ``allow_files``) an in-memory database with the views of ``sql/`` (the store is never written
+        by a reader).
 
         Args:
             retries, delay_s: how long to wait while a writer holds the database file.
             snapshot: pin every night as published now, for a reader that runs several queries (a
-                report): TEMP views over the resolved ``.night~`` folders shadow the table views (and
+                report): views over the resolved ``.night~`` folders replace the table views (and
                 so feed the summary views), so a night re-published meanwhile does not mix into later
                 queries. A pinned night stays readable through one more re-publish (the previous
                 generation is kept until the next).
@@ -723,17 +724,20 @@ class TrackStore:
                 ``snapshot`` (DuckDB checks a relative path before ``file_search_path`` resolves it).
                 The configuration is then locked, so a query cannot switch access back on.
         """
-        if self.db_path.is_file():
+        pinned = snapshot or not allow_files
+        if self.db_path.is_file() and not pinned:
             con = _connect_with_retry(self.db_path, read_only=True, retries=retries, delay_s=delay_s)
             con.execute("SET file_search_path = ?", [str(self.root)])
         else:
+            # A pinned reader builds its own in-memory views, so the pinned table views replace the
+            # plain ones (a TEMP view over the read-only file would list every table twice in SHOW TABLES).
             if not (self.root / PUBLISHED_DIR).is_dir():
                 raise StoreError(f"{self.root}: not a pepperq store (no {PUBLISHED_DIR}/ folder); run a night first")
             con = duckdb.connect(":memory:")
             con.execute("SET file_search_path = ?", [str(self.root)])
             for f in self.sql_files():
                 con.execute(f.read_text(encoding="utf-8"))
-        if snapshot or not allow_files:
+        if pinned:
             self._pin_published(con)
         if not allow_files:
             # Order matters: the allowed folder must be set while access is still on.
@@ -743,7 +747,7 @@ class TrackStore:
         return con
 
     def _pin_published(self, con: duckdb.DuckDBPyConnection) -> None:
-        """Shadow the table views with TEMP views over the night generations published right now."""
+        """Replace the table views of an in-memory connection with views over the night generations published now."""
         pub = Path(os.path.abspath(self.root)) / PUBLISHED_DIR  # absolute, no "..": see connect(allow_files)
         folders = [pub / os.readlink(p) if p.is_symlink() else p for p in sorted(pub.glob("date=*"))]
         if not folders:
@@ -752,7 +756,7 @@ class TrackStore:
         date = r"regexp_extract(filename, '(\d{4}-\d{2}-\d{2})[^/]*/[^/]+$', 1)::DATE"
         for name in PUBLISHED:
             files = ", ".join("'" + str(f / f"{name}.parquet").replace("'", "''") + "'" for f in folders)
-            con.execute(f"CREATE OR REPLACE TEMP VIEW {name} AS SELECT {date} AS date, * EXCLUDE (filename) "
+            con.execute(f"CREATE OR REPLACE VIEW {name} AS SELECT {date} AS date, * EXCLUDE (filename) "
                         f"FROM read_parquet([{files}], filename = true)")
 
     def query(self, sql: str, params: Sequence[Any] | dict | None = None, allow_files: bool = True) -> pa.Table:

@@ -102,6 +102,14 @@ def test_every_view_reads_the_same_with_file_access_limited(store: Path, sql: st
         assert limited.num_rows == 6
 
 
+def test_show_tables_lists_each_view_once_with_file_access_limited(store: Path) -> None:
+    s = TrackStore(store)
+    names = s.query("SHOW TABLES", allow_files=False).column("name").to_pylist()
+    assert len(names) == len(set(names))
+    assert sorted(names) == sorted(s.query("SHOW TABLES").column("name").to_pylist())
+    assert {"counts", "tracks", "detections", "row_day_summary"} <= set(names)
+
+
 def test_limited_connection_cannot_switch_file_access_back_on(store: Path, outside_file: Path) -> None:
     import duckdb
 
