@@ -58,6 +58,9 @@ def register(subparsers) -> None:
                    help="Parallel only: class weights of the quality loss. 'none' (the paper's plain "
                         "cross-entropy), 'auto' (inverse square root of each quality's box count, mean 1: "
                         "helps a rare class such as mixed), or one number per quality, e.g. 1,2,1")
+    p.add_argument("--quality-ramp-iters", type=int, default=0, metavar="N",
+                   help="Parallel only: raise the quality loss's weight linearly from 0 to 1 over the first N "
+                        "steps, so detection is learnt first (default 0: full weight, the paper's loss)")
     p.add_argument("--name", default=None, help="model name stored in the weights")
     p.set_defaults(func=_train)
 
@@ -127,6 +130,12 @@ def _train(args: argparse.Namespace) -> int:
             print("error: --quality-weights applies to the parallel variant only", file=sys.stderr)
             return 2
         log.info("quality loss weights: %s", dict(zip(qualities.names, quality_weights)))
+    if args.quality_ramp_iters and args.variant != "parallel":
+        print("error: --quality-ramp-iters applies to the parallel variant only", file=sys.stderr)
+        return 2
+    if args.quality_ramp_iters < 0:
+        print(f"error: --quality-ramp-iters must be >= 0, got {args.quality_ramp_iters}", file=sys.stderr)
+        return 2
     train, val = split_samples(samples, args.val_fraction, args.seed)
     init_cfg = None
     if args.init is not None:
@@ -146,7 +155,7 @@ def _train(args: argparse.Namespace) -> int:
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, warmup_iters=args.warmup_iters, seed=args.seed,
         max_minutes=args.max_minutes, num_threads=args.threads, crop_px=args.crop or None,
         freeze_backbone_iters=args.freeze_backbone_iters, patience_vals=args.patience,
-        quality_weights=quality_weights,
+        quality_weights=quality_weights, quality_ramp_iters=args.quality_ramp_iters,
     )
     info = {
         "name": args.name or f"{args.variant}_frcnn",

@@ -33,7 +33,7 @@ from pepperq.evaluate.detection import FrameTruth, evaluate_detections
 from pepperq.types import QualityClasses
 
 __all__ = ["PARAMETER_GROUPS", "TrainSettings", "TrainResult", "init_from_model", "train_detector", "evaluate_model",
-           "predict_samples", "parse_quality_weights"]
+           "predict_samples", "parse_quality_weights", "quality_loss_factor", "total_loss"]
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +66,9 @@ class TrainSettings:
             ``best.safetensors`` keeps the best weights either way.
         quality_weights: Parallel-FRCNN: per-quality class weights of the quality cross-entropy (one per
             quality, in order; ``None`` = unweighted, the paper's loss). See :func:`parse_quality_weights`.
+        quality_ramp_iters: Parallel-FRCNN: the quality loss enters the total with weight
+            ``min(1, step / quality_ramp_iters)``, so detection is learnt first (0 = full weight from the
+            start, the paper's L = Ld + Lq). See :func:`quality_loss_factor`.
     """
 
     epochs: int = 12
@@ -85,10 +88,13 @@ class TrainSettings:
     freeze_backbone_iters: int = 0
     patience_vals: int | None = None
     quality_weights: tuple[float, ...] | None = None
+    quality_ramp_iters: int = 0
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
+        if self.quality_ramp_iters < 0:
+            raise ValueError(f"quality_ramp_iters must be >= 0, got {self.quality_ramp_iters}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.quality_weights is not None:
@@ -157,6 +163,16 @@ def _lr_factor(step: int, total: int, warmup: int, time_progress: float = 0.0) -
         return 0.01 + 0.99 * step / max(1, warmup)
     progress = max((step - warmup) / max(1, total - warmup), time_progress)
     return 0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def quality_loss_factor(step: int, ramp_iters: int) -> float:
+    """The weight of the quality loss at ``step``: linear from 0 to 1 over ``ramp_iters`` steps (0: always 1)."""
+    return 1.0 if ramp_iters <= 0 else min(1.0, step / ramp_iters)
+
+
+def total_loss(losses: dict[str, torch.Tensor], quality_factor: float = 1.0) -> torch.Tensor:
+    """The training loss: the sum of the model's losses, the quality loss (if any) times ``quality_factor``."""
+    return sum(v * quality_factor if k == "loss_quality" else v for k, v in losses.items())
 
 
 def predict_samples(model: torch.nn.Module, config: DetectorConfig, samples: Sequence[Sample], batch_size: int = 4):
@@ -426,7 +442,7 @@ def train_detector(
             idx = order[b * settings.batch_size : (b + 1) * settings.batch_size]
             images, targets = collate([dataset[int(i)] for i in idx])
             losses = model(images, targets)
-            loss = sum(losses.values())
+            loss = total_loss(losses, quality_loss_factor(step, settings.quality_ramp_iters))
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"loss is {loss.item()} at step {step}: {({k: v.item() for k, v in losses.items()})}")
             elapsed = elapsed_before + time.monotonic() - t0

@@ -16,6 +16,7 @@ estimate is not 0; 0 when both are 0); the signed error is kept beside it.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import itertools
 import logging
 import time
@@ -26,7 +27,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 import numpy as np
 
 from pepperq.capture.ground_truth import GroundTruth, iter_ground_truth
-from pepperq.capture.manifest import CaptureError, Manifest, SubRegionRef
+from pepperq.capture.manifest import MANIFEST_NAME, CaptureError, Manifest, SubRegionRef
 from pepperq.config import TrackerConfig
 from pepperq.detect.oracle import DetectionNoise, degrade_detections, scene_shift_from_gt
 from pepperq.track.baselines import make_tracker
@@ -146,6 +147,15 @@ def _image_factory(ref: SubRegionRef, manifest: Manifest) -> ImageFactory:
     return frames
 
 
+def capture_fingerprint(ref: SubRegionRef) -> str:
+    """Identifies one capture for the detections cache: its absolute folder and its manifest file's
+    bytes and modification time (a capture re-written in place gets a new one)."""
+    manifest = ref.path / MANIFEST_NAME
+    st = manifest.stat()
+    digest = hashlib.sha256(manifest.read_bytes()).hexdigest()[:16]
+    return f"{ref.path.resolve()}|{digest}|{st.st_mtime_ns}"
+
+
 def model_detections(
     ref: SubRegionRef, manifest: Manifest, detector: FrameDetector, num_frames: int, batch_size: int = 8,
     min_score: float = 0.0, cache_dir: str | Path | None = None,
@@ -160,16 +170,21 @@ def model_detections(
         min_score: drop detections scored below this (the tracker applies its own ``min_score`` too).
         cache_dir: if given, detections are kept in ``<cache_dir>/<detector version>/<date>/<row>/<sub>.npz``
             and read back on the next call (tuning runs the tracker many times on the same detections).
+            A cached file is used only if it was made from this very capture (its folder and manifest,
+            see :func:`capture_fingerprint`): two farms with the same dates and rows share cache paths.
     """
     k = len(detector.qualities)
     cache = None
+    source = capture_fingerprint(ref)
     if cache_dir is not None:
         cache = Path(cache_dir) / detector.version / ref.date.isoformat() / ref.row / f"{ref.sub_region}.npz"
         if cache.is_file():
             with np.load(cache) as z:
                 bounds, xyxy, scores, probs = z["bounds"], z["xyxy"], z["scores"], z["probs"]
-            if len(bounds) == num_frames + 1:
+                cached_source = str(z["source"]) if "source" in z.files else None
+            if len(bounds) == num_frames + 1 and cached_source == source:
                 return [Detections(xyxy[a:b], scores[a:b], probs[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
+            log.info("%s: cached detections in %s are from another capture; recomputing", ref.key, cache)
     out = [Detections.empty(k) for _ in range(num_frames)]
     for batch in batched(open_frames(ref.path, manifest), batch_size):
         for frame, dets in zip(batch, detector.detect_batch([f.image for f in batch], [f.index for f in batch])):
@@ -178,7 +193,7 @@ def model_detections(
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache.with_suffix(".tmp.npz")
-        np.savez(tmp, bounds=np.cumsum([0] + [len(d) for d in out]),
+        np.savez(tmp, source=np.array(source), bounds=np.cumsum([0] + [len(d) for d in out]),
                  xyxy=np.concatenate([d.xyxy for d in out]) if out else np.zeros((0, 4), np.float32),
                  scores=np.concatenate([d.scores for d in out]) if out else np.zeros(0, np.float32),
                  probs=np.concatenate([d.quality_probs for d in out]) if out else np.zeros((0, k), np.float32))

@@ -189,3 +189,36 @@ def test_quality_weights_reach_the_training_loss(tmp_path):
     plain = first_quality_loss(None, "plain")
     assert first_quality_loss((1.0, 1.0, 1.0), "ones") == pytest.approx(plain, rel=1e-5)  # same seed, same batch
     assert first_quality_loss((1.0, 5.0, 1.0), "mixed_x5") != pytest.approx(plain, rel=1e-3)
+
+
+def test_quality_loss_ramps_from_zero_and_leaves_the_detection_losses_alone():
+    from pepperq.detect.train import quality_loss_factor, total_loss
+
+    assert [quality_loss_factor(s, 100) for s in (0, 25, 100, 500)] == [0.0, 0.25, 1.0, 1.0]
+    assert quality_loss_factor(0, 0) == 1.0  # no ramp: the paper's L = Ld + Lq from the first step
+    losses = {"loss_classifier": torch.tensor(0.5), "loss_box_reg": torch.tensor(0.25), "loss_quality": torch.tensor(2.0)}
+    assert float(total_loss(losses)) == pytest.approx(2.75)
+    assert float(total_loss(losses, 0.25)) == pytest.approx(1.25)
+    assert float(total_loss({k: v for k, v in losses.items() if k != "loss_quality"}, 0.0)) == pytest.approx(0.75)
+    with pytest.raises(ValueError, match="quality_ramp_iters"):
+        TrainSettings(quality_ramp_iters=-1)
+
+
+def test_quality_layer_gets_no_gradient_while_the_ramp_is_at_zero(tmp_path):
+    """With the ramp at 0 (its first step), one SGD-like step must leave the quality layer exactly as it was."""
+    js = write_coco(tmp_path / "data", n_images=2)
+    samples, _ = load_coco(js, tmp_path / "data" / "images", QualityClasses())
+    cfg = DetectorConfig(variant="parallel", **TINY)
+    init = _init_file(tmp_path)
+
+    def quality_layer_after_one_step(ramp, name):
+        settings = TrainSettings(epochs=1, batch_size=2, lr=1e-2, warmup_iters=1, num_threads=1, crop_px=None,
+                                 weight_decay=0.0, quality_ramp_iters=ramp)
+        train_detector(samples, [], cfg, settings, tmp_path / name, init=init)
+        state, _, _ = load_weights(tmp_path / name / "last.safetensors")
+        return {k: v for k, v in state.items() if "quality_predictor" in k}
+
+    before = {k: v for k, v in load_weights(init)[0].items() if "quality_predictor" in k}
+    ramped, plain = quality_layer_after_one_step(1000, "ramped"), quality_layer_after_one_step(0, "plain")
+    assert before and all(torch.equal(ramped[k], before[k]) for k in before)
+    assert any(not torch.equal(plain[k], before[k]) for k in before)

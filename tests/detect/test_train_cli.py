@@ -80,6 +80,10 @@ def test_mismatched_coco_and_images_and_bad_weights_are_refused(tmp_path, capsys
     assert "positive" in capsys.readouterr().err
     assert main(base + ["--quality-weights", "auto", "--variant", "multiclass"]) == 2
     assert "parallel variant only" in capsys.readouterr().err
+    assert main(base + ["--quality-ramp-iters", "100", "--variant", "multiclass"]) == 2
+    assert "--quality-ramp-iters applies to the parallel variant only" in capsys.readouterr().err
+    assert main(base + ["--quality-ramp-iters", "-5"]) == 2
+    assert "must be >= 0" in capsys.readouterr().err
 
 
 def test_resume_without_a_run_is_refused(tmp_path, capsys):

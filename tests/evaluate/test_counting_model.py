@@ -1,6 +1,7 @@
 """Count evaluation on a real detector's detections (pepperq.evaluate.counting.model_detections)."""
 
 import datetime as dt
+import os
 
 import numpy as np
 import pytest
@@ -45,3 +46,23 @@ def test_model_detections_are_frame_aligned_and_cached(tmp_path):
     for a, b in zip(dets, again):
         np.testing.assert_array_equal(a.xyxy, b.xyxy)
         np.testing.assert_array_equal(a.quality_probs, b.quality_probs)
+
+
+def test_cached_detections_of_another_farm_with_the_same_dates_are_not_reused(tmp_path):
+    """Two captures folders with the same date/row/sub-region share a cache path; each must get its own."""
+    refs = []
+    for farm in ("farm-a", "farm-b"):
+        folder = tmp_path / farm / "2026-12-01" / "row-01" / "sub-01"
+        manifest = make_frames_capture(folder, n=6)
+        refs.append((SubRegionRef(tmp_path / farm, dt.date(2026, 12, 1), "row-01", "sub-01"), manifest))
+    (ref_a, man_a), (ref_b, man_b) = refs
+    model_detections(ref_a, man_a, IndexDetector(), num_frames=6, cache_dir=tmp_path / "c")
+    det_b = IndexDetector()
+    model_detections(ref_b, man_b, det_b, num_frames=6, cache_dir=tmp_path / "c")
+    assert sorted(det_b.frames_seen) == list(range(6))  # recomputed, not farm A's
+    model_detections(ref_b, man_b, Exploding(), num_frames=6, cache_dir=tmp_path / "c")  # now farm B's is cached
+    st = (ref_b.path / "manifest.json").stat()  # the capture re-written in place (same bytes, a later time)
+    os.utime(ref_b.path / "manifest.json", ns=(st.st_atime_ns, st.st_mtime_ns + 2_000_000_000))
+    det_again = IndexDetector()
+    model_detections(ref_b, man_b, det_again, num_frames=6, cache_dir=tmp_path / "c")
+    assert sorted(det_again.frames_seen) == list(range(6))
