@@ -82,6 +82,10 @@ class TrackerConfig:
     relink_max_distance: float = 1.0
     #: Re-linking: the two boxes' areas may differ by at most this factor.
     relink_max_area_ratio: float = 2.0
+    #: Re-linking: the later track may also start while the earlier one is still seen, in its last
+    #: this many detected frames (a second box on the fruit took over: a leaf split it, or its box
+    #: jumped past the IoU test); their boxes are then compared in the same frame. 0: only after it.
+    relink_max_overlap_frames: int = 0
     #: Offline forward-backward pass (beyond the paper): also track the run's detections in reverse
     #: (frames backwards, zones swapped) and merge every forward and backward track that share at
     #: least this many detections (a fruit the forward pass split in two is usually one backward
@@ -100,6 +104,7 @@ class TrackerConfig:
         _check_range(src, "relink_max_gap_frames", self.relink_max_gap_frames, 0, 10000)
         _check_range(src, "relink_max_distance", self.relink_max_distance, 0.0, 100.0)
         _check_range(src, "relink_max_area_ratio", self.relink_max_area_ratio, 1.0, 100.0)
+        _check_range(src, "relink_max_overlap_frames", self.relink_max_overlap_frames, 0, 10000)
         _check_range(src, "backward_min_shared", self.backward_min_shared, 0, 10000)
         _check_range(src, "count_line_frac", self.count_line_frac, 0.0, 1.0)
         if self.count_rule not in ("centre_line", "all_tracks"):

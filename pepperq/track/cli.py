@@ -68,6 +68,8 @@ def _common(p: argparse.ArgumentParser, split_flag: str = "--split") -> None:
                    help="with --detections model: a .safetensors file (default: the shipped model)")
     p.add_argument("--detections-cache", type=Path, default=None,
                    help="with --detections model: keep the model's detections here for later runs")
+    p.add_argument("--threads", type=int, default=None,
+                   help="with --detections model: torch threads (default: torch's; 1 is fastest beside another job)")
     p.add_argument(split_flag, dest="split", nargs="*", default=None, metavar="SEL",
                    help="sub-regions to use: dates, row names or key prefixes (date/row[/sub]); default all")
     p.add_argument("--seed", type=int, default=0, help="seed of the gt-noisy degradation")
@@ -87,7 +89,7 @@ def _sequences(args: argparse.Namespace, qualities: QualityClasses, with_images:
     if args.detections == "model":
         from pepperq.detect import load_detector
 
-        detector = load_detector(args.model)
+        detector = load_detector(args.model, num_threads=args.threads)
     seqs = load_sequences(args.captures, qualities, args.detections, seed=args.seed, with_images=with_images,
                           min_visible_fraction=args.min_visible_fraction, detector=detector,
                           detections_cache=args.detections_cache)
@@ -166,6 +168,8 @@ _GRIDS = {
         "min_track_mean_score": (0.0, 0.7, 0.8),
         "min_score": (0.5, 0.7),
         "backward_min_shared": (0, 3),
+        # A second box taking over a fruit overlapped the old track by 3-5 frames on farm 2.
+        "relink_max_overlap_frames": (0, 6),
     },
 }
 
@@ -230,6 +234,7 @@ def _per_rate(cfg: TrackerConfig, step: int) -> TrackerConfig:
         cfg,
         min_track_detections=max(1, math.ceil(cfg.min_track_detections / step)),
         relink_max_gap_frames=math.ceil(cfg.relink_max_gap_frames / step),
+        relink_max_overlap_frames=math.ceil(cfg.relink_max_overlap_frames / step),
     )
 
 
@@ -246,7 +251,8 @@ def _sweep(args: argparse.Namespace) -> int:
     out = []
     print(f"{len(seqs)} sub-regions, detections: {args.detections}, motion from "
           f"{'detections only' if args.no_images else 'images (phase correlation)'}; at 1/N of the rate "
-          "min_track_detections and relink_max_gap_frames are divided by N (same time span)")
+          "min_track_detections, relink_max_gap_frames and relink_max_overlap_frames are divided by N "
+          "(same time span)")
     head = f"{'rate':<8}{'variant':<13}{'est':>6}{'gt':>6}{'total err %':>13}{'worst q %':>11}{'mean |sub| %':>14}{'HOTA':>8}"
     print(head)
     print("-" * len(head))

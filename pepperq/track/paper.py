@@ -461,7 +461,7 @@ class PaperTracker:
                 (self._frame - 1 - b_frame, b_ids, b_row), cfg.backward_min_shared)  # back to forward frame numbers
         self._log = []
         line_x = self.frame_size[0] * cfg.count_line_frac if cfg.count_rule == "centre_line" else None
-        if cfg.relink_max_gap_frames > 0:
+        if cfg.relink_max_gap_frames > 0 or cfg.relink_max_overlap_frames > 0:
             from pepperq.track.relink import relink_tracks
 
             tracks = tracks_from_log(frame, ids, boxes, scores, probs, detected, fusion=cfg.quality_fusion)

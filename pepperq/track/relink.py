@@ -62,10 +62,13 @@ def relink_tracks(tracks: Sequence[Track], cfg: TrackerConfig, direction: str = 
     frame, B's first box centre lies within ``cfg.relink_max_distance`` box sizes (the square root
     of the area, averaged over the two boxes) plus 15 % of the distance travelled of where A's
     last box was heading at A's velocity, and their areas differ by at most
-    ``cfg.relink_max_area_ratio``. Candidates are taken greedily by cost = distance / allowed
-    distance (+0.5 when the fused qualities differ); each tail and each head is used once, so
-    chains A-B-C form. The joined track keeps A's id; its
-    quality is re-fused over all its frames with ``cfg.quality_fusion``.
+    ``cfg.relink_max_area_ratio``. With ``cfg.relink_max_overlap_frames`` = K, B may also start
+    during A's last K detected frames (A started earlier and B outlives it); B's first box is then
+    compared with A's box in that same frame. Candidates are taken greedily by cost = distance /
+    allowed distance (+0.5 when the fused qualities differ); each tail and each head is used once,
+    so chains A-B-C form. The joined track keeps A's id, one row per frame (where both have one, the
+    detected row with the higher score); its quality is re-fused over all its frames with
+    ``cfg.quality_fusion``.
 
     Args:
         tracks: one run's tracks.
@@ -79,7 +82,7 @@ def relink_tracks(tracks: Sequence[Track], cfg: TrackerConfig, direction: str = 
     del direction
     tracks = sorted(tracks, key=lambda t: t.track_id)
     n = len(tracks)
-    if n < 2 or cfg.relink_max_gap_frames <= 0:
+    if n < 2 or (cfg.relink_max_gap_frames <= 0 and cfg.relink_max_overlap_frames <= 0):
         return list(tracks)
     first = np.array([t.first_frame for t in tracks])
     last = np.array([t.last_frame for t in tracks])
@@ -90,12 +93,19 @@ def relink_tracks(tracks: Sequence[Track], cfg: TrackerConfig, direction: str = 
 
     gap = first[None, :] - last[:, None]  # (A, B)
     cand = (gap >= 1) & (gap <= cfg.relink_max_gap_frames)
+    if cfg.relink_max_overlap_frames > 0:
+        # B starts in A's last K detected frames, after A started, and outlives A.
+        cand |= ((gap >= 1 - cfg.relink_max_overlap_frames) & (gap <= 0) & (first[None, :] > first[:, None])
+                 & (last[None, :] > last[:, None]))
     ai, bi = np.nonzero(cand)
     if ai.size == 0:
         return list(tracks)
-    g = gap[ai, bi].astype(np.float64)
+    g = np.maximum(gap[ai, bi], 0).astype(np.float64)
     move = vel[ai] * g[:, None]
     pred = tail[ai] + np.concatenate([move, move], axis=1)
+    for j in np.flatnonzero(gap[ai, bi] <= 0):  # overlapping: A's own box in B's first frame
+        a = tracks[ai[j]]
+        pred[j] = a.xyxy[first[bi[j]] - a.first_frame]
     tgt = head[bi]
     size_p = np.sqrt(np.clip((pred[:, 2] - pred[:, 0]) * (pred[:, 3] - pred[:, 1]), 0, None))
     size_t = np.sqrt(np.clip((tgt[:, 2] - tgt[:, 0]) * (tgt[:, 3] - tgt[:, 1]), 0, None))
@@ -134,8 +144,8 @@ def relink_tracks(tracks: Sequence[Track], cfg: TrackerConfig, direction: str = 
             rows_det.append(t.detected)
             i = next_of[i]
     linked = tracks_from_log(
-        np.concatenate(rows_frame), np.concatenate(rows_id), np.concatenate(rows_box),
-        np.concatenate(rows_score), np.concatenate(rows_probs), np.concatenate(rows_det),
+        *one_row_per_frame(np.concatenate(rows_frame), np.concatenate(rows_id), np.concatenate(rows_box),
+                           np.concatenate(rows_score), np.concatenate(rows_probs), np.concatenate(rows_det)),
         fusion=cfg.quality_fusion,
     )
     log.debug("re-linking joined %d fragments: %d -> %d tracks", int(tail_used.sum()), n, len(linked))
@@ -197,9 +207,16 @@ def merge_forward_backward(
     comp_id = np.full(n_comp, np.iinfo(np.int64).max, np.int64)
     np.minimum.at(comp_id, comp[:n_f], f_uniq)
     ids = comp_id[comp[f_node]]
-    # One row per (track, frame): detected first, then the higher score.
+    log.debug("forward-backward pass: %d forward tracks -> %d", n_f, np.unique(ids).size)
+    return one_row_per_frame(frame, ids, boxes, scores, probs, detected)
+
+
+def one_row_per_frame(frame: np.ndarray, ids: np.ndarray, boxes: np.ndarray, scores: np.ndarray,
+                      probs: np.ndarray, detected: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Keep one row per (track id, frame) of merged tracks: a detected row first, then the higher score."""
+    if ids.size == 0:
+        return frame, ids, boxes, scores, probs, detected
     order = np.lexsort((-scores, ~detected, frame, ids))
     first = np.r_[True, (ids[order][1:] != ids[order][:-1]) | (frame[order][1:] != frame[order][:-1])]
     keep = order[first]
-    log.debug("forward-backward pass: %d forward tracks -> %d", n_f, np.unique(ids).size)
     return frame[keep], ids[keep], boxes[keep], scores[keep], probs[keep], detected[keep]

@@ -135,3 +135,37 @@ def test_backward_pass_joins_fragments_without_new_detections_or_mixing_fruit():
                         if d}) > 1 for t in tracks)
 
     assert mixed_tracks(both) <= mixed_tracks(plain)
+
+
+def handoff(overlap=(17, 20), n=40, speed=8, start=450, y=200, shift=-30, a_until=20):
+    """One fruit whose box jumps ``-shift`` px ahead at frame ``overlap[0]`` (a leaf now hides its rear
+    part): both boxes are detected in ``overlap`` frames, then only the new one. The new box starts
+    a track (IoU 0.25 < merge 0.4, containment 0.4 < 0.5) and the old track dies unseen."""
+    out = []
+    for f in range(n):
+        cx = start - speed * f
+        boxes = []
+        if f < a_until:
+            boxes.append((cx - 25, y, cx + 25, y + 50))
+        if f >= overlap[0]:
+            boxes.append((cx + shift - 25, y, cx + shift + 25, y + 50))
+        out.append(boxes)
+    return out
+
+
+def test_a_box_that_took_over_while_the_old_one_was_still_seen_is_joined_within_the_overlap():
+    frames = handoff()
+    assert len(run(frames)) == 2
+    assert len(run(frames, relink_max_gap_frames=15)) == 2  # gap closing alone: B starts before A ends
+    assert len(run(frames, relink_max_overlap_frames=2)) == 2  # 3 frames of overlap > 2
+    (tr,) = run(frames, relink_max_overlap_frames=3)
+    assert tr.track_id == 1 and tr.frames.tolist() == list(range(40))
+    assert tr.detected.all()  # one row per frame; in the overlap the detected row is kept
+    assert tr.quality == 2
+
+
+def test_a_neighbour_that_appears_beside_a_fruit_seen_on_is_never_joined():
+    frames = handoff(a_until=40)  # the first fruit stays seen to the end: a second fruit, not a handoff
+    assert len(run(frames, relink_max_overlap_frames=30, relink_max_gap_frames=60)) == 2
+    far = handoff(shift=-120)  # a handoff pattern, but the new box is 2.4 box sizes away
+    assert len(run(far, relink_max_overlap_frames=3)) == 2
