@@ -174,9 +174,9 @@ def model_detections(
             see :func:`capture_fingerprint`): two farms with the same dates and rows share cache paths.
     """
     k = len(detector.qualities)
-    cache = None
-    source = capture_fingerprint(ref)
+    cache = source = None
     if cache_dir is not None:
+        source = capture_fingerprint(ref)
         cache = Path(cache_dir) / detector.version / ref.date.isoformat() / ref.row / f"{ref.sub_region}.npz"
         if cache.is_file():
             with np.load(cache) as z:

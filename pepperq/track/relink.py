@@ -143,11 +143,12 @@ def relink_tracks(tracks: Sequence[Track], cfg: TrackerConfig, direction: str = 
             rows_probs.append(t.quality_probs)
             rows_det.append(t.detected)
             i = next_of[i]
-    linked = tracks_from_log(
-        *one_row_per_frame(np.concatenate(rows_frame), np.concatenate(rows_id), np.concatenate(rows_box),
-                           np.concatenate(rows_score), np.concatenate(rows_probs), np.concatenate(rows_det)),
-        fusion=cfg.quality_fusion,
-    )
+    rows = (np.concatenate(rows_frame), np.concatenate(rows_id), np.concatenate(rows_box),
+            np.concatenate(rows_score), np.concatenate(rows_probs), np.concatenate(rows_det))
+    joined = np.flatnonzero(tail_used)
+    if np.any(gap[joined, next_of[joined]] <= 0):  # overlapping fragments share frames
+        rows = one_row_per_frame(*rows)
+    linked = tracks_from_log(*rows, fusion=cfg.quality_fusion)
     log.debug("re-linking joined %d fragments: %d -> %d tracks", int(tail_used.sum()), n, len(linked))
     return linked
 
