@@ -66,6 +66,12 @@ class TrackerConfig:
     #: Tracks whose mean fruit score over their detected frames is below this are dropped at the
     #: end of the run (beyond the paper, which stores the score per track; 0 keeps all).
     min_track_mean_score: float = 0.0
+    #: Per-quality mean-score limits, one per quality class in the farm's order (green, mixed, red by
+    #: default), used instead of ``min_track_mean_score`` for a track of that fused quality; empty:
+    #: the single limit for every quality. Detector scores are not calibrated alike across qualities
+    #: (a green fruit on green leaves scores lower than a red one), so one limit drops partly hidden
+    #: green fruit while it still keeps red double counts.
+    min_track_mean_score_per_quality: tuple[float, ...] = ()
     #: Which tracks count as fruit of the sub-region. "centre_line": a track whose box centre crosses
     #: the vertical line at count_line_frac of the width during the run (extrapolated at the track's
     #: velocity when the crossing itself was not seen), so contiguous sub-regions of a row never count a
@@ -92,6 +98,20 @@ class TrackerConfig:
     #: track, and the other way round); 0 disables it (paper).
     backward_min_shared: int = 0
 
+    def mean_score_limits(self, num_qualities: int) -> float | tuple[float, ...]:
+        """The track mean-score limit: one number, or one per quality index.
+
+        Raises:
+            ConfigError: ``min_track_mean_score_per_quality`` is set but not one value per quality.
+        """
+        per_q = self.min_track_mean_score_per_quality
+        if not per_q:
+            return self.min_track_mean_score
+        if len(per_q) != num_qualities:
+            raise ConfigError(f"TrackerConfig: min_track_mean_score_per_quality has {len(per_q)} values, "
+                              f"the detector has {num_qualities} quality classes")
+        return per_q
+
     def __post_init__(self) -> None:
         src = "TrackerConfig"
         for key in ("min_match_iou", "merge_iou", "boundary_containment", "min_score"):
@@ -101,6 +121,10 @@ class TrackerConfig:
         _check_range(src, "max_unseen_frames", self.max_unseen_frames, 1, 1000)
         _check_range(src, "min_track_detections", self.min_track_detections, 1, 10000)
         _check_range(src, "min_track_mean_score", self.min_track_mean_score, 0.0, 1.0)
+        object.__setattr__(self, "min_track_mean_score_per_quality",
+                           tuple(float(v) for v in self.min_track_mean_score_per_quality))
+        for v in self.min_track_mean_score_per_quality:
+            _check_range(src, "min_track_mean_score_per_quality", v, 0.0, 1.0)
         _check_range(src, "relink_max_gap_frames", self.relink_max_gap_frames, 0, 10000)
         _check_range(src, "relink_max_distance", self.relink_max_distance, 0.0, 100.0)
         _check_range(src, "relink_max_area_ratio", self.relink_max_area_ratio, 1.0, 100.0)
@@ -223,7 +247,12 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], source: str = "config") 
             kwargs[key] = from_mapping(hint, value, where)
             continue
         origin = typing.get_origin(hint)
-        if origin is tuple:
+        if origin is tuple and typing.get_args(hint)[0] is float:
+            if not isinstance(value, (list, tuple)) or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+                raise ConfigError(f"{where}: expected a list of numbers, got {value!r}")
+            kwargs[key] = tuple(float(v) for v in value)
+        elif origin is tuple:
             if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
                 raise ConfigError(f"{where}: expected a list of strings, got {value!r}")
             kwargs[key] = tuple(value)

@@ -51,6 +51,7 @@ __all__ = [
     "run_tracker",
     "scene_shift_from_gt",
     "select_sequences",
+    "tune_mean_score_per_quality",
     "tune_tracker",
 ]
 
@@ -546,6 +547,58 @@ def tune_tracker(
     best = dataclasses.replace(base, **results[0]["params"])
     log.info("tuning: best %s objective %s over %d points", results[0]["params"], results[0]["objective"], len(results))
     return best, results
+
+
+#: Candidate per-quality track mean-score limits (``tune_mean_score_per_quality``).
+DEFAULT_MEAN_SCORE_VALUES: tuple[float, ...] = (0.0, 0.5, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95)
+
+
+def tune_mean_score_per_quality(
+    train: Sequence[SubRegionSequence],
+    base: TrackerConfig,
+    qualities: QualityClasses,
+    values: Sequence[float] = DEFAULT_MEAN_SCORE_VALUES,
+) -> tuple[TrackerConfig, list[dict[str, Any]]]:
+    """Choose one track mean-score limit per quality class on the train split (after the grid search).
+
+    The limit is applied last, to each finished track by its fused quality, so a quality's counts
+    depend only on its own limit: one tracker run per candidate value gives every quality's counts at
+    that value, and each quality takes the value that minimises its own error - exactly, with
+    ``len(values)`` runs instead of ``len(values) ** K``.
+
+    Args:
+        train: the train sub-regions (never the eval split).
+        base: the configuration to start from (e.g. :func:`tune_tracker`'s best); its other fields are kept.
+        qualities: the quality classes.
+        values: candidate limits in [0, 1].
+
+    Returns:
+        (``base`` with ``min_track_mean_score_per_quality`` set, one result per value: value and, per
+        quality, its objective (sum over sub-regions of |error|, then |combined error|) and error %).
+        Ties take the value nearest ``base``'s own limit, then the smaller.
+
+    Raises:
+        ValueError: empty train split or no values.
+    """
+    if not train:
+        raise ValueError("tune_mean_score_per_quality needs at least one train sub-region")
+    if not values:
+        raise ValueError("tune_mean_score_per_quality needs at least one candidate value")
+    results = []
+    for v in values:
+        cfg = dataclasses.replace(base, min_track_mean_score=float(v), min_track_mean_score_per_quality=())
+        table = evaluate_counts(train, cfg, qualities)
+        subs = [r for r in table.rows if r.level == "sub_region"]
+        combined = next(r for r in table.rows if r.level == "combined")
+        per_q = {q: {"objective": (float(sum(abs(r.signed_error[q]) for r in subs)), float(abs(combined.signed_error[q]))),
+                     "error_pct": combined.error_pct[q]} for q in qualities.names}
+        results.append({"value": float(v), "per_quality": per_q, "summary": table.summary()})
+    current = base.min_track_mean_score
+    chosen = tuple(
+        min(results, key=lambda r: (r["per_quality"][q]["objective"], abs(r["value"] - current), r["value"]))["value"]
+        for q in qualities.names)
+    log.info("per-quality mean-score limits %s over %d values", dict(zip(qualities.names, chosen)), len(values))
+    return dataclasses.replace(base, min_track_mean_score_per_quality=chosen), results
 
 
 def select_sequences(sequences: Sequence[SubRegionSequence], selectors: Sequence[str] | None) -> list[SubRegionSequence]:

@@ -61,7 +61,8 @@ def _write_json(path: Path | None, doc: Any) -> None:
 
 
 def _common(p: argparse.ArgumentParser, split_flag: str = "--split") -> None:
-    p.add_argument("--captures", required=True, type=Path, help="captures folder (<date>/<row>/<sub_region>/)")
+    p.add_argument("--captures", required=True, type=Path, nargs="+",
+                   help="captures folder(s) (<date>/<row>/<sub_region>/); several farms are pooled (distinct dates)")
     p.add_argument("--detections", choices=("gt", "gt-noisy", "model"), default="gt",
                    help="ground-truth boxes, a degraded copy standing in for a detector, or a real model's")
     p.add_argument("--model", default=None,
@@ -83,6 +84,7 @@ def _common(p: argparse.ArgumentParser, split_flag: str = "--split") -> None:
 
 
 def _sequences(args: argparse.Namespace, qualities: QualityClasses, with_images: bool = False):
+    from pepperq.capture.manifest import CaptureError
     from pepperq.evaluate.counting import load_sequences, select_sequences
 
     detector = None
@@ -90,9 +92,16 @@ def _sequences(args: argparse.Namespace, qualities: QualityClasses, with_images:
         from pepperq.detect import load_detector
 
         detector = load_detector(args.model, num_threads=args.threads)
-    seqs = load_sequences(args.captures, qualities, args.detections, seed=args.seed, with_images=with_images,
-                          min_visible_fraction=args.min_visible_fraction, detector=detector,
-                          detections_cache=args.detections_cache)
+    seqs, where = [], {}
+    for folder in args.captures:
+        for seq in load_sequences(folder, qualities, args.detections, seed=args.seed, with_images=with_images,
+                                  min_visible_fraction=args.min_visible_fraction, detector=detector,
+                                  detections_cache=args.detections_cache):
+            if seq.ref.key in where:
+                raise CaptureError(f"{folder}: sub-region {seq.ref.key} is also in {where[seq.ref.key]}; "
+                                   "captures folders evaluated together need distinct dates")
+            where[seq.ref.key] = folder
+            seqs.append(seq)
     return select_sequences(seqs, args.split)
 
 
@@ -174,8 +183,13 @@ _GRIDS = {
 }
 
 
+def _pct(value: float | None) -> str:
+    return "n/a (no such fruit)" if value is None else f"{value:.2f} %"
+
+
 def _tune(args: argparse.Namespace) -> int:
-    from pepperq.evaluate.counting import evaluate_counts, tune_tracker
+    from pepperq.evaluate.counting import (DEFAULT_MEAN_SCORE_VALUES, evaluate_counts, tune_mean_score_per_quality,
+                                           tune_tracker)
 
     q = _qualities(args)
     base = _tracker_config(args)
@@ -188,11 +202,23 @@ def _tune(args: argparse.Namespace) -> int:
     paper = next((r for r in results if all(getattr(TrackerConfig(), k) == v for k, v in r["params"].items())), None)
     if paper:
         print(f"paper defaults: objective {paper['objective']}, total error {paper['summary']['total_error_pct']:.2f} %")
+    per_quality = None
+    if args.per_quality_mean_score is not None:
+        values = args.per_quality_mean_score or DEFAULT_MEAN_SCORE_VALUES
+        best, per_quality = tune_mean_score_per_quality(train, best, q, values)
+        print("per-quality track mean-score limits (objective = sum |error| over sub-regions, then |combined error|):")
+        for name, limit in zip(q.names, best.min_track_mean_score_per_quality):
+            r = next(r for r in per_quality if r["value"] == limit)["per_quality"][name]
+            print(f"  {name}: {limit:g}  objective {r['objective']}  error {_pct(r['error_pct'])}")
     table = evaluate_counts(train, best, q)
+    summ = table.summary()
+    print(f"chosen config on the train split: total error {_pct(summ['total_error_pct'])}, per quality "
+          + ", ".join(f"{k} {_pct(v)}" for k, v in summ["quality_error_pct"].items()))
     _write_json(args.json, {"train_split": args.split, "train_sub_regions": [s.ref.key for s in train],
+                            "captures": [str(c) for c in args.captures],
                             "grid": {k: list(v) for k, v in _GRIDS[args.grid].items()},
                             "best_config": dataclasses.asdict(best), "train_table": table.to_json(),
-                            "results": results})
+                            "results": results, "per_quality_mean_score": per_quality})
     return 0
 
 
@@ -290,6 +316,9 @@ def register(subparsers) -> None:
                               "train split, minimising count error. Never pass the eval split here.")
     _common(p, "--train-split")
     p.add_argument("--grid", choices=sorted(_GRIDS), default="paper")
+    p.add_argument("--per-quality-mean-score", type=float, nargs="*", default=None, metavar="V",
+                   help="after the grid, choose the track mean-score limit per quality class from these values "
+                   "(none given: 0, 0.5, 0.6, ..., 0.95)")
     p.set_defaults(func=_tune)
 
     p = subparsers.add_parser("compare-trackers", help="paper tracker vs SORT / ByteTrack / OC-SORT",

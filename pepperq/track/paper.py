@@ -228,6 +228,7 @@ class PaperTracker:
         self.frame_size = (int(frame_size[0]), int(frame_size[1]))
         self.direction = direction
         self.num_qualities = int(num_qualities)
+        self.cfg.mean_score_limits(self.num_qualities)  # a per-quality list of the wrong length fails here
         width = float(self.frame_size[0])
         # Zones on the signed doubled centre u = sign * (x1 + x2), which grows along the travel:
         # Z_start is u <= start_u (where fruit enter), Z_stop is u >= stop_u (before they leave).
@@ -436,8 +437,8 @@ class PaperTracker:
         Calling it again returns the same list; :meth:`update` is refused until :meth:`reset`.
         When ``cfg.relink_max_gap_frames > 0`` fragmented tracks are re-linked first
         (:func:`pepperq.track.relink.relink_tracks`); then tracks matched in fewer than
-        ``cfg.min_track_detections`` frames, or with a mean score below ``cfg.min_track_mean_score``,
-        are dropped (the defaults keep all, as the paper does); with
+        ``cfg.min_track_detections`` frames, or with a mean score below ``cfg.min_track_mean_score``
+        (or their fused quality's ``cfg.min_track_mean_score_per_quality``), are dropped (the defaults keep all, as the paper does); with
         ``cfg.count_rule == "centre_line"`` each track's ``counted`` flag says whether it crossed
         the counting line during the run (:func:`mark_centre_line_crossings`).
         """
@@ -450,7 +451,8 @@ class PaperTracker:
 
             back = PaperTracker(
                 dataclasses.replace(cfg, backward_min_shared=0, relink_max_gap_frames=0, min_track_detections=1,
-                                    min_track_mean_score=0.0, count_rule="all_tracks"),
+                                    min_track_mean_score=0.0, min_track_mean_score_per_quality=(),
+                                    count_rule="all_tracks"),
                 self.frame_size, "left_to_right" if self.direction == "right_to_left" else "right_to_left",
                 self.num_qualities)
             for entry in reversed(self._log):
@@ -461,18 +463,19 @@ class PaperTracker:
                 (self._frame - 1 - b_frame, b_ids, b_row), cfg.backward_min_shared)  # back to forward frame numbers
         self._log = []
         line_x = self.frame_size[0] * cfg.count_line_frac if cfg.count_rule == "centre_line" else None
+        limits = cfg.mean_score_limits(self.num_qualities)
         if cfg.relink_max_gap_frames > 0 or cfg.relink_max_overlap_frames > 0:
             from pepperq.track.relink import relink_tracks
 
             tracks = tracks_from_log(frame, ids, boxes, scores, probs, detected, fusion=cfg.quality_fusion)
             tracks = relink_tracks(tracks, cfg, direction=self.direction)
-            tracks = filter_tracks(tracks, cfg.min_track_detections, cfg.min_track_mean_score)
+            tracks = filter_tracks(tracks, cfg.min_track_detections, limits)
             if line_x is not None:
                 tracks = mark_centre_line_crossings(tracks, self._frame, line_x)
         else:
             tracks = tracks_from_log(frame, ids, boxes, scores, probs, detected, fusion=cfg.quality_fusion,
                                      min_detections=cfg.min_track_detections,
-                                     min_mean_score=cfg.min_track_mean_score, count_line_x=line_x,
+                                     min_mean_score=limits, count_line_x=line_x,
                                      num_frames=self._frame)
         self._keep(np.zeros(self._act_ids.size, bool))
         self._finished = tracks
@@ -485,9 +488,18 @@ def centres_2d(xyxy: np.ndarray) -> np.ndarray:
     return 0.5 * (xyxy[:, :2] + xyxy[:, 2:])
 
 
-def filter_tracks(tracks: Sequence[Track], min_detections: int = 1, min_mean_score: float = 0.0) -> list[Track]:
-    """Tracks matched in at least ``min_detections`` frames with a mean score of at least ``min_mean_score``."""
-    return [t for t in tracks if t.num_detections >= min_detections and (min_mean_score <= 0 or t.mean_score >= min_mean_score)]
+def filter_tracks(tracks: Sequence[Track], min_detections: int = 1,
+                  min_mean_score: float | Sequence[float] = 0.0) -> list[Track]:
+    """Tracks matched in at least ``min_detections`` frames with a mean score of at least ``min_mean_score``.
+
+    ``min_mean_score`` is one limit, or one per quality index (a track is held to its fused quality's).
+    """
+    if np.ndim(min_mean_score) == 0:
+        limit = float(min_mean_score)
+        return [t for t in tracks if t.num_detections >= min_detections and (limit <= 0 or t.mean_score >= limit)]
+    limits = [float(v) for v in min_mean_score]
+    return [t for t in tracks if t.num_detections >= min_detections
+            and (limits[t.quality] <= 0 or t.mean_score >= limits[t.quality])]
 
 
 def tracks_from_log(
@@ -499,7 +511,7 @@ def tracks_from_log(
     detected: np.ndarray,
     fusion: str = "majority",
     min_detections: int = 1,
-    min_mean_score: float = 0.0,
+    min_mean_score: float | Sequence[float] = 0.0,
     count_line_x: float | None = None,
     num_frames: int = 0,
 ) -> list[Track]:
@@ -518,7 +530,8 @@ def tracks_from_log(
         probs: (R, K) float32.
         detected: (R,) bool.
         fusion: quality fusion method (see :func:`fuse_quality`).
-        min_detections, min_mean_score: keep only tracks that pass :func:`filter_tracks`.
+        min_detections, min_mean_score: keep only tracks that pass :func:`filter_tracks` (the
+            mean-score limit may be one per quality index).
         count_line_x: when given, set ``counted`` by :func:`mark_centre_line_crossings` with
             ``num_frames`` (over the kept tracks).
         num_frames: frames of the run (for ``count_line_x``).
@@ -573,9 +586,12 @@ def tracks_from_log(
     else:
         raise ValueError(f"quality fusion must be 'majority' or 'mean_probs', got {fusion!r}")
     keep = n_det >= min_detections
-    if min_mean_score > 0:
+    limit = np.asarray(min_mean_score, np.float64)
+    if limit.ndim:  # one limit per quality: each track is held to its fused quality's
+        limit = limit[quality]
+    if np.any(limit > 0):
         score_sum = np.add.reduceat(scores[rows].astype(np.float64), seg_start)
-        keep &= score_sum / n_det >= min_mean_score
+        keep &= (limit <= 0) | (score_sum / n_det >= limit)
     counted = np.ones(num, bool)
     if count_line_x is not None and keep.any():
         # The kept tracks' detected rows, grouped by track, for the centre-line rule.

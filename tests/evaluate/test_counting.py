@@ -19,10 +19,11 @@ from pepperq.evaluate.counting import (
     load_sequences,
     percent_error,
     run_tracker,
+    tune_mean_score_per_quality,
     tune_tracker,
 )
 from pepperq.track.synthetic import synthetic_sequence, write_synthetic_capture
-from pepperq.types import QualityClasses
+from pepperq.types import Detections, QualityClasses
 
 Q = QualityClasses()
 
@@ -157,3 +158,50 @@ def test_empty_sub_region_counts_zero(tmp_path):
     table = evaluate_counts(seqs, dataclasses.replace(TrackerConfig(), motion_compensation=True), Q)
     assert table.combined.estimated == {"green": 0, "mixed": 0, "red": 0, "total": 0}
     assert table.summary()["total_error_pct"] == 0.0
+
+
+def _rescored(seq, score_of_quality, ghost_score):
+    """``seq`` with every detection scored by its quality and, for its red fruit, a ghost copy 200 px
+    above or below (a spurious red track) scored ``ghost_score``."""
+    frames = []
+    for d in seq.detections:
+        q = d.quality_probs.argmax(axis=1)
+        scores = np.asarray(score_of_quality, np.float32)[q]
+        red = q == 2
+        ghost = d.xyxy[red].copy()
+        ghost[:, [1, 3]] += np.where(ghost[:, 1:2] < 200, 200.0, -200.0)
+        frames.append(Detections(np.concatenate([d.xyxy, ghost]),
+                                 np.concatenate([scores, np.full(len(ghost), ghost_score, np.float32)]),
+                                 np.concatenate([d.quality_probs, d.quality_probs[red]])))
+    return dataclasses.replace(seq, detections=frames)
+
+
+def test_per_quality_mean_score_tuning_picks_each_qualitys_own_limit(captures):
+    root, _ = captures
+    # Green fruit score 0.62 (hard to see), red fruit 0.95 beside red ghosts at 0.72: no single limit counts
+    # both right; a green limit <= 0.6 and a red one in (0.72, 0.95] count both exactly.
+    plain = load_sequences(root, Q, "gt")
+    train = [_rescored(s, (0.62, 0.9, 0.95), 0.72) for s in plain]
+    base = TrackerConfig(min_track_mean_score=0.8)
+    best, results = tune_mean_score_per_quality(train, base, Q, values=(0.0, 0.5, 0.6, 0.7, 0.75, 0.8, 0.9))
+    assert len(results) == 7
+    # Ties take the value nearest the base limit (0.8): green 0.6, mixed 0.8, red 0.8.
+    assert best.min_track_mean_score_per_quality == (0.6, 0.8, 0.8)
+    assert dataclasses.replace(best, min_track_mean_score_per_quality=()) == base
+    tuned = evaluate_counts(train, best, Q).combined
+    single = evaluate_counts(train, base, Q).combined
+    assert single.estimated["green"] == 0 < single.ground_truth["green"]
+    # As good as on the clean boxes (the tracker's own few errors aside).
+    clean = evaluate_counts(plain, TrackerConfig(), Q).combined
+    assert tuned.signed_error["green"] == clean.signed_error["green"]
+    assert tuned.signed_error["red"] == clean.signed_error["red"]
+    assert evaluate_counts(train, TrackerConfig(min_track_mean_score=0.6), Q).combined.signed_error["red"] > 0
+    # The exactness the one-run-per-value search rests on: a quality's counts depend only on its own limit.
+    for r in results:
+        for name in Q.names:
+            mixed = [0.0, 0.0, 0.0]
+            mixed[Q.names.index(name)] = r["value"]
+            table = evaluate_counts(train, dataclasses.replace(base, min_track_mean_score_per_quality=tuple(mixed)), Q)
+            assert abs(table.combined.signed_error[name]) == r["per_quality"][name]["objective"][1]
+    with pytest.raises(ValueError, match="candidate value"):
+        tune_mean_score_per_quality(train, base, Q, values=())

@@ -65,3 +65,25 @@ def test_bad_split_and_bad_override_are_reported(captures, capsys):
     assert "row-99" in capsys.readouterr().err
     assert main(["evaluate-counts", "--captures", str(captures), "--set", "min_match_iou=2"]) == 2
     assert "min_match_iou" in capsys.readouterr().err
+
+
+def test_tuning_pools_several_captures_folders_and_sets_per_quality_limits(captures, tmp_path, capsys):
+    other = tmp_path / "farm-b"
+    seq = synthetic_sequence(num_frames=60, num_fruit=12, speed_px=10, seed=7, box_size_px=(40, 50))
+    write_synthetic_capture(other, "2026-12-03", "row-01", "sub-01", seq)
+    tuned = tmp_path / "tuned.json"
+    assert main(["tune-tracker", "--captures", str(captures), str(other), "--grid", "quick",
+                 "--per-quality-mean-score", "0", "0.5", "--json", str(tuned)]) == 0
+    doc = json.loads(tuned.read_text())
+    assert len(doc["train_sub_regions"]) == 5 and "2026-12-03/row-01/sub-01" in doc["train_sub_regions"]
+    assert len(doc["best_config"]["min_track_mean_score_per_quality"]) == 3
+    assert [r["value"] for r in doc["per_quality_mean_score"]] == [0.0, 0.5]
+    assert "per-quality track mean-score limits" in capsys.readouterr().out
+    # The tuned JSON's per-quality limits load back for evaluation.
+    assert main(["evaluate-counts", "--captures", str(other), "--tracker-json", str(tuned)]) == 0
+
+
+def test_two_captures_folders_with_the_same_sub_region_are_refused(captures, tmp_path, capsys):
+    assert main(["evaluate-counts", "--captures", str(captures), str(captures)]) == 2
+    err = capsys.readouterr().err
+    assert "2026-12-01/row-01/sub-01 is also in" in err and "distinct dates" in err

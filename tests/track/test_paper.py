@@ -249,6 +249,29 @@ def test_min_track_mean_score_drops_low_scoring_tracks():
     assert [tr.track_id for tr in t.finish()] == [1]
 
 
+@pytest.mark.parametrize("relink", [0, 30])
+def test_per_quality_mean_score_limits_hold_each_track_to_its_own_quality(relink):
+    # A green track scoring 0.65 and a red one scoring 0.75. One limit of 0.7 keeps the red one and drops the
+    # green one; per-quality limits (green 0.6, red 0.8) do the opposite. Both finishing paths (with and
+    # without re-linking) apply them.
+    def run(**kw):
+        t = tracker(relink_max_gap_frames=relink, **kw)
+        for i in range(4):
+            t.update(dets(box(300 - 4 * i), box(400 - 4 * i), q=[0, 2], scores=[0.65, 0.75]))
+        return {tr.quality for tr in t.finish()}
+
+    assert run(min_track_mean_score=0.7) == {2}
+    assert run(min_track_mean_score=0.7, min_track_mean_score_per_quality=(0.6, 0.0, 0.8)) == {0}
+    assert run(min_track_mean_score_per_quality=(0.0, 0.0, 0.0)) == {0, 2}
+
+
+def test_per_quality_mean_score_limits_must_match_the_quality_classes():
+    with pytest.raises(ConfigError, match="2 values, the detector has 3"):
+        tracker(min_track_mean_score_per_quality=(0.5, 0.5))
+    with pytest.raises(ConfigError, match="min_track_mean_score_per_quality"):
+        TrackerConfig(min_track_mean_score_per_quality=(0.5, 1.5, 0.5))
+
+
 def test_ids_are_per_instance_and_reset_restarts_them():
     a, b = tracker(), tracker()
     assert a.update(dets(box(300))).tolist() == [1]
