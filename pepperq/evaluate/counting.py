@@ -508,11 +508,34 @@ DEFAULT_GRID: dict[str, tuple[float, ...]] = {
 }
 
 
+_TUNE_STATE: tuple = ()
+
+
+def _tune_init(train: Sequence[SubRegionSequence], base: TrackerConfig, qualities: QualityClasses) -> None:
+    global _TUNE_STATE
+    _TUNE_STATE = (train, base, qualities)
+
+
+def _tune_worker_init(train: Sequence[SubRegionSequence], base: TrackerConfig, qualities: QualityClasses) -> None:
+    import sys
+
+    if "torch" in sys.modules:  # a forked child must not enter the parent's OpenMP thread pool
+        sys.modules["torch"].set_num_threads(1)
+    _tune_init(train, base, qualities)
+
+
+def _tune_point(params: dict[str, Any]) -> dict[str, Any]:
+    train, base, qualities = _TUNE_STATE
+    table = evaluate_counts(train, dataclasses.replace(base, **params), qualities)
+    return {"params": params, "objective": count_error_objective(table), "summary": table.summary()}
+
+
 def tune_tracker(
     train: Sequence[SubRegionSequence],
     base: TrackerConfig,
     qualities: QualityClasses,
     grid: Mapping[str, Sequence[float]] = DEFAULT_GRID,
+    workers: int = 1,
 ) -> tuple[TrackerConfig, list[dict[str, Any]]]:
     """Grid search of tracker thresholds on the train split, minimising count error.
 
@@ -521,6 +544,7 @@ def tune_tracker(
         base: the configuration whose other fields are kept.
         qualities: the quality classes.
         grid: field name -> values to try (every combination).
+        workers: processes evaluating grid points in parallel (forked; the result is the same for any number).
 
     Returns:
         (best configuration, one result per grid point sorted best first: params, objective, summary).
@@ -535,12 +559,19 @@ def tune_tracker(
     bad = sorted(set(names) - valid)
     if bad:
         raise ValueError(f"grid keys {bad} are not TrackerConfig fields")
-    results = []
-    for values in itertools.product(*(grid[n] for n in names)):
-        params = dict(zip(names, values))
-        cfg = dataclasses.replace(base, **params)
-        table = evaluate_counts(train, cfg, qualities)
-        results.append({"params": params, "objective": count_error_objective(table), "summary": table.summary()})
+    points = [dict(zip(names, values)) for values in itertools.product(*(grid[n] for n in names))]
+    if workers > 1 and len(points) > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        # Forked workers share the sequences copy-on-write; each evaluates whole grid points.
+        ctx = multiprocessing.get_context("fork")
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_tune_worker_init,
+                                 initargs=(train, base, qualities)) as pool:
+            results = list(pool.map(_tune_point, points, chunksize=max(1, len(points) // (8 * workers))))
+    else:
+        _tune_init(train, base, qualities)
+        results = [_tune_point(params) for params in points]
     # Ties keep grid order after the paper's values sort first (stable sort, paper defaults win ties).
     paper = {n: getattr(TrackerConfig(), n) for n in names}
     results.sort(key=lambda r: (r["objective"], r["params"] != paper))

@@ -194,7 +194,7 @@ def _tune(args: argparse.Namespace) -> int:
     q = _qualities(args)
     base = _tracker_config(args)
     train = _sequences(args, q)
-    best, results = tune_tracker(train, base, q, _GRIDS[args.grid])
+    best, results = tune_tracker(train, base, q, _GRIDS[args.grid], workers=args.workers)
     print(f"train split: {len(train)} sub-regions; {len(results)} grid points ({args.grid} grid)")
     print("best 5 (objective = sum |total error| over sub-regions, then sum |per-quality errors|):")
     for r in results[:5]:
@@ -319,6 +319,7 @@ def register(subparsers) -> None:
     p.add_argument("--per-quality-mean-score", type=float, nargs="*", default=None, metavar="V",
                    help="after the grid, choose the track mean-score limit per quality class from these values "
                    "(none given: 0, 0.5, 0.6, ..., 0.95)")
+    p.add_argument("--workers", type=int, default=1, help="processes evaluating grid points in parallel")
     p.set_defaults(func=_tune)
 
     p = subparsers.add_parser("compare-trackers", help="paper tracker vs SORT / ByteTrack / OC-SORT",

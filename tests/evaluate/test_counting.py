@@ -140,6 +140,16 @@ def test_tuning_uses_only_train_and_prefers_lower_error(captures):
         tune_tracker(train, TrackerConfig(), Q, {"gamma": (1,)})
 
 
+def test_parallel_tuning_gives_the_same_results(captures):
+    root, _ = captures
+    train = load_sequences(root, Q, "gt")
+    grid = {"min_match_iou": (0.3, 0.95), "merge_iou": (0.2, 0.4), "stop_zone_frac": (0.1, 0.15)}
+    best1, res1 = tune_tracker(train, TrackerConfig(), Q, grid)
+    best2, res2 = tune_tracker(train, TrackerConfig(), Q, grid, workers=2)
+    assert best1 == best2
+    assert [(r["params"], r["objective"]) for r in res1] == [(r["params"], r["objective"]) for r in res2]
+
+
 def test_unknown_sources_and_qualities_are_refused(captures, tmp_path):
     root, _ = captures
     with pytest.raises(ValueError, match="detections must be"):
