@@ -589,6 +589,7 @@ def tune_mean_score_per_quality(
     base: TrackerConfig,
     qualities: QualityClasses,
     values: Sequence[float] = DEFAULT_MEAN_SCORE_VALUES,
+    level: str = "day",
 ) -> tuple[TrackerConfig, list[dict[str, Any]]]:
     """Choose one track mean-score limit per quality class on the train split (after the grid search).
 
@@ -602,27 +603,39 @@ def tune_mean_score_per_quality(
         base: the configuration to start from (e.g. :func:`tune_tracker`'s best); its other fields are kept.
         qualities: the quality classes.
         values: candidate limits in [0, 1].
+        level: what a quality's error is summed over (the objective, lower is better): ``"day"`` (default:
+            |error| of each night's total, summed over nights; a limit must hold on every night, dense
+            or sparse foliage, not only cancel out over the split), ``"sub_region"`` (|error| per
+            sub-region, which also punishes errors that cancel within a night) or ``"combined"`` (the
+            split's one total). Ties are broken by the sub-region sum (``"combined"``'s by the day sum).
 
     Returns:
         (``base`` with ``min_track_mean_score_per_quality`` set, one result per value: value and, per
-        quality, its objective (sum over sub-regions of |error|, then |combined error|) and error %).
-        Ties take the value nearest ``base``'s own limit, then the smaller.
+        quality, its objective and error %). Ties left take the value nearest ``base``'s own limit,
+        then the smaller.
 
     Raises:
-        ValueError: empty train split or no values.
+        ValueError: empty train split, no values, or an unknown level.
     """
     if not train:
         raise ValueError("tune_mean_score_per_quality needs at least one train sub-region")
     if not values:
         raise ValueError("tune_mean_score_per_quality needs at least one candidate value")
+    if level not in ("day", "sub_region", "combined"):
+        raise ValueError(f"level must be 'day', 'sub_region' or 'combined', got {level!r}")
     results = []
     for v in values:
         cfg = dataclasses.replace(base, min_track_mean_score=float(v), min_track_mean_score_per_quality=())
         table = evaluate_counts(train, cfg, qualities)
-        subs = [r for r in table.rows if r.level == "sub_region"]
         combined = next(r for r in table.rows if r.level == "combined")
-        per_q = {q: {"objective": (float(sum(abs(r.signed_error[q]) for r in subs)), float(abs(combined.signed_error[q]))),
-                     "error_pct": combined.error_pct[q]} for q in qualities.names}
+
+        def err(q: str, lvl: str) -> float:
+            return float(sum(abs(r.signed_error[q]) for r in table.rows if r.level == lvl))
+
+        tie = "day" if level == "combined" else "sub_region"
+        per_q = {q: {"objective": (err(q, level), err(q, tie) if tie != level else err(q, "combined")),
+                     "error_pct": combined.error_pct[q], "signed_error": combined.signed_error[q]}
+                 for q in qualities.names}
         results.append({"value": float(v), "per_quality": per_q, "summary": table.summary()})
     current = base.min_track_mean_score
     chosen = tuple(

@@ -205,8 +205,8 @@ def _tune(args: argparse.Namespace) -> int:
     per_quality = None
     if args.per_quality_mean_score is not None:
         values = args.per_quality_mean_score or DEFAULT_MEAN_SCORE_VALUES
-        best, per_quality = tune_mean_score_per_quality(train, best, q, values)
-        print("per-quality track mean-score limits (objective = sum |error| over sub-regions, then |combined error|):")
+        best, per_quality = tune_mean_score_per_quality(train, best, q, values, level=args.per_quality_level)
+        print(f"per-quality track mean-score limits (objective = sum of |error| per {args.per_quality_level}):")
         for name, limit in zip(q.names, best.min_track_mean_score_per_quality):
             r = next(r for r in per_quality if r["value"] == limit)["per_quality"][name]
             print(f"  {name}: {limit:g}  objective {r['objective']}  error {_pct(r['error_pct'])}")
@@ -319,6 +319,9 @@ def register(subparsers) -> None:
     p.add_argument("--per-quality-mean-score", type=float, nargs="*", default=None, metavar="V",
                    help="after the grid, choose the track mean-score limit per quality class from these values "
                    "(none given: 0, 0.5, 0.6, ..., 0.95)")
+    p.add_argument("--per-quality-level", choices=("day", "sub_region", "combined"), default="day",
+                   help="with --per-quality-mean-score: sum each quality's |error| per night (default), per "
+                   "sub-region, or over the whole split")
     p.add_argument("--workers", type=int, default=1, help="processes evaluating grid points in parallel")
     p.set_defaults(func=_tune)
 

@@ -212,6 +212,14 @@ def test_per_quality_mean_score_tuning_picks_each_qualitys_own_limit(captures):
             mixed = [0.0, 0.0, 0.0]
             mixed[Q.names.index(name)] = r["value"]
             table = evaluate_counts(train, dataclasses.replace(base, min_track_mean_score_per_quality=tuple(mixed)), Q)
-            assert abs(table.combined.signed_error[name]) == r["per_quality"][name]["objective"][1]
+            assert table.combined.signed_error[name] == r["per_quality"][name]["signed_error"]
+    # The default objective sums each night's |error|; "combined" the split's one |error|.
+    days = [row for row in evaluate_counts(train, dataclasses.replace(base, min_track_mean_score=0.0), Q).rows
+            if row.level == "day"]
+    assert results[0]["per_quality"]["red"]["objective"][0] == sum(abs(d.signed_error["red"]) for d in days) > 0
+    _, res_c = tune_mean_score_per_quality(train, base, Q, values=(0.0,), level="combined")
+    assert res_c[0]["per_quality"]["red"]["objective"][0] == abs(results[0]["per_quality"]["red"]["signed_error"])
     with pytest.raises(ValueError, match="candidate value"):
         tune_mean_score_per_quality(train, base, Q, values=())
+    with pytest.raises(ValueError, match="level"):
+        tune_mean_score_per_quality(train, base, Q, level="row")
