@@ -87,3 +87,20 @@ def test_two_captures_folders_with_the_same_sub_region_are_refused(captures, tmp
     assert main(["evaluate-counts", "--captures", str(captures), str(captures)]) == 2
     err = capsys.readouterr().err
     assert "2026-12-01/row-01/sub-01 is also in" in err and "distinct dates" in err
+
+
+@pytest.mark.parametrize("command", ["evaluate-counts", "tune-tracker", "compare-trackers", "frame-rate-sweep"])
+def test_threads_and_model_reach_the_detector_loader(captures, monkeypatch, capsys, command):
+    import pepperq.detect
+
+    seen = {}
+
+    def fake_load_detector(model=None, num_threads=None):
+        seen.update(model=model, num_threads=num_threads)
+        raise FileNotFoundError(f"{model}: stop here")
+
+    monkeypatch.setattr(pepperq.detect, "load_detector", fake_load_detector)
+    assert main([command, "--captures", str(captures), "--detections", "model", "--model", "m.safetensors",
+                 "--threads", "1"]) == 2
+    assert seen == {"model": "m.safetensors", "num_threads": 1}
+    assert "m.safetensors: stop here" in capsys.readouterr().err
