@@ -11,9 +11,11 @@ def test_defaults_are_the_papers():
 
 def test_load_farm_config(tmp_path):
     p = tmp_path / "farm.toml"
-    p.write_text('name = "giru"\n[tracker]\nmin_match_iou = 0.25\n[detector]\nqualities = ["ripe", "unripe"]\n')
+    p.write_text('name = "giru"\n[tracker]\nmin_match_iou = 0.25\nmin_track_mean_score_per_quality = [0.7, 1]\n'
+                 '[detector]\nqualities = ["ripe", "unripe"]\n')
     cfg = load_farm_config(p)
     assert cfg.name == "giru" and cfg.tracker.min_match_iou == 0.25 and cfg.detector.qualities == ("ripe", "unripe")
+    assert cfg.tracker.min_track_mean_score_per_quality == (0.7, 1.0)
     assert load_farm_config(None) == FarmConfig()
 
 
@@ -26,8 +28,10 @@ def test_load_farm_config(tmp_path):
         ("[labour]\nshift_hours = 0\n", "shift_hours = 0.0 is out of range"),
         ("colour = 'red'\n", "unknown key(s) ['colour']"),
         ("[tracker\n", "not valid TOML"),
+        ("[tracker]\nmin_track_mean_score_per_quality = ['high', 'low']\n", "expected a list of numbers"),
+        ("[tracker]\nmin_track_mean_score_per_quality = [0.5, 2]\n", "min_track_mean_score_per_quality = 2.0 is out"),
     ],
-    ids=["typo-key", "range", "type", "labour-range", "top-unknown", "syntax"],
+    ids=["typo-key", "range", "type", "labour-range", "top-unknown", "syntax", "per-quality-type", "per-quality-range"],
 )
 def test_bad_config_names_file_and_key(tmp_path, text, message):
     p = tmp_path / "farm.toml"
