@@ -180,6 +180,14 @@ _GRIDS = {
         # A second box taking over a fruit overlapped the old track by 3-5 frames on farm 2.
         "relink_max_overlap_frames": (0, 6),
     },
+    # A second pass from a tuned config (--tracker-json): the offline re-linking's reach. The visible box of a
+    # half-hidden fruit is off its centre, so the predicted position misses by more than one box size.
+    "relink": {
+        "relink_max_gap_frames": (30, 60, 90),
+        "relink_max_distance": (1.0, 1.5, 2.0),
+        "relink_max_area_ratio": (2.0, 3.0),
+        "relink_max_overlap_frames": (0, 6, 12, 24),
+    },
 }
 
 

@@ -104,3 +104,17 @@ def test_threads_and_model_reach_the_detector_loader(captures, monkeypatch, caps
                  "--threads", "1"]) == 2
     assert seen == {"model": "m.safetensors", "num_threads": 1}
     assert "m.safetensors: stop here" in capsys.readouterr().err
+
+
+def test_every_named_grid_searches_tracker_config_fields_with_valid_values():
+    import dataclasses as dc
+
+    from pepperq.config import TrackerConfig
+    from pepperq.track.cli import _GRIDS
+
+    fields = {f.name for f in dc.fields(TrackerConfig)}
+    for name, grid in _GRIDS.items():
+        assert set(grid) <= fields, name
+        for key, values in grid.items():
+            for v in values:
+                TrackerConfig(**{key: v})  # in range, else ConfigError
