@@ -223,6 +223,13 @@ class FarmConfig:
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     labour: LabourConfig = field(default_factory=LabourConfig)
 
+    def __post_init__(self) -> None:
+        # One per-quality limit per quality class, named in the error (the tracker would refuse it later, mid-night).
+        per_q = self.tracker.min_track_mean_score_per_quality
+        if per_q and len(per_q) != len(self.detector.qualities):
+            raise ConfigError(f"tracker.min_track_mean_score_per_quality has {len(per_q)} values but "
+                              f"detector.qualities names {len(self.detector.qualities)} ({', '.join(self.detector.qualities)})")
+
 
 def from_mapping(cls: type[T], data: Mapping[str, Any], source: str = "config") -> T:
     """Build dataclass ``cls`` from ``data``, refusing unknown keys and wrong types.

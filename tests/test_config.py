@@ -30,8 +30,11 @@ def test_load_farm_config(tmp_path):
         ("[tracker\n", "not valid TOML"),
         ("[tracker]\nmin_track_mean_score_per_quality = ['high', 'low']\n", "expected a list of numbers"),
         ("[tracker]\nmin_track_mean_score_per_quality = [0.5, 2]\n", "min_track_mean_score_per_quality = 2.0 is out"),
+        ("[tracker]\nmin_track_mean_score_per_quality = [0.5, 0.6]\n",
+         "has 2 values but detector.qualities names 3 (green, mixed, red)"),
     ],
-    ids=["typo-key", "range", "type", "labour-range", "top-unknown", "syntax", "per-quality-type", "per-quality-range"],
+    ids=["typo-key", "range", "type", "labour-range", "top-unknown", "syntax", "per-quality-type", "per-quality-range",
+         "per-quality-count"],
 )
 def test_bad_config_names_file_and_key(tmp_path, text, message):
     p = tmp_path / "farm.toml"
