@@ -580,6 +580,9 @@ def tune_tracker(
     return best, results
 
 
+#: The tie-break level of each per-quality objective level (``tune_mean_score_per_quality``).
+_TIE_LEVEL = {"day": "sub_region", "sub_region": "combined", "combined": "day"}
+
 #: Candidate per-quality track mean-score limits (``tune_mean_score_per_quality``).
 DEFAULT_MEAN_SCORE_VALUES: tuple[float, ...] = (0.0, 0.5, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95)
 
@@ -607,7 +610,8 @@ def tune_mean_score_per_quality(
             |error| of each night's total, summed over nights; a limit must hold on every night, dense
             or sparse foliage, not only cancel out over the split), ``"sub_region"`` (|error| per
             sub-region, which also punishes errors that cancel within a night) or ``"combined"`` (the
-            split's one total). Ties are broken by the sub-region sum (``"combined"``'s by the day sum).
+            split's one total). Ties are broken by the next level in that cycle: a day objective by the
+            sub-region sum, a sub-region one by the combined error, a combined one by the day sum.
 
     Returns:
         (``base`` with ``min_track_mean_score_per_quality`` set, one result per value: value and, per
@@ -621,7 +625,7 @@ def tune_mean_score_per_quality(
         raise ValueError("tune_mean_score_per_quality needs at least one train sub-region")
     if not values:
         raise ValueError("tune_mean_score_per_quality needs at least one candidate value")
-    if level not in ("day", "sub_region", "combined"):
+    if level not in _TIE_LEVEL:
         raise ValueError(f"level must be 'day', 'sub_region' or 'combined', got {level!r}")
     results = []
     for v in values:
@@ -632,8 +636,7 @@ def tune_mean_score_per_quality(
         def err(q: str, lvl: str) -> float:
             return float(sum(abs(r.signed_error[q]) for r in table.rows if r.level == lvl))
 
-        tie = "day" if level == "combined" else "sub_region"
-        per_q = {q: {"objective": (err(q, level), err(q, tie) if tie != level else err(q, "combined")),
+        per_q = {q: {"objective": (err(q, level), err(q, _TIE_LEVEL[level])),
                      "error_pct": combined.error_pct[q], "signed_error": combined.signed_error[q]}
                  for q in qualities.names}
         results.append({"value": float(v), "per_quality": per_q, "summary": table.summary()})

@@ -438,7 +438,8 @@ class PaperTracker:
         When ``cfg.relink_max_gap_frames > 0`` fragmented tracks are re-linked first
         (:func:`pepperq.track.relink.relink_tracks`); then tracks matched in fewer than
         ``cfg.min_track_detections`` frames, or with a mean score below ``cfg.min_track_mean_score``
-        (or their fused quality's ``cfg.min_track_mean_score_per_quality``), are dropped (the defaults keep all, as the paper does); with
+        (or their fused quality's ``cfg.min_track_mean_score_per_quality``), are dropped (the
+        defaults keep all, as the paper does); with
         ``cfg.count_rule == "centre_line"`` each track's ``counted`` flag says whether it crossed
         the counting line during the run (:func:`mark_centre_line_crossings`).
         """
@@ -494,12 +495,13 @@ def filter_tracks(tracks: Sequence[Track], min_detections: int = 1,
 
     ``min_mean_score`` is one limit, or one per quality index (a track is held to its fused quality's).
     """
-    if np.ndim(min_mean_score) == 0:
-        limit = float(min_mean_score)
-        return [t for t in tracks if t.num_detections >= min_detections and (limit <= 0 or t.mean_score >= limit)]
-    limits = [float(v) for v in min_mean_score]
-    return [t for t in tracks if t.num_detections >= min_detections
-            and (limits[t.quality] <= 0 or t.mean_score >= limits[t.quality])]
+    limits = np.asarray(min_mean_score, np.float64)
+
+    def passes(t: Track) -> bool:
+        limit = float(limits[t.quality] if limits.ndim else limits)
+        return t.num_detections >= min_detections and (limit <= 0 or t.mean_score >= limit)
+
+    return [t for t in tracks if passes(t)]
 
 
 def tracks_from_log(

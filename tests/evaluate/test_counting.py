@@ -140,12 +140,19 @@ def test_tuning_uses_only_train_and_prefers_lower_error(captures):
         tune_tracker(train, TrackerConfig(), Q, {"gamma": (1,)})
 
 
-def test_parallel_tuning_gives_the_same_results(captures):
+def test_parallel_tuning_gives_the_same_results(captures, monkeypatch):
+    import pepperq.evaluate.counting as counting
+
     root, _ = captures
     train = load_sequences(root, Q, "gt")
     grid = {"min_match_iou": (0.3, 0.95), "merge_iou": (0.2, 0.4), "stop_zone_frac": (0.1, 0.15)}
+    in_parent = []
+    evaluate = counting.evaluate_counts
+    monkeypatch.setattr(counting, "evaluate_counts", lambda *a, **k: in_parent.append(1) or evaluate(*a, **k))
     best1, res1 = tune_tracker(train, TrackerConfig(), Q, grid)
+    assert len(in_parent) == 8
     best2, res2 = tune_tracker(train, TrackerConfig(), Q, grid, workers=2)
+    assert len(in_parent) == 8  # the 8 points of the parallel run were evaluated in the forked workers
     assert best1 == best2
     assert [(r["params"], r["objective"]) for r in res1] == [(r["params"], r["objective"]) for r in res2]
 
