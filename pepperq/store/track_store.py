@@ -58,6 +58,7 @@ import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pepperq.resources import sql_dir
 from pepperq.store.schema import PUBLISHED, RUNS, SCHEMA_VERSION, SLICE_TABLES, TABLES
 from pepperq.types import validate_name
 
@@ -96,12 +97,11 @@ def new_run_id(now: dt.datetime | None = None) -> str:
 
 
 def default_sql_dir() -> Path:
-    """The ``sql/`` folder with the view definitions (the repo's, or one packaged beside pepperq)."""
-    here = Path(__file__).resolve()
-    for candidate in (here.parents[2] / "sql", here.parents[1] / "sql"):
-        if candidate.is_dir() and any(candidate.glob("*.sql")):
-            return candidate
-    raise StoreError(f"no sql/*.sql view definitions found near {here.parents[1]}")
+    """The ``sql/`` folder with the view definitions, as shipped with pepperq (:func:`pepperq.resources.sql_dir`)."""
+    try:
+        return sql_dir()
+    except FileNotFoundError as exc:
+        raise StoreError(str(exc)) from None
 
 
 def _date_text(date: dt.date | str) -> str:
