@@ -30,6 +30,7 @@ from pepperq.report.model import (
 )
 from pepperq.report.model_card import model_info
 from pepperq.report.plan import harvest_ready_index
+from pepperq.resources import sql_dir
 from pepperq.types import QualityClasses, validate_name
 
 __all__ = ["REPORT_QUERIES", "load_night_data", "report_sql_dir", "run_report_query"]
@@ -41,12 +42,8 @@ REPORT_QUERIES = ("report_sub_regions", "report_counts", "report_expected", "rep
 
 
 def report_sql_dir() -> Path:
-    """The folder holding ``report_*.sql`` (the repo's ``sql/``, or one packaged beside pepperq)."""
-    here = Path(__file__).resolve()
-    for candidate in (here.parents[2] / "sql", here.parents[1] / "sql"):
-        if (candidate / "report_counts.sql").is_file():
-            return candidate
-    raise FileNotFoundError(f"no sql/report_*.sql query files found near {here.parents[1]}")
+    """The folder holding ``report_*.sql`` (:func:`pepperq.resources.sql_dir`)."""
+    return sql_dir()
 
 
 def _define_macros(con, sql_dir: Path) -> None:
