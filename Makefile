@@ -21,6 +21,10 @@ $(PY):
 $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install --upgrade pip >/dev/null
 	$(PY) -m pip install -e '.[test,mot,scale]'
+	@# trackers / trackeval want opencv-python (GUI); one cv2 build only: ours is the headless (pyproject's mot extra).
+	$(PY) -m pip install --no-deps 'trackers>=2.6,<3' 'trackeval>=1.3,<2'
+	@if $(PY) -m pip show -q opencv-python >/dev/null 2>&1; then \
+	  $(PY) -m pip uninstall -y -q opencv-python && $(PY) -m pip install -q --force-reinstall --no-deps opencv-python-headless; fi
 	@touch $(STAMP)
 
 install: $(STAMP)
