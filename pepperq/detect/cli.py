@@ -23,7 +23,9 @@ def register(subparsers) -> None:
                         "train on several exports at once")
     p.add_argument("--images", required=True, action="append",
                    help="folder the json's file_names are relative to (one per --coco, in the same order)")
-    p.add_argument("--out", required=True, help="run directory (checkpoints, history, model.safetensors)")
+    p.add_argument("--out", required=True,
+                   help="run directory (checkpoints, history, model.safetensors). If it holds a run already, the "
+                        "new run goes to OUT2, OUT3, ... beside it (the folder used is printed)")
     p.add_argument("--variant", choices=("parallel", "multiclass"), default="parallel")
     p.add_argument("--qualities", default="green,mixed,red", help="ordered quality class names, comma-separated")
     p.add_argument("--category-map", default="", help="category=quality pairs, e.g. ripe=red,unripe=green")
@@ -44,7 +46,10 @@ def register(subparsers) -> None:
     p.add_argument("--max-minutes", type=float, default=None, help="stop and save after this wall time")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads (1 is fastest on a busy 2-core machine: oversubscribed OMP threads stall)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    reuse = p.add_mutually_exclusive_group()
+    reuse.add_argument("--resume", action="store_true", help="continue the run in --out")
+    reuse.add_argument("--exist-ok", action="store_true",
+                       help="train into --out even if it holds a run, replacing that run's files")
     p.add_argument("--init", nargs="?", const="shipped", default=None, metavar="MODEL",
                    help="fine-tune: start from a trained pepperq model file (bare --init: the shipped model). "
                         "With other quality classes the backbone, FPN, RPN and box head are kept and only the "
@@ -69,7 +74,8 @@ def register(subparsers) -> None:
     p.add_argument("--coco", required=True)
     p.add_argument("--images", required=True)
     p.add_argument("--out", required=True, help="folder for results.json and PNG plots")
-    p.add_argument("--category-map", default="")
+    p.add_argument("--category-map", default="",
+                   help="category=quality pairs; default: the map stored in the model at training")
     p.add_argument("--min-score", type=float, default=0.5, help="min fruit score for the quality confusion matrix")
     p.add_argument("--threads", type=int, default=None)
     p.set_defaults(func=_evaluate)
@@ -81,8 +87,9 @@ def register(subparsers) -> None:
     p.add_argument("--min-score", type=float, default=0.5, help="draw/keep detections with score >= this")
     p.add_argument("--no-draw", action="store_true", help="write the json only")
     p.add_argument("--coco", default=None,
-                   help="a COCO file of these images: take its image ids (matched by file name), so "
-                        "results_coco.json can be scored against it (pycocotools loadRes / COCOeval)")
+                   help="a COCO file of these images: take its image ids (matched by file name) and category "
+                        "ids (through the model's stored category map), so results_coco.json can be scored "
+                        "against it (pycocotools loadRes / COCOeval)")
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--threads", type=int, default=None)
     p.set_defaults(func=_detect)
@@ -95,11 +102,40 @@ def _qualities(text: str):
     return QualityClasses(names)
 
 
+def _load_exports(cocos: list[str], images: list[str], qualities, cmap: dict[str, str]):
+    """(samples, reports) of every export, each import summarised on stderr."""
+    from pepperq.detect.data import load_coco
+
+    samples, reports = [], []
+    for coco, folder in zip(cocos, images):
+        got, report = load_coco(coco, folder, qualities, cmap)
+        print(f"import {coco}: {report.summary()}", file=sys.stderr)
+        samples.extend(got)
+        reports.append(report)
+    return samples, reports
+
+
+def _train_dir(out: str, resume: bool, exist_ok: bool) -> Path:
+    """The run folder: ``--out`` to resume or with ``--exist-ok``, else a new one (numbered if --out holds a run)."""
+    from pepperq.detect.train import new_run_dir
+
+    asked = Path(out)
+    if resume and not ((asked / "last.safetensors").is_file() and (asked / "state.pt").is_file()):
+        raise ValueError(f"{asked}: nothing to resume (need last.safetensors and state.pt)")
+    if exist_ok:
+        asked.mkdir(parents=True, exist_ok=True)
+    run_dir = asked if resume or exist_ok else new_run_dir(asked)
+    note = f" ({asked} holds an earlier run: --resume continues it, --exist-ok replaces it)" if run_dir != asked else ""
+    print(f"run folder {run_dir}{note}", file=sys.stderr)
+    return run_dir
+
+
 def _train(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from pepperq.config import DetectorConfig
-    from pepperq.detect.data import load_coco, parse_category_map, split_samples
+    from pepperq.detect.classes import check_classes
+    from pepperq.detect.data import parse_category_map, split_samples
     from pepperq.detect.train import TrainSettings, parse_quality_weights, train_detector
 
     qualities = _qualities(args.qualities)
@@ -108,16 +144,9 @@ def _train(args: argparse.Namespace) -> int:
         print(f"error: {len(args.coco)} --coco file(s) but {len(args.images)} --images folder(s); give one "
               "--images per --coco, in the same order", file=sys.stderr)
         return 2
-    samples, reports = [], []
-    for coco, images in zip(args.coco, args.images):
-        got, report = load_coco(coco, images, qualities, cmap)
-        print(f"import {coco}: {report.summary()}", file=sys.stderr)
-        samples.extend(got)
-        reports.append(report)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    report_doc = reports[0].to_dict() if len(reports) == 1 else {c: r.to_dict() for c, r in zip(args.coco, reports)}
-    (out / "import_report.json").write_text(json.dumps(report_doc, indent=2), encoding="utf-8")
+    samples, reports = _load_exports(args.coco, args.images, qualities, cmap)
+    check_classes(qualities.names, reports, "requested",
+                  hint="Fix --qualities, or map categories to them with --category-map CATEGORY=QUALITY")
     boxes_per_quality = {q: sum(r.boxes_per_quality.get(q, 0) for r in reports) for q in qualities.names}
     ignored = dict(sum((Counter(r.ignored_categories) for r in reports), Counter()))
     try:
@@ -137,6 +166,9 @@ def _train(args: argparse.Namespace) -> int:
         print(f"error: --quality-ramp-iters must be >= 0, got {args.quality_ramp_iters}", file=sys.stderr)
         return 2
     train, val = split_samples(samples, args.val_fraction, args.seed)
+    out = _train_dir(args.out, args.resume, args.exist_ok)
+    report_doc = reports[0].to_dict() if len(reports) == 1 else {c: r.to_dict() for c, r in zip(args.coco, reports)}
+    (out / "import_report.json").write_text(json.dumps(report_doc, indent=2), encoding="utf-8")
     init_cfg = None
     if args.init is not None:
         from pepperq.detect.inference import DEFAULT_MODEL_PATH
@@ -163,6 +195,8 @@ def _train(args: argparse.Namespace) -> int:
         "data": {"coco": [str(c) for c in args.coco], "images": [str(i) for i in args.images],
                  "train_images": len(train), "val_images": len(val), "boxes_per_quality": boxes_per_quality,
                  "ignored_categories": ignored},
+        # Stored so evaluate/detect map the same data's categories the same way without --category-map.
+        "category_map": {k: v for r in reports for k, v in r.category_map.items()},
     }
     bar = tqdm(unit="step", dynamic_ncols=True, mininterval=2.0)
 
@@ -175,7 +209,7 @@ def _train(args: argparse.Namespace) -> int:
 
     t0 = time.monotonic()
     result = train_detector(train, val, config, settings, out, resume=args.resume, init=args.init, info=info,
-                            on_step=on_step)
+                            on_step=on_step, overwrite=args.exist_ok)
     bar.close()
     print(
         f"trained {result.iterations} steps in {(time.monotonic() - t0) / 60:.1f} min; best val F1@0.4 "
@@ -186,14 +220,20 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    from pepperq.detect.classes import check_classes, merge_category_maps
     from pepperq.detect.data import load_coco, parse_category_map
     from pepperq.detect.inference import load_detector
     from pepperq.detect.train import evaluate_model
     from pepperq.evaluate.detection import write_plots, write_results
 
     det = load_detector(args.model, num_threads=args.threads)
-    samples, report = load_coco(args.coco, args.images, det.qualities, parse_category_map(args.category_map))
+    cmap = merge_category_maps(det.category_map, parse_category_map(args.category_map))
+    if any(k != v for k, v in det.category_map.items()):
+        print(f"category map stored in the model: {det.category_map}", file=sys.stderr)
+    samples, report = load_coco(args.coco, args.images, det.qualities, cmap)
     print(f"import: {report.summary()}", file=sys.stderr)
+    check_classes(det.qualities.names, [report], "the model's", every_class=False,
+                  hint="Map the data's categories to the model's classes with --category-map CATEGORY=QUALITY")
     result = evaluate_model(det.model, det.config, samples, min_score=args.min_score)
     result["model"] = {"name": det.name, "version": det.version, "variant": det.config.variant,
                        "path": str(args.model or "default")}
@@ -251,15 +291,46 @@ def _iter_inputs(inputs: list[str]):
             yield f.name, img
 
 
-def _coco_image_ids(path: str) -> dict[str, int]:
-    """file name (without folders) -> image id of a COCO file."""
+def _coco_ids(path: str) -> tuple[dict[str, int], dict[int, str]]:
+    """(file name without folders -> image id, category id -> name) of a COCO file."""
     try:
         doc = json.loads(Path(path).read_text(encoding="utf-8"))
-        return {Path(str(im["file_name"])).name: int(im["id"]) for im in doc["images"]}
+        images = {Path(str(im["file_name"])).name: int(im["id"]) for im in doc["images"]}
+        return images, {int(c["id"]): str(c["name"]) for c in doc.get("categories") or []}
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: COCO file not found") from None
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"{path}: not a COCO file with images [{{id, file_name}}]: {exc}") from None
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ValueError(f"{path}: not a COCO file with images [{{id, file_name}}] and categories [{{id, name}}]: "
+                         f"{exc}") from None
+
+
+def _quality_category_ids(path: str, categories: dict[int, str], det) -> list[int]:
+    """The COCO file's category id of each of the model's qualities, through the model's category map.
+
+    A quality the file has no category for gets an id above the file's (warned); a file whose categories
+    are none of the model's classes is refused.
+    """
+    from pepperq.detect.classes import ClassMismatchError, resolve_category
+
+    names = det.qualities.names
+    if not categories:
+        log.warning("%s: no categories; results use category ids 1..%d for %s", path, len(names), list(names))
+        return list(range(1, len(names) + 1))
+    ids: dict[str, int] = {}
+    for cid, name in sorted(categories.items()):
+        q = resolve_category(name, det.category_map, names, path)
+        if q is not None:
+            ids.setdefault(q, cid)
+    cats = ", ".join(f"{n} (id {i})" for i, n in sorted(categories.items()))
+    if not ids:
+        raise ClassMismatchError(f"{path}: no category maps to a class of the model; the model's classes "
+                                 f"{list(names)}; the file's categories: {cats}")
+    missing = [q for q in names if q not in ids]
+    if missing:
+        log.warning("%s: no category for the model's class(es) %s (categories: %s); they get new ids", path,
+                    missing, cats)
+        ids.update({q: max(categories) + 1 + i for i, q in enumerate(missing)})
+    return [ids[q] for q in names]
 
 
 def _detect(args: argparse.Namespace) -> int:
@@ -274,7 +345,10 @@ def _detect(args: argparse.Namespace) -> int:
     colours = [(0, 200, 0), (0, 200, 255), (0, 0, 255), (255, 0, 0), (255, 0, 255), (255, 255, 0)]
     images_doc, results = [], []
     batch: list[tuple[str, object]] = []
-    known_ids = _coco_image_ids(args.coco) if args.coco else None
+    known_ids, category_ids = None, list(range(1, len(det.qualities) + 1))
+    if args.coco:
+        known_ids, categories = _coco_ids(args.coco)
+        category_ids = _quality_category_ids(args.coco, categories, det)
 
     def flush() -> None:
         dets = det.detect_batch([b[1] for b in batch], list(range(len(batch))))
@@ -287,7 +361,7 @@ def _detect(args: argparse.Namespace) -> int:
             images_doc.append({"id": image_id, "file_name": name, "width": img.shape[1], "height": img.shape[0]})
             d = d.filter(args.min_score)
             for box, s, q, probs in zip(xyxy_to_xywh(d.xyxy), d.scores, d.quality, d.quality_probs):
-                results.append({"image_id": image_id, "category_id": int(q) + 1,
+                results.append({"image_id": image_id, "category_id": category_ids[int(q)],
                                 "bbox": [round(float(v), 2) for v in box], "score": round(float(s), 4),
                                 "quality": det.qualities.name(int(q)),
                                 "quality_probs": [round(float(v), 4) for v in probs]})
@@ -313,7 +387,7 @@ def _detect(args: argparse.Namespace) -> int:
     doc = {
         "model": {"name": det.name, "version": det.version},
         "images": images_doc,
-        "categories": [{"id": i + 1, "name": n} for i, n in enumerate(det.qualities.names)],
+        "categories": [{"id": i, "name": n} for i, n in zip(category_ids, det.qualities.names)],
         "annotations": annotations,
     }
     (out / "detections.json").write_text(json.dumps(doc), encoding="utf-8")

@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 import torch
 
+from pepperq.detect.classes import resolve_category
 from pepperq.types import QualityClasses
 
 __all__ = [
@@ -108,6 +109,10 @@ class ImportReport:
     ignored_categories: dict[str, int] = field(default_factory=dict)
     #: quality name -> number of boxes used.
     boxes_per_quality: dict[str, int] = field(default_factory=dict)
+    #: the data's category names (super-category aside) -> number of annotations naming them.
+    categories: dict[str, int] = field(default_factory=dict)
+    #: category name -> the quality it was taken as (by the map or by name), for categories that map.
+    category_map: dict[str, str] = field(default_factory=dict)
     skipped_images: list[str] = field(default_factory=list)
     skipped_annotations: list[str] = field(default_factory=list)
 
@@ -135,6 +140,8 @@ class ImportReport:
             "super_categories": list(self.super_categories),
             "ignored_categories": dict(self.ignored_categories),
             "boxes_per_quality": dict(self.boxes_per_quality),
+            "categories": dict(self.categories),
+            "category_map": dict(self.category_map),
             "skipped_images": list(self.skipped_images),
             "skipped_annotations": list(self.skipped_annotations),
         }
@@ -254,7 +261,9 @@ def load_coco(
         images_dir: folder the images' ``file_name`` s are relative to.
         qualities: the quality classes.
         category_map: category name -> quality name. Categories not in the map whose name is a
-            quality name map to themselves; all others are ignored (and counted).
+            quality name map to themselves; all others are ignored (and counted). Names differing
+            from a map key or a quality only in case match, with a warning (see
+            :func:`pepperq.detect.classes.resolve_category`).
         check_images: decode every image to detect unreadable files and real sizes (slower, safer).
 
     Returns:
@@ -291,7 +300,7 @@ def load_coco(
         except (KeyError, TypeError, ValueError) as exc:
             raise CocoImportError(f"{json_path}: malformed category {c!r}: {exc}") from None
         cat_name[cid] = name
-        q = cmap.get(name, name if name in qualities.names else None)
+        q = resolve_category(name, cmap, qualities.names, str(json_path))
         cat_quality[cid] = None if q is None else qualities.index(q)
     # Roboflow adds a category 0 that is the super-category of the real ones; it labels no fruit.
     parents = {str(c.get("supercategory")) for c in doc["categories"] if isinstance(c, dict) and c.get("supercategory")}
@@ -299,6 +308,7 @@ def load_coco(
     if super_categories:
         cat_quality[0] = None
         log.info("%s: category 0 %r is the super-category of the others; ignored", json_path, cat_name[0])
+    real = {cid: n for cid, n in cat_name.items() if not (super_categories and cid == 0)}
 
     report = ImportReport(images_total=len(doc["images"]), annotations_total=len(doc["annotations"]),
                           super_categories=super_categories)
@@ -350,6 +360,7 @@ def load_coco(
 
     ignored: Counter[str] = Counter()
     per_quality: Counter[str] = Counter()
+    category_counts: Counter[str] = Counter({n: 0 for n in real.values()})
     seen_ids: set[str] = set()
     for ann in doc["annotations"]:
         aid = ann.get("id", "?") if isinstance(ann, dict) else "?"
@@ -376,6 +387,8 @@ def load_coco(
         if cid not in cat_quality:
             _skip(report.skipped_annotations, f"{where}: unknown category id {cid}")
             continue
+        if cid in real:
+            category_counts[real[cid]] += 1
         if cat_quality[cid] is None:
             ignored[cat_name[cid]] += 1
             continue
@@ -431,6 +444,9 @@ def load_coco(
     report.images_used = len(samples)
     report.ignored_categories = dict(ignored)
     report.boxes_per_quality = {q: per_quality.get(q, 0) for q in qualities.names}
+    report.categories = dict(category_counts)
+    report.category_map = {real[cid]: qualities.name(q) for cid, q in cat_quality.items()
+                           if q is not None and cid in real}
     if ignored:
         log.info("ignored annotations of categories that map to no quality: %s", dict(ignored))
     if not samples:

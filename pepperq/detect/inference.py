@@ -49,10 +49,12 @@ class TorchDetector:
         name: a display name.
         version: identifies the weights (sha256[:12] of the model file).
         num_threads: torch intra-op threads; ``None`` leaves torch's setting.
+        info: the model file's stored info (training data, ``category_map``, ...); ``{}`` if none.
     """
 
     def __init__(
-        self, model: nn.Module, config: DetectorConfig, name: str, version: str, num_threads: int | None = None
+        self, model: nn.Module, config: DetectorConfig, name: str, version: str, num_threads: int | None = None,
+        info: dict | None = None,
     ) -> None:
         torch.set_flush_denormal(True)  # lightly trained weights give denormals: 50x slower on CPU otherwise
         if num_threads:
@@ -62,6 +64,13 @@ class TorchDetector:
         self.qualities = QualityClasses(config.qualities)
         self.name = name
         self.version = version
+        self.info = dict(info or {})
+
+    @property
+    def category_map(self) -> dict[str, str]:
+        """The COCO category name -> quality map the model was trained with (``{}`` for older model files)."""
+        stored = self.info.get("category_map")
+        return {str(k): str(v) for k, v in stored.items()} if isinstance(stored, dict) else {}
 
     def detect_batch(self, images: Sequence[np.ndarray], frame_indices: Sequence[int] | None = None) -> list[Detections]:
         """Detect fruit in BGR uint8 frames.
@@ -119,4 +128,4 @@ def load_detector(path: str | Path | None = None, num_threads: int | None = None
             f"missing {missing[:5]}, unexpected {unexpected[:5]}"
         )
     name = str(info.get("name") or p.stem)
-    return TorchDetector(model, config, name=name, version=file_sha256(p)[:12], num_threads=num_threads)
+    return TorchDetector(model, config, name=name, version=file_sha256(p)[:12], num_threads=num_threads, info=info)

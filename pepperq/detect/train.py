@@ -8,10 +8,15 @@ A run directory holds::
     state.pt            optimiser/scheduler/progress, loaded with ``torch.load(weights_only=True)``
                         (tensors and plain containers only: no pickled code runs)
     history.jsonl       one JSON line per logged step and per validation
+
+A run never replaces another silently: :func:`train_detector` refuses a folder holding a run unless
+asked to resume it or to overwrite it, and :func:`new_run_dir` picks ``out``, ``out2``, ``out3``, ...
+for a new one, as common training CLIs do.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
@@ -32,8 +37,9 @@ from pepperq.detect.weights import load_weights, save_weights
 from pepperq.evaluate.detection import FrameTruth, evaluate_detections
 from pepperq.types import QualityClasses
 
-__all__ = ["PARAMETER_GROUPS", "TrainSettings", "TrainResult", "init_from_model", "train_detector", "evaluate_model",
-           "predict_samples", "parse_quality_weights", "quality_loss_factor", "total_loss"]
+__all__ = ["PARAMETER_GROUPS", "RUN_FILES", "TrainSettings", "TrainResult", "init_from_model", "new_run_dir",
+           "train_detector", "evaluate_model", "predict_samples", "parse_quality_weights", "quality_loss_factor",
+           "total_loss"]
 
 log = logging.getLogger(__name__)
 
@@ -149,6 +155,40 @@ class TrainResult:
     wall_s: float
     best_val_f1: float | None
     history: list[dict]
+
+
+#: The files a training run writes into its folder.
+RUN_FILES: tuple[str, ...] = ("last.safetensors", "best.safetensors", "model.safetensors", "state.pt",
+                              "history.jsonl")
+
+
+def new_run_dir(out: str | Path) -> Path:
+    """The folder for a new run asked for at ``out``: ``out`` itself if it is missing or empty, else the
+    first of ``out2``, ``out3``, ... this call creates (an existing one, empty or not, is passed over).
+
+    Raises:
+        OSError: a folder cannot be created.
+    """
+    out = Path(out)
+    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        out.mkdir(parents=True, exist_ok=True)
+        return out
+    for n in itertools.count(2):
+        candidate = out.with_name(f"{out.name}{n}")
+        try:
+            candidate.mkdir()  # atomic: two runs started at once never share a folder
+            return candidate
+        except FileExistsError:
+            pass
+
+
+def _earlier_run_files(run_dir: Path, resume: bool, overwrite: bool) -> list[Path]:
+    """The files of an earlier run a new run replaces; refused unless ``overwrite`` (a resumed run keeps them)."""
+    earlier = [] if resume else [run_dir / n for n in RUN_FILES if (run_dir / n).exists()]
+    if earlier and not overwrite:
+        raise ValueError(f"{run_dir} holds a training run ({', '.join(p.name for p in earlier)}): resume it, "
+                         "train into a new folder, or overwrite it explicitly")
+    return earlier
 
 
 def _seed_everything(seed: int) -> None:
@@ -299,6 +339,7 @@ def train_detector(
     init: str | Path | None = None,
     info: Mapping[str, Any] | None = None,
     on_step: Callable[[int, int, dict], None] | None = None,
+    overwrite: bool = False,
 ) -> TrainResult:
     """Train a detector and write its run directory.
 
@@ -311,17 +352,21 @@ def train_detector(
         init: initialise matching tensors from another model file (fine-tuning).
         info: extra metadata stored in the saved models (data description, command).
         on_step: called after every step with (step, total_steps, losses) — the CLI's progress bar.
+        overwrite: a new run (not ``resume``) in a folder holding a run's files (:data:`RUN_FILES`)
+            removes them first; without it such a folder is refused (see :func:`new_run_dir`).
 
     Returns:
         A :class:`TrainResult`.
 
     Raises:
-        ValueError: no training samples; resume asked but nothing to resume, or config mismatch.
+        ValueError: no training samples; resume asked but nothing to resume, or config mismatch;
+            ``run_dir`` holds a run and neither ``resume`` nor ``overwrite`` is set.
     """
     if not train_samples:
         raise ValueError("no training images")
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    replaced = _earlier_run_files(run_dir, resume, overwrite)
     torch.set_flush_denormal(True)
     if settings.num_threads:
         torch.set_num_threads(settings.num_threads)
@@ -377,6 +422,10 @@ def train_detector(
     elif init is not None:
         meta["init"] = {"model": str(init), "groups": init_from_model(model, config, init)}
 
+    if replaced:
+        log.warning("%s: replacing the earlier run's %s", run_dir, ", ".join(p.name for p in replaced))
+        for p in replaced:
+            p.unlink()
     hist_fh = open(run_dir / "history.jsonl", "a", encoding="utf-8")
 
     def _log(entry: dict) -> None:
