@@ -30,6 +30,16 @@ Layout::
       "qualities": ["green", "mixed", "red"]  # optional
     }
 
+Every number must be finite and in its range, or the manifest is refused naming the file, the key and the
+value (one NaN or 1e308 would otherwise reach the store and every later report): ``frame_rate_hz`` in
+[0.1, 1000] Hz, ``frame_size`` 8..16384 px a side, ``num_frames`` 0..1 000 000 (18.5 h at 15 Hz),
+``row_offset_m`` in [0, 10 000] m and ``length_m`` in (0, 10 000] m (a greenhouse row is far shorter).
+
+``start_time`` must lie in the night of its date folder: on that date or the next one, in the manifest's own
+UTC offset (a night's capture starts in the evening and may run past midnight). A start on another day means
+a misfiled capture or a wrong camera clock; counting it under this night would file its fruit under the
+wrong night, so it is refused (fix the folder or the manifest's ``start_time``).
+
 ``direction`` is the apparent motion of the plants in the image: with ``right_to_left`` fruit enter at
 the right edge and leave at the left (the paper's Figure of start and stop zones).
 """
@@ -64,6 +74,10 @@ MANIFEST_NAME = "manifest.json"
 FORMAT_VERSION = 1
 DIRECTIONS = ("right_to_left", "left_to_right")
 _DATE_RE = re.compile(r"^\d{4}-\d{2}-\d{2}$")
+#: Ranges of the manifest's numbers (see the module docstring).
+MIN_FRAME_RATE_HZ, MAX_FRAME_RATE_HZ = 0.1, 1000.0
+MAX_NUM_FRAMES = 1_000_000
+MAX_ROW_M = 10_000.0
 # Relative paths inside a sub-region folder: no absolute paths, no '..'.
 _REL_RE = re.compile(r"^(?!/)(?!.*(^|/)\.\.(/|$))[A-Za-z0-9_./{}:-]+$")
 
@@ -151,14 +165,52 @@ def _get(d: dict, key: str, types, where: str, required: bool = True, default=No
     return value
 
 
+def _metres(d: dict, key: str, where: str, allow_zero: bool) -> float | None:
+    """An optional length along the row: finite, in [0, MAX_ROW_M] (or (0, MAX_ROW_M])."""
+    value = _get(d, key, (int, float), where, required=False)
+    if value is None:
+        return None
+    if not (math.isfinite(value) and (value >= 0 if allow_zero else value > 0) and value <= MAX_ROW_M):
+        lo = "[0" if allow_zero else "(0"
+        raise CaptureError(f"{where}: {key} must be a finite number in {lo}, {MAX_ROW_M:g}] metres, got {value!r}")
+    return float(value)
+
+
+def _night_of(folder: Path) -> dt.date | None:
+    """The date folder two levels above a sub-region folder (``<captures>/<date>/<row>/<sub>``), if any."""
+    name = folder.parent.parent.name
+    if not _DATE_RE.fullmatch(name):
+        return None
+    try:
+        return dt.date.fromisoformat(name)
+    except ValueError:
+        return None
+
+
+def _check_night(start: dt.datetime, night: dt.date, where: str) -> None:
+    """Refuse a start time whose local date is neither the night's date nor the morning after."""
+    day = start.date()
+    if day not in (night, night + dt.timedelta(days=1)):
+        raise CaptureError(
+            f"{where}: start_time {start.isoformat()} is on {day}, not in the night of {night} (expected "
+            f"{night}, or {night + dt.timedelta(days=1)} after midnight); a misfiled capture or a wrong camera clock?"
+        )
+
+
 def _rel(path: Any, where: str, key: str) -> str:
     if not isinstance(path, str) or not _REL_RE.fullmatch(path):
         raise CaptureError(f"{where}: {key} {path!r} must be a relative path inside the sub-region folder")
     return path
 
 
-def manifest_from_json(data: Any, where: str) -> Manifest:
-    """Validate a parsed manifest; ``where`` names the file in errors."""
+def manifest_from_json(data: Any, where: str, night: dt.date | None = None) -> Manifest:
+    """Validate a parsed manifest; ``where`` names the file in errors.
+
+    Args:
+        data: the parsed JSON.
+        where: the manifest's path, for errors.
+        night: the date folder the capture is filed under; ``start_time`` must lie in its night.
+    """
     if not isinstance(data, dict):
         raise CaptureError(f"{where}: manifest must be a JSON object, got {type(data).__name__}")
     known = {
@@ -172,8 +224,9 @@ def manifest_from_json(data: Any, where: str) -> Manifest:
     if version != FORMAT_VERSION:
         raise CaptureError(f"{where}: format_version {version} is not supported (expected {FORMAT_VERSION})")
     fps = _get(data, "frame_rate_hz", (int, float), where)
-    if not math.isfinite(fps) or fps <= 0 or fps > 1000:
-        raise CaptureError(f"{where}: frame_rate_hz must be in (0, 1000], got {fps!r}")
+    if not (math.isfinite(fps) and MIN_FRAME_RATE_HZ <= fps <= MAX_FRAME_RATE_HZ):
+        raise CaptureError(f"{where}: frame_rate_hz must be in (0, {MAX_FRAME_RATE_HZ:g}] "
+                           f"(at least {MIN_FRAME_RATE_HZ:g} Hz), got {fps!r}")
     size = _get(data, "frame_size", list, where)
     if len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and 8 <= v <= 16384 for v in size):
         raise CaptureError(f"{where}: frame_size must be [width, height] integers in 8..16384, got {size!r}")
@@ -189,6 +242,8 @@ def manifest_from_json(data: Any, where: str) -> Manifest:
         raise CaptureError(f"{where}: start_time {start_raw!r} needs a UTC offset, e.g. +10:00")
     if start > dt.datetime.now(dt.timezone.utc) + dt.timedelta(days=1):
         raise CaptureError(f"{where}: start_time {start_raw} is in the future")
+    if night is not None:
+        _check_night(start, night, where)
     source = _get(data, "source", dict, where)
     kind = _get(source, "kind", str, f"{where}: source")
     if kind == "frames":
@@ -200,17 +255,15 @@ def manifest_from_json(data: Any, where: str) -> Manifest:
     else:
         raise CaptureError(f"{where}: source.kind must be 'frames' or 'video', got {kind!r}")
     num_frames = _get(data, "num_frames", int, where, required=False)
-    if num_frames is not None and num_frames < 0:
-        raise CaptureError(f"{where}: num_frames must be >= 0, got {num_frames}")
+    if num_frames is not None and not 0 <= num_frames <= MAX_NUM_FRAMES:
+        raise CaptureError(f"{where}: num_frames must be >= 0 and at most {MAX_NUM_FRAMES}, got {num_frames}")
     depth = _get(data, "depth", dict, where, required=False)
     depth_pattern = _rel(_get(depth, "pattern", str, f"{where}: depth"), where, "depth.pattern") if depth else None
     gt = _get(data, "ground_truth", dict, where, required=False) or {}
     gt_boxes = _rel(gt["boxes"], where, "ground_truth.boxes") if "boxes" in gt else None
     gt_counts = _rel(gt["counts"], where, "ground_truth.counts") if "counts" in gt else None
-    row_offset = _get(data, "row_offset_m", (int, float), where, required=False)
-    length = _get(data, "length_m", (int, float), where, required=False)
-    if length is not None and length <= 0:
-        raise CaptureError(f"{where}: length_m must be > 0, got {length}")
+    row_offset = _metres(data, "row_offset_m", where, allow_zero=True)
+    length = _metres(data, "length_m", where, allow_zero=False)
     qualities = _get(data, "qualities", list, where, required=False)
     if qualities is not None and not all(isinstance(q, str) for q in qualities):
         raise CaptureError(f"{where}: qualities must be a list of strings, got {qualities!r}")
@@ -226,8 +279,8 @@ def manifest_from_json(data: Any, where: str) -> Manifest:
         depth_pattern=depth_pattern,
         gt_boxes=gt_boxes,
         gt_counts=gt_counts,
-        row_offset_m=None if row_offset is None else float(row_offset),
-        length_m=None if length is None else float(length),
+        row_offset_m=row_offset,
+        length_m=length,
         qualities=None if qualities is None else tuple(qualities),
         format_version=version,
     )
@@ -235,6 +288,9 @@ def manifest_from_json(data: Any, where: str) -> Manifest:
 
 def load_manifest(folder: str | Path) -> Manifest:
     """Read and validate ``<folder>/manifest.json``.
+
+    In the capture layout (``<captures>/<date>/<row>/<sub_region>``) the date folder is the capture's
+    night, and ``start_time`` must lie in it.
 
     Raises:
         CaptureError: the manifest is missing, not JSON, or invalid; the message names the file.
@@ -250,7 +306,7 @@ def load_manifest(folder: str | Path) -> Manifest:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise CaptureError(f"{path}: not valid JSON: {exc}") from None
-    return manifest_from_json(data, str(path))
+    return manifest_from_json(data, str(path), night=_night_of(Path(folder).absolute()))
 
 
 def write_manifest(folder: str | Path, manifest: Manifest) -> Path:

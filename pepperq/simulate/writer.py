@@ -189,7 +189,9 @@ def _start_time(spec: FarmSpec, date: dt.date, row_index: int, sub_index: int) -
     tz = dt.timezone(dt.timedelta(hours=spec.utc_offset_h))
     duration_s = spec.frames_per_sub_region / spec.frame_rate_hz
     start = dt.datetime.combine(date, dt.time(20, 0), tzinfo=tz)
-    return start + dt.timedelta(seconds=round(row_index * 600 + sub_index * (duration_s + 20)))
+    # Wrapped at 14 h so a farm of many rows still starts every capture in its night (20:00 to 10:00).
+    offset_s = round(row_index * 600 + sub_index * (duration_s + 20)) % (14 * 3600)
+    return start + dt.timedelta(seconds=offset_s)
 
 
 def simulate_sub_region(captures: Path, spec: FarmSpec, date: dt.date, row: str, sub_index: int) -> SubRegionRef:

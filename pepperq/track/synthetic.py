@@ -169,7 +169,7 @@ def write_synthetic_capture(
         "fruit": [{"fruit_id": i, "quality": quality_names[seq.fruit_quality[i]]} for i in counted],
     })
     manifest = Manifest(frame_rate_hz=frame_rate_hz, frame_size=seq.frame_size, direction=direction,
-                        start_time=dt.datetime(2026, 12, 1, 22, tzinfo=dt.timezone.utc), source_kind="frames",
+                        start_time=dt.datetime.combine(dt.date.fromisoformat(date), dt.time(22), tzinfo=dt.timezone.utc), source_kind="frames",
                         source_path="frames/{index:06d}.jpg", num_frames=len(seq.detections), gt_boxes=gt_boxes,
                         gt_counts=gt_counts, qualities=tuple(quality_names))
     write_manifest(folder, manifest)

@@ -13,6 +13,12 @@ from pepperq.capture.manifest import Manifest, write_manifest
 W, H = 32, 24
 
 
+def night_start(date: str | dt.date = "2026-12-01") -> dt.datetime:
+    """22:00 (+10:00) on the evening of ``date``: a start time in that date folder's night."""
+    day = dt.date.fromisoformat(date) if isinstance(date, str) else date
+    return dt.datetime.combine(day, dt.time(22, 0), tzinfo=dt.timezone(dt.timedelta(hours=10)))
+
+
 def make_manifest(**overrides) -> Manifest:
     kw = dict(
         frame_rate_hz=15.0,

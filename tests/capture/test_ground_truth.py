@@ -12,7 +12,7 @@ import pytest
 from pepperq.capture.ground_truth import iter_ground_truth, write_ground_truth
 from pepperq.capture.manifest import CaptureError, write_manifest
 
-from .helpers import make_manifest
+from .helpers import make_manifest, night_start
 
 
 def _boxes(n_fruit: int) -> pa.Table:
@@ -34,7 +34,7 @@ def add_sub_region(root, date, row, sub, n_fruit=None):
         counts = {"counts": {"red": n_fruit}, "fruit": [{"fruit_id": i, "quality": "red"} for i in range(n_fruit)]}
         boxes, counts_path = write_ground_truth(folder, _boxes(n_fruit), counts)
         gt = {"gt_boxes": boxes, "gt_counts": counts_path}
-    write_manifest(folder, make_manifest(num_frames=1, **gt))
+    write_manifest(folder, make_manifest(num_frames=1, start_time=night_start(date), **gt))
     return folder
 
 

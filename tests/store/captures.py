@@ -37,6 +37,14 @@ def fruit_plan(qualities: list[str], num_frames: int, speed_px: float = 6.0) -> 
     return plan
 
 
+def _night(folder: Path) -> dt.date:
+    """The date folder of ``<captures>/<date>/<row>/<sub>`` (the start time must lie in its night)."""
+    try:
+        return dt.date.fromisoformat(folder.parent.parent.name)
+    except ValueError:
+        return dt.date(2026, 12, 1)
+
+
 def make_capture(folder: Path, qualities: list[str], num_frames: int = 60, speed_px: float = 6.0,
                  row_offset_m: float = 0.0, length_m: float = 5.0) -> Manifest:
     """Write frames, manifest and ground truth for one sub-region; returns the manifest."""
@@ -64,7 +72,7 @@ def make_capture(folder: Path, qualities: list[str], num_frames: int = 60, speed
     gt_boxes, gt_counts = write_ground_truth(folder, pa.table(rows), doc)
     m = Manifest(
         frame_rate_hz=15.0, frame_size=(W, H), direction="right_to_left",
-        start_time=dt.datetime(2026, 12, 1, 22, 0, tzinfo=dt.timezone(dt.timedelta(hours=10))),
+        start_time=dt.datetime.combine(_night(folder), dt.time(22, 0), tzinfo=dt.timezone(dt.timedelta(hours=10))),
         source_kind="frames", source_path="frames/{index:06d}.jpg", num_frames=num_frames,
         gt_boxes=gt_boxes, gt_counts=gt_counts, row_offset_m=row_offset_m, length_m=length_m,
         qualities=QUALITIES,
