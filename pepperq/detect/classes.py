@@ -118,8 +118,10 @@ def check_classes(
              f"{_categories_text(dict(categories), cmap)}")
     tail = f". {hint}" if hint else ""
     if used == 0:
-        raise ClassMismatchError(f"{used}/{total} annotations usable: no annotated category of the data maps "
-                                 f"to a class; {sides}{tail}")
+        mapped = sum(n for c, n in categories.items() if c in cmap)
+        why = (f"the {mapped} annotations of categories that map were all skipped (see the import summary)"
+               if mapped else "no annotated category of the data maps to a class")
+        raise ClassMismatchError(f"{used}/{total} annotations usable: {why}; {sides}{tail}")
     missing = [q for q in qualities if not boxes.get(q)]
     if not missing:
         return
