@@ -1,8 +1,8 @@
 -- Report query: quality changes seen between consecutive nights of each row, within the window.
 -- Fruit on two consecutive nights of a row are taken to be the same fruit when they are mutual nearest
 -- neighbours, at most p_tolerance_m apart along the row and at most one fruit height apart vertically in
--- the picture. Only counted tracks with a known position take part. TEMP table macro, see
--- report_sub_regions.sql.
+-- the picture. Only counted tracks with a known, usable position take part (finite and within 1e6 m, as
+-- in report_positions.sql). TEMP table macro, see report_sub_regions.sql.
 -- Parameters: p_start DATE, p_night DATE, p_tolerance_m DOUBLE (metres, > 0).
 CREATE OR REPLACE TEMP MACRO report_transitions(p_start, p_night, p_tolerance_m) AS TABLE
 WITH t AS MATERIALIZED (
@@ -10,7 +10,7 @@ WITH t AS MATERIALIZED (
            (first_cy_px + last_cy_px) / 2 AS cy_px, mean_height_px
     FROM tracks
     JOIN runs USING (date, row, sub_region)
-    WHERE counted AND position_m IS NOT NULL AND status = 'ok'
+    WHERE counted AND isfinite(position_m) AND abs(position_m) <= 1e6 AND status = 'ok'
       AND date BETWEEN p_start AND p_night
 ), nights AS (
     SELECT row, date, lag(date) OVER (PARTITION BY row ORDER BY date) AS prev_date
@@ -18,10 +18,10 @@ WITH t AS MATERIALIZED (
 ), a_side AS (
     -- Earlier night's fruit, each put in its own and both neighbouring tolerance-wide buckets along the
     -- row, so candidates are found by an equality join instead of comparing every pair.
-    SELECT t.*, n.date AS next_date, floor(t.position_m / p_tolerance_m)::BIGINT + k AS bucket
+    SELECT t.*, n.date AS next_date, TRY_CAST(floor(t.position_m / p_tolerance_m) AS BIGINT) + k AS bucket
     FROM t JOIN nights n ON n.row = t.row AND n.prev_date = t.date, (SELECT unnest([-1, 0, 1]) AS k)
 ), b_side AS (
-    SELECT t.*, n.prev_date, floor(t.position_m / p_tolerance_m)::BIGINT AS bucket
+    SELECT t.*, n.prev_date, TRY_CAST(floor(t.position_m / p_tolerance_m) AS BIGINT) AS bucket
     FROM t JOIN nights n ON n.row = t.row AND n.date = t.date
     WHERE n.prev_date IS NOT NULL
 ), candidates AS (

@@ -12,6 +12,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import logging
+import math
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -38,7 +39,12 @@ __all__ = ["REPORT_QUERIES", "load_night_data", "report_sql_dir", "run_report_qu
 log = logging.getLogger(__name__)
 
 #: The report's query macros, one per ``sql/<name>.sql`` file.
-REPORT_QUERIES = ("report_sub_regions", "report_counts", "report_expected", "report_positions", "report_transitions")
+REPORT_QUERIES = ("report_sub_regions", "report_counts", "report_expected", "report_positions", "report_transitions",
+                  "report_unusable")
+
+#: Largest usable distance along a row, metres: a larger, NaN or infinite position or manifest length
+#: is a corrupt number, left out and named in the report (the same limit as ``sql/report_unusable.sql``).
+MAX_USABLE_M = 1e6
 
 
 def report_sql_dir() -> Path:
@@ -103,8 +109,35 @@ def _skip_message(run: dict[str, Any]) -> str:
     return "skipped frames: " + ", ".join(f"{k} {v}" for k, v in sorted(doc.items(), key=lambda kv: -int(kv[1])))
 
 
+def _usable_m(value: float | None) -> bool:
+    return value is None or (math.isfinite(value) and abs(value) <= MAX_USABLE_M)
+
+
+def _geometry(m) -> dict[str, Any]:
+    """The manifest's row offset and length, or a note naming the unusable one (then both are left out)."""
+    bad = [f"{name} {value!r}" for name, value in (("row_offset_m", m.row_offset_m), ("length_m", m.length_m))
+           if not _usable_m(value)]
+    if bad:
+        return {"note": f"manifest {' and '.join(bad)} unusable (NaN, Infinity or beyond {MAX_USABLE_M:,.0f} m); "
+                        "length and offset left out"}
+    return {"row_offset_m": m.row_offset_m, "length_m": m.length_m}
+
+
+def _unusable_notes(rows: list[dict[str, Any]]) -> dict[tuple[str, str], str]:
+    """Per sub-region, a note naming the stored values :func:`report_unusable` found unusable."""
+    notes: dict[tuple[str, str], list[str]] = defaultdict(list)
+    for r in rows:
+        notes[(r["row"], r["sub_region"])].append(
+            f"{r['field']} of {r['n_values']} fruit unusable ({r['example']}; NaN, Infinity or beyond "
+            f"{MAX_USABLE_M:,.0f} m, from the manifest's row_offset_m / length_m): left out of positions and ripening")
+    return {k: "; ".join(v) for k, v in notes.items()}
+
+
 def _capture_info(captures: Path, date: dt.date, qualities: QualityClasses) -> dict[tuple[str, str], dict]:
-    """Per captured sub-region: row offset and length (m), ground-truth counts, from the manifests."""
+    """Per captured sub-region: row offset and length (m), ground-truth counts, from the manifests.
+
+    An unreadable manifest, or one whose offset or length is unusable, gives a ``note`` instead of them.
+    """
     out: dict[tuple[str, str], dict] = {}
     try:
         report = find_sub_regions(captures, date)
@@ -117,9 +150,9 @@ def _capture_info(captures: Path, date: dt.date, qualities: QualityClasses) -> d
             m = load_manifest(ref.path)
         except CaptureError as exc:
             log.warning("%s: manifest unreadable: %s", ref.key, exc)
-            out[(ref.row, ref.sub_region)] = info
+            out[(ref.row, ref.sub_region)] = {"note": f"manifest unreadable, length and offset left out: {exc}"}
             continue
-        info["row_offset_m"], info["length_m"] = m.row_offset_m, m.length_m
+        info.update(_geometry(m))
         if m.gt_counts:
             path = ref.path / m.gt_counts
             try:
@@ -183,6 +216,7 @@ def load_night_data(
         transition_rows = run_report_query(
             con, "report_transitions", [start, date, float(farm.labour.ripening_match_tolerance_m)]
         )
+        unusable = _unusable_notes(run_report_query(con, "report_unusable", [date]))
     finally:
         con.close()
 
@@ -214,7 +248,7 @@ def load_night_data(
         frames_missing = int(r["frames_missing"] or 0)
         if r["published"] and r["status"] == STATUS_OK:
             c = per_slice.get((date, r["row"], r["sub_region"]), [0] * k)
-            notes = [_skip_message(r)]
+            notes = [_skip_message(r), unusable.get(key, ""), info.get("note", "")]
             if r["latest_status"] == STATUS_FAILED:
                 notes.append(f"a later re-run failed ({r['latest_error'] or 'no reason given'}); these are the earlier counts")
             model_keys[(r["model_name"] or "", r["model_version"] or "")] = 1

@@ -102,7 +102,7 @@ def _run_table(run_id: str, status: str, qualities, num_tracks: int, *, frames_r
 
 
 def write_night(store: TrackStore, farm: SimFarm, date: dt.date, *, failed=(), skip=(), frames_skipped=None,
-                model="sim-model", version="v1", extra_uncounted: int = 1) -> dict:
+                model="sim-model", version="v1", extra_uncounted: int = 1, positions=None) -> dict:
     """Write one night of ``farm`` into ``store``.
 
     Args:
@@ -110,6 +110,8 @@ def write_night(store: TrackStore, farm: SimFarm, date: dt.date, *, failed=(), s
         skip: (row, sub_region) not captured tonight (nothing written at all).
         frames_skipped: {(row, sub_region): n} corrupt frames.
         extra_uncounted: tracks per sub-region stored with ``counted = false`` (must not be counted).
+        positions: {(row, sub_region): value} stored as every track's ``position_m`` of that slice instead
+            of the fruit's place (``None``: unknown; NaN or Infinity: a poisoned manifest written as is).
 
     Returns:
         {(row, sub_region): counts tuple} of what was published.
@@ -145,6 +147,8 @@ def write_night(store: TrackStore, farm: SimFarm, date: dt.date, *, failed=(), s
                     "mean_score": 0.9, "max_score": 0.95, "quality_votes": votes, "quality": f.quality,
                     "quality_name": q[f.quality], "position_m": f.position_m + (0.0 if counted else 0.3),
                 }
+                if positions is not None and key in positions:
+                    vals["position_m"] = positions[key]
                 for n, v in vals.items():
                     rows[n].append(v)
             tracks = pa.table(rows, schema=TRACKS)
