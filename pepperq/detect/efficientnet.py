@@ -194,6 +194,7 @@ def load_imagenet_weights(model: EfficientNetLite, path: str | Path | None = Non
 
     Both state dicts list their tensors in the network's order (stem, blocks, head, classifier); the map
     pairs them one to one and checks each pair's shape, so a wrong architecture cannot load silently.
+    A model with frozen BatchNorm (no ``num_batches_tracked``) takes every tensor but those counters.
 
     Raises:
         ValueError: the file's tensors do not cover the model's (count or a shape differs), naming the first.
@@ -212,6 +213,9 @@ def key_map(model: nn.Module, source: dict[str, Tensor]) -> dict[str, str]:
         ValueError: the counts differ, or a pair's shapes or roles (weight / running_mean / ...) differ.
     """
     ours = model.state_dict()
+    if not any(k.endswith(".num_batches_tracked") for k in ours):
+        # a frozen BatchNorm (the detector's) keeps no step counter: the file's counters have no place
+        source = {k: v for k, v in source.items() if not k.endswith(".num_batches_tracked")}
     if len(ours) != len(source):
         raise ValueError(f"the weights file has {len(source)} tensors, the model {len(ours)}")
     mapping: dict[str, str] = {}

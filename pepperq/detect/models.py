@@ -33,10 +33,11 @@ from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.backbone_utils import BackboneWithFPN
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.roi_heads import RoIHeads, fastrcnn_loss
-from torchvision.ops import MultiScaleRoIAlign
+from torchvision.ops import FrozenBatchNorm2d, MultiScaleRoIAlign
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
 from pepperq.config import DetectorConfig
+from pepperq.detect.efficientnet import IMAGE_MEAN, IMAGE_STD, EfficientNetLite, load_imagenet_weights
 
 __all__ = ["BACKBONES", "BackboneSpec", "QualityRoIHeads", "build_model", "quality_loss"]
 
@@ -62,6 +63,12 @@ class BackboneSpec:
     fpn_channels: int
     representation_size: int
     anchor_sizes: tuple[int, ...]
+    #: ``"imagenet"``: a new model's backbone starts from ImageNet weights (:func:`build_model`'s
+    #: ``pretrained_backbone``) and keeps their BatchNorm statistics frozen; ``None``: from scratch.
+    pretrained: str | None = None
+    #: Input normalisation (torchvision's transform): ImageNet statistics, or what the pretrained weights expect.
+    image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
 
 
 #: Named backbones. Fruit at 320 px input (scale 0.5 of 640x480): 20-55 px, juvenile 8-18 px.
@@ -71,6 +78,9 @@ BACKBONES: dict[str, BackboneSpec] = {
     # Plain residual convnet, strides 2..32; stages 2, 3, 4 are strides 8, 16, 32.
     "convnet_fpn": BackboneSpec("convnet:16,32,64,96,128:0,1,1,1,1", 1.0, (2, 3, 4), 64, 256, (16, 32, 64, 128)),
     "convnet_small_fpn": BackboneSpec("convnet:16,24,48,64,96:0,1,1,1,0", 1.0, (2, 3, 4), 64, 256, (16, 32, 64, 128)),
+    # EfficientNet-Lite0 with ImageNet weights (pepperq/detect/efficientnet.py); stages 2, 3, 4 are strides 8, 16, 32.
+    "efficientnet_lite0_fpn": BackboneSpec("efficientnet_lite0", 1.0, (2, 3, 4), 96, 256, (16, 32, 64, 128),
+                                           pretrained="imagenet", image_mean=IMAGE_MEAN, image_std=IMAGE_STD),
     # Used by the tests: a few ms per image.
     "tiny_fpn": BackboneSpec("convnet:8,16,24,32,32:0,0,0,0,0", 1.0, (2, 3, 4), 16, 64, (16, 32, 64, 128)),
 }
@@ -106,7 +116,20 @@ def _convnet_features(channels: tuple[int, ...], depths: tuple[int, ...]) -> nn.
     return nn.Sequential(*stages)
 
 
-def _backbone(spec: BackboneSpec) -> BackboneWithFPN:
+def _efficientnet_backbone(spec: BackboneSpec, pretrained: bool) -> BackboneWithFPN:
+    """EfficientNet-Lite features with an FPN on the strided stages; BatchNorm frozen (ImageNet statistics)."""
+    variant = spec.arch.removeprefix("efficientnet_")
+    net = EfficientNetLite(variant, norm=partial(FrozenBatchNorm2d, eps=1e-3))
+    if pretrained:
+        load_imagenet_weights(net)
+    ends = [net.stage_ends[s] for s in spec.stages]
+    return BackboneWithFPN(net.features, {str(e): str(i) for i, e in enumerate(ends)}, [net.channels(e) for e in ends],
+                           spec.fpn_channels, extra_blocks=LastLevelMaxPool())
+
+
+def _backbone(spec: BackboneSpec, pretrained: bool = False) -> BackboneWithFPN:
+    if spec.arch.startswith("efficientnet_"):
+        return _efficientnet_backbone(spec, pretrained)
     if spec.arch.startswith("convnet"):
         # arch "convnet:16,32,48,96,128:0,1,1,1,1" -> channels and residual blocks per stride-2 stage.
         _, chans, depths = spec.arch.split(":")
@@ -203,11 +226,14 @@ class QualityRoIHeads(RoIHeads):
         return result, {}
 
 
-def build_model(config: DetectorConfig) -> FasterRCNN:
-    """Build an untrained Parallel- or MultiClass-FRCNN (no downloads: every part from scratch).
+def build_model(config: DetectorConfig, pretrained_backbone: bool = False) -> FasterRCNN:
+    """Build an untrained Parallel- or MultiClass-FRCNN (no downloads).
 
     Args:
         config: variant, quality classes, input size, thresholds and backbone name.
+        pretrained_backbone: start the backbone from its packaged ImageNet weights, for a backbone that has
+            them (``BackboneSpec.pretrained``); every other part starts from scratch. A model whose trained
+            weights are loaded next does not need them.
 
     Returns:
         A torchvision ``FasterRCNN``. Inputs: lists of float (3, H, W) RGB tensors in [0, 1].
@@ -220,7 +246,7 @@ def build_model(config: DetectorConfig) -> FasterRCNN:
     if config.backbone not in BACKBONES:
         raise ValueError(f"unknown backbone {config.backbone!r}; expected one of {sorted(BACKBONES)}")
     spec = BACKBONES[config.backbone]
-    backbone = _backbone(spec)
+    backbone = _backbone(spec, pretrained=pretrained_backbone and spec.pretrained == "imagenet")
     levels = len(spec.stages) + 1
     if len(spec.anchor_sizes) != levels:
         raise ValueError(f"backbone {config.backbone}: {levels} FPN levels but {len(spec.anchor_sizes)} anchor sizes")
@@ -236,6 +262,8 @@ def build_model(config: DetectorConfig) -> FasterRCNN:
         num_classes=None,
         min_size=config.min_size,
         max_size=config.max_size,
+        image_mean=list(spec.image_mean),
+        image_std=list(spec.image_std),
         rpn_anchor_generator=anchors,
         rpn_pre_nms_top_n_train=600,
         rpn_post_nms_top_n_train=300,

@@ -98,3 +98,23 @@ def test_weights_file_with_pickled_code_is_refused(tmp_path: Path) -> None:
     with pytest.raises(pickle.UnpicklingError):
         load_imagenet_weights(EfficientNetLite("lite0"), evil)
     assert not marker.exists()
+
+
+def test_detector_backbone_starts_from_the_imagenet_weights_only_when_asked() -> None:
+    from dataclasses import replace
+
+    from pepperq.config import DetectorConfig
+    from pepperq.detect.models import build_model
+
+    source = torch.load(imagenet_weights_path("lite0"), map_location="cpu", weights_only=True)
+    config = replace(DetectorConfig(), backbone="efficientnet_lite0_fpn")
+    pretrained = build_model(config, pretrained_backbone=True).eval()
+    body = pretrained.backbone.body
+    assert torch.equal(body["0"][0].weight, source["_conv_stem.weight"])
+    assert torch.equal(body["16"].body[2][1].running_var, source["_blocks.15._bn2.running_var"])
+    assert pretrained.transform.image_mean == [0.5, 0.5, 0.5] and pretrained.transform.image_std == [0.5, 0.5, 0.5]
+    scratch = build_model(config)
+    assert not torch.equal(scratch.backbone.body["0"][0].weight, source["_conv_stem.weight"])
+    with torch.no_grad():
+        (out,) = pretrained([torch.rand(3, 96, 128)])
+    assert out["boxes"].shape[1] == 4 and out["quality_probs"].shape[1] == len(config.qualities)
