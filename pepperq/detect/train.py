@@ -32,7 +32,7 @@ import torch
 from pepperq.config import DetectorConfig
 from pepperq.detect.data import AugmentSettings, DetectionDataset, Sample, collate
 from pepperq.detect.inference import outputs_to_detections
-from pepperq.detect.models import build_model
+from pepperq.detect.models import BACKBONES, build_model
 from pepperq.detect.weights import load_weights, save_weights
 from pepperq.evaluate.detection import FrameTruth, evaluate_detections
 from pepperq.types import QualityClasses
@@ -372,7 +372,9 @@ def train_detector(
         torch.set_num_threads(settings.num_threads)
     _seed_everything(settings.seed)
 
-    model = build_model(config)
+    # A new model starts its backbone from ImageNet weights where the backbone has them (BackboneSpec.pretrained).
+    pretrained = not resume and init is None and BACKBONES[config.backbone].pretrained is not None
+    model = build_model(config, pretrained_backbone=pretrained)
     if settings.quality_weights is not None:
         if config.variant != "parallel":
             raise ValueError("quality_weights apply to the parallel variant only")
@@ -403,6 +405,8 @@ def train_detector(
     meta = {"name": info.get("name") if info else None, **dict(info or {}),
             "train_settings": {k: (asdict(v) if hasattr(v, "__dataclass_fields__") else v)
                                for k, v in asdict(settings).items()}}
+    if pretrained:
+        meta["backbone_init"] = BACKBONES[config.backbone].pretrained
 
     if resume:
         if not (last_path.is_file() and state_path.is_file()):

@@ -118,3 +118,24 @@ def test_detector_backbone_starts_from_the_imagenet_weights_only_when_asked() ->
     with torch.no_grad():
         (out,) = pretrained([torch.rand(3, 96, 128)])
     assert out["boxes"].shape[1] == 4 and out["quality_probs"].shape[1] == len(config.qualities)
+
+
+def test_a_new_training_run_starts_from_imagenet_and_says_so(tmp_path: Path) -> None:
+    from pepperq.cli import main
+    from pepperq.detect.weights import load_weights, read_metadata
+
+    from .conftest import write_coco
+
+    js = write_coco(tmp_path / "data", n_images=2)
+    run = tmp_path / "run"
+    assert main(["train", "--coco", str(js), "--images", str(tmp_path / "data" / "images"), "--out", str(run),
+                 "--epochs", "1", "--batch-size", "2", "--val-fraction", "0", "--lr", "1e-9", "--warmup-iters", "1",
+                 "--backbone", "efficientnet_lite0_fpn", "--min-size", "64", "--max-size", "96",
+                 "--threads", "1", "--crop", "48"]) == 0
+    _, info = read_metadata(run / "last.safetensors")
+    assert info["backbone_init"] == "imagenet"
+    state, _, _ = load_weights(run / "last.safetensors")
+    source = torch.load(imagenet_weights_path("lite0"), map_location="cpu", weights_only=True)
+    # lr 1e-9: the weights moved by ~1e-9 from ImageNet's; the frozen BatchNorm statistics not at all
+    assert torch.allclose(state["backbone.body.0.0.weight"].float(), source["_conv_stem.weight"], atol=1e-6)
+    assert torch.equal(state["backbone.body.0.1.running_var"].float(), source["_bn0.running_var"])
