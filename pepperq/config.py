@@ -18,6 +18,7 @@ __all__ = [
     "TrackerConfig",
     "DetectorConfig",
     "LabourConfig",
+    "CaptureConfig",
     "FarmConfig",
     "from_mapping",
     "load_farm_config",
@@ -213,6 +214,21 @@ class LabourConfig:
 
 
 @dataclass(frozen=True)
+class CaptureConfig:
+    """How a sub-region's capture files are read: limits against bad or hostile files."""
+
+    #: A frame whose header gives more pixels than this is skipped without being decoded (a 400 KB PNG of
+    #: 20000x20000 decodes to 1.2 GB). Default 40 Mpx: a 7680x4320 (8K) frame is 33 Mpx.
+    max_frame_pixels: int = 40_000_000
+    #: Read frames, a frames folder or a video inside a sub-region that are symlinks to a place outside the
+    #: capture root (default: refused, naming the link and its target).
+    follow_symlinks: bool = False
+
+    def __post_init__(self) -> None:
+        _check_range("CaptureConfig", "max_frame_pixels", self.max_frame_pixels, 64, 16384 * 16384)
+
+
+@dataclass(frozen=True)
 class FarmConfig:
     """A farm's whole configuration (one TOML file)."""
 
@@ -222,6 +238,7 @@ class FarmConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     labour: LabourConfig = field(default_factory=LabourConfig)
+    capture: CaptureConfig = field(default_factory=CaptureConfig)
 
     def __post_init__(self) -> None:
         # One per-quality limit per quality class, named in the error (the tracker would refuse it later, mid-night).

@@ -23,7 +23,7 @@ def test_frames_in_order(tmp_path):
     src, frames = read_all(tmp_path, m)
     assert [f.index for f in frames] == list(range(6))
     assert np.array_equal(frames[3].image, frame_image(3)), "PNG is lossless"
-    assert src.skips.num_skipped == 0 and src.skips.missing == []
+    assert src.skips.num_skipped == 0 and list(src.skips.missing) == []
 
 
 def test_zero_byte_truncated_wrong_size_and_non_image_are_skipped_and_named(tmp_path):
@@ -52,7 +52,7 @@ def test_gap_in_numbering_is_reported(tmp_path, caplog):
     (tmp_path / "frames" / "000005.jpg").unlink()  # the last one: only the manifest's num_frames knows
     src, frames = read_all(tmp_path, m)
     assert [f.index for f in frames] == [0, 1, 3, 4]
-    assert src.skips.missing == [2, 5]
+    assert list(src.skips.missing) == [2, 5]
     assert "2 frame(s) missing" in caplog.text
 
 
@@ -95,7 +95,7 @@ def test_truncated_video_reads_what_it_can(tmp_path):
     src = open_frames(tmp_path, m)
     frames = list(src)
     assert 0 < len(frames) < 30
-    assert src.skips.missing == list(range(len(frames), 30))
+    assert list(src.skips.missing) == list(range(len(frames), 30))
 
 
 @pytest.mark.parametrize("content", [b"", b"garbage" * 100], ids=["zero-byte", "garbage"])
