@@ -25,7 +25,7 @@ import pyarrow as pa
 
 from pepperq.capture.manifest import CaptureError, Manifest, SubRegionRef, find_sub_regions, load_manifest, parse_date
 from pepperq.capture.sources import batched, open_frames
-from pepperq.config import TrackerConfig, from_mapping, load_farm_config
+from pepperq.config import CaptureConfig, TrackerConfig, from_mapping, load_farm_config
 from pepperq.report import build_night_reports
 from pepperq.store.schema import COUNTS, DETECTIONS, RUNS, SCHEMA_VERSION, TRACKS
 from pepperq.store.track_store import StoreError, TrackStore, host_name, new_run_id
@@ -249,6 +249,7 @@ def process_sub_region(
     run_id: str | None = None,
     progress: ProgressFn | None = None,
     min_detections: int = 1,
+    capture: CaptureConfig | None = None,
     publish: bool = True,
 ) -> dict[str, Any]:
     """Detect, track and count one sub-region and replace its slice in the store atomically.
@@ -266,6 +267,8 @@ def process_sub_region(
         run_id: this attempt's id (default: a new one).
         progress: called as ``progress(frames_done, frames_expected_or_None)`` after every batch.
         min_detections: tracks detected in fewer frames are stored but not counted.
+        capture: how the capture files are read (pixel limit, symlinks leaving ``ref.captures``);
+            default :class:`~pepperq.config.CaptureConfig`.
         publish: re-publish the night for the SQL views at the end (a flow leaves it to its
             refresh step, once for the whole night).
 
@@ -304,7 +307,7 @@ def process_sub_region(
             )
         tracker = PaperTracker(tracker_cfg, frame_size=manifest.frame_size, direction=manifest.direction,
                                num_qualities=len(qualities))
-        source = open_frames(ref.path, manifest)
+        source = open_frames(ref.path, manifest, config=capture, root=ref.captures)
         frames_iter = iter(source)
         pending: list[dict[str, np.ndarray]] = []
         pending_rows = 0
@@ -424,6 +427,7 @@ def run_sub_region(
     night_run_id: str | None = None,
     progress: ProgressFn | None = None,
     detector_threads: int | None = None,
+    capture: dict[str, Any] | None = None,
     publish: bool = True,
 ) -> dict[str, Any]:
     """:func:`process_sub_region` from plain values (what a flow task calls).
@@ -437,14 +441,16 @@ def run_sub_region(
         tracker: TrackerConfig fields to override (e.g. ``{"min_score": 0.6}``).
         batch_size, night_run_id, progress, publish: as for :func:`process_sub_region`.
         detector_threads: torch threads of a model detector (share the cores between parallel tasks).
+        capture: CaptureConfig values, e.g. ``{"follow_symlinks": True}`` (the flows' ``--follow-symlinks``).
 
     Returns:
         :func:`process_sub_region`'s result dict.
     """
     cfg = from_mapping(TrackerConfig, tracker or {}, "tracker")
     ref = SubRegionRef(Path(captures), parse_date(date, f"{captures}/{date}"), row, sub_region)
+    capture_cfg = from_mapping(CaptureConfig, capture or {}, "capture")
     return process_sub_region(ref, make_detector_factory(model, detector_threads), cfg, TrackStore(store_root), batch_size,
-                              night_run_id=night_run_id, progress=progress, publish=publish)
+                              night_run_id=night_run_id, progress=progress, capture=capture_cfg, publish=publish)
 
 
 # --------------------------------------------------------------------------------------------- the night
