@@ -9,7 +9,7 @@ from pathlib import Path
 
 from pepperq.simulate.coco import DEFAULT_MIN_VISIBLE_FRACTION, export_coco
 from pepperq.simulate.preview import render_preview
-from pepperq.simulate.spec import FOLIAGE_LEVELS, FarmSpec
+from pepperq.simulate.spec import FOLIAGE_LEVELS, VIDEO_CONTAINERS, FarmSpec
 from pepperq.simulate.writer import read_counts, simulate_farm
 
 
@@ -58,7 +58,10 @@ def register(subparsers) -> None:
     p.add_argument("--fruit-per-m", type=float, default=d.fruit_per_m)
     p.add_argument("--size", default="640x480", help="WIDTHxHEIGHT px")
     p.add_argument("--jpeg-quality", type=int, default=d.jpeg_quality)
-    p.add_argument("--video", action="store_true", help="write video.mp4 instead of a JPEG folder")
+    p.add_argument("--video", action="store_true", help="write one video instead of a JPEG folder")
+    p.add_argument("--video-container", choices=VIDEO_CONTAINERS, default=d.video_container,
+                   help="mkv (default): the frames before a cut (a power loss) stay readable; mp4: its index "
+                        "(moov atom) is written last, so a cut file opens in no reader")
     p.add_argument("--depth", action="store_true", help="also write 16-bit depth PNGs (mm)")
     p.add_argument("--preview", nargs="?", const="", default=None, metavar="PNG",
                    help="also write a contact sheet (default <out>/preview.png)")
@@ -80,6 +83,7 @@ def _run(args: argparse.Namespace) -> int:
         speed_m_s=args.speed, direction=args.direction, foliage=args.foliage, quality_mix=args.quality_mix,
         juvenile_frac=args.juvenile_frac, frame_size=(w, h), output="video" if args.video else "frames",
         jpeg_quality=args.jpeg_quality, fruit_per_m=args.fruit_per_m, write_depth=args.depth,
+        video_container=args.video_container,
     )
     refs = simulate_farm(args.out, spec)
     head = ("date", "row", "sub-region", "foliage")

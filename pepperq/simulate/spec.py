@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pepperq.capture.manifest import DIRECTIONS
+from pepperq.capture.manifest import DIRECTIONS, MAX_NUM_FRAMES, MIN_FRAME_RATE_HZ
 from pepperq.types import validate_name
 
 __all__ = ["FOLIAGE_LEVELS", "FarmSpec", "rng_for", "sub_region_names"]
@@ -23,6 +23,9 @@ __all__ = ["FOLIAGE_LEVELS", "FarmSpec", "rng_for", "sub_region_names"]
 #: leaves removed to facilitate harvesting; ``medium`` sits between.
 FOLIAGE_LEVELS = ("dense", "medium", "sparse")
 OUTPUTS = ("frames", "video")
+#: Video containers the simulator writes (both mp4v frames). MKV stays readable up to a cut (a power loss);
+#: an MP4 keeps its index (moov atom) at the end, so a cut MP4 opens in no reader.
+VIDEO_CONTAINERS = ("mkv", "mp4")
 
 
 def _stable_int(value: object) -> int:
@@ -62,11 +65,12 @@ class FarmSpec:
         quality_mix: (green, mixed, red) shares of the *mature* fruit on the first day (paper: 36/8/56 %).
         juvenile_frac: share of the fruit present on the first day that are juvenile (small, green).
         frame_size: (width, height) px.
-        output: ``"frames"`` (JPEG folder) or ``"video"`` (MP4).
+        output: ``"frames"`` (JPEG folder) or ``"video"`` (``video.<video_container>``).
         jpeg_quality: JPEG quality of written frames (and of the in-memory compression round trip).
         fruit_per_m: fruit hanging per metre of row inside the camera's vertical field of view.
         write_depth: also write 16-bit depth PNGs (mm) of the front-most layer per pixel.
         utc_offset_h: UTC offset of the capture clock (the paper's farm is in Queensland, +10).
+        video_container: ``"mkv"`` (default: frames before a cut stay readable) or ``"mp4"``.
     """
 
     seed: int = 0
@@ -87,6 +91,7 @@ class FarmSpec:
     fruit_per_m: float = 14.0
     write_depth: bool = False
     utc_offset_h: float = 10.0
+    video_container: str = "mkv"
 
     def __post_init__(self) -> None:
         def fail(key: str, expected: str, got: object) -> None:
@@ -111,12 +116,13 @@ class FarmSpec:
             fail("rows", "unique names", rows)
         if not isinstance(self.sub_regions_per_row, int) or not 1 <= self.sub_regions_per_row <= 99:
             fail("sub_regions_per_row", "an int in 1..99", self.sub_regions_per_row)
-        if not isinstance(self.frames_per_sub_region, int) or self.frames_per_sub_region < 1:
-            fail("frames_per_sub_region", "an int >= 1", self.frames_per_sub_region)
-        for key, hi in (("frame_rate_hz", 1000.0), ("speed_m_s", 5.0)):
+        if not isinstance(self.frames_per_sub_region, int) or not 1 <= self.frames_per_sub_region <= MAX_NUM_FRAMES:
+            fail("frames_per_sub_region", f"an int in 1..{MAX_NUM_FRAMES}", self.frames_per_sub_region)
+        # The manifest's ranges, so every farm written is one the pipeline reads.
+        for key, lo, hi in (("frame_rate_hz", MIN_FRAME_RATE_HZ, 1000.0), ("speed_m_s", 0.0, 5.0)):
             v = getattr(self, key)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 < v <= hi:
-                fail(key, f"a number in (0, {hi}]", v)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0 and lo <= v <= hi):
+                fail(key, f"a number in ({lo:g}, {hi:g}]" if lo == 0 else f"a number in [{lo:g}, {hi:g}]", v)
         if self.direction not in DIRECTIONS:
             fail("direction", f"one of {list(DIRECTIONS)}", self.direction)
         foliage = (self.foliage,) if isinstance(self.foliage, str) else tuple(self.foliage)
@@ -135,6 +141,8 @@ class FarmSpec:
         object.__setattr__(self, "frame_size", size)
         if self.output not in OUTPUTS:
             fail("output", f"one of {list(OUTPUTS)}", self.output)
+        if self.video_container not in VIDEO_CONTAINERS:
+            fail("video_container", f"one of {list(VIDEO_CONTAINERS)}", self.video_container)
         if not isinstance(self.jpeg_quality, int) or not 1 <= self.jpeg_quality <= 100:
             fail("jpeg_quality", "an int in 1..100", self.jpeg_quality)
         if not isinstance(self.fruit_per_m, (int, float)) or not 0 <= self.fruit_per_m <= 200:

@@ -208,14 +208,15 @@ def simulate_sub_region(captures: Path, spec: FarmSpec, date: dt.date, row: str,
     try:
         truths: list[FrameTruth] = []
         writer = None
+        video_name = f"video.{spec.video_container}"
         if spec.output == "frames":
             (tmp / "frames").mkdir()
         else:
             writer = cv2.VideoWriter(
-                str(tmp / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), spec.frame_rate_hz, spec.frame_size
+                str(tmp / video_name), cv2.VideoWriter_fourcc(*"mp4v"), spec.frame_rate_hz, spec.frame_size
             )
             if not writer.isOpened():
-                raise RuntimeError(f"{tmp / 'video.mp4'}: OpenCV cannot open an mp4v video writer")
+                raise RuntimeError(f"{tmp / video_name}: OpenCV cannot open an mp4v video writer")
         if spec.write_depth:
             (tmp / "depth").mkdir()
         params = [cv2.IMWRITE_JPEG_QUALITY, spec.jpeg_quality]
@@ -238,7 +239,7 @@ def simulate_sub_region(captures: Path, spec: FarmSpec, date: dt.date, row: str,
             direction=spec.direction,
             start_time=_start_time(spec, date, spec.rows.index(row), sub_index),
             source_kind=spec.output,
-            source_path="frames/{index:06d}.jpg" if spec.output == "frames" else "video.mp4",
+            source_path="frames/{index:06d}.jpg" if spec.output == "frames" else video_name,
             camera=CAMERA,
             num_frames=spec.frames_per_sub_region,
             depth_pattern="depth/{index:06d}.png" if spec.write_depth else None,
@@ -262,7 +263,7 @@ def simulate_sub_region(captures: Path, spec: FarmSpec, date: dt.date, row: str,
 def simulate_farm(out_dir: str | Path, spec: FarmSpec) -> list[SubRegionRef]:
     """Simulate every night, row and sub-region of ``spec`` into ``out_dir`` (the captures folder).
 
-    Writes ``<out_dir>/<date>/<row>/<sub_region>/`` with ``frames/`` (or ``video.mp4``), optional
+    Writes ``<out_dir>/<date>/<row>/<sub_region>/`` with ``frames/`` (or ``video.mkv`` / ``.mp4``), optional
     ``depth/``, ``ground_truth/boxes.parquet`` + ``counts.json`` and ``manifest.json``. Re-running
     replaces each sub-region folder whole.
 
