@@ -34,6 +34,9 @@ def register(subparsers) -> None:
     p.add_argument("--history-days", type=int, default=28, help="trend window in days (default: 28)")
     p.add_argument("--pdf", choices=("auto", "weasyprint", "chromium", "none"), default="auto",
                    help="PDF engine (default: auto = WeasyPrint, else Chromium)")
+    p.add_argument("--allow-empty", action="store_true",
+                   help="for a night the store has no data of, write a report saying so "
+                   "(default: refuse with exit code 2)")
     p.set_defaults(func=_run)
 
 
@@ -41,7 +44,7 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from pepperq.config import load_farm_config
-    from pepperq.report.build import build_night_reports
+    from pepperq.report.build import NoNightData, build_night_reports
     from pepperq.store import StoreError, TrackStore
 
     if not Path(args.store).is_dir():
@@ -51,8 +54,13 @@ def _run(args: argparse.Namespace) -> int:
         result = build_night_reports(
             TrackStore(args.store), args.date, args.out, farm=farm, captures=args.captures,
             models_dir=args.models_dir, history_days=args.history_days, pdf_engine=args.pdf,
+            allow_empty=args.allow_empty,
         )
-    except StoreError as exc:
+    except NoNightData as exc:
+        print(f"pepperq report: error: {exc}; nothing written (--allow-empty writes a report that says so)",
+              file=sys.stderr)
+        return 2
+    except (StoreError, TimeoutError) as exc:
         print(f"pepperq report: error: {exc}", file=sys.stderr)
         return 2
     print(f"report written to {result.out_dir}/ (open {result.index_html})")

@@ -42,6 +42,9 @@ log = logging.getLogger(__name__)
 REPORT_QUERIES = ("report_sub_regions", "report_counts", "report_expected", "report_positions", "report_transitions",
                   "report_unusable")
 
+#: The message of a sub-region found in the captures but with no run or attempt in the store.
+CAPTURED_NOT_PROCESSED = "captured but not processed"
+
 #: Largest usable distance along a row, metres: a larger, NaN or infinite position or manifest length
 #: is a corrupt number, left out and named in the report (the same limit as ``sql/report_unusable.sql``).
 MAX_USABLE_M = 1e6
@@ -273,7 +276,7 @@ def load_night_data(
             seen.add((row, sr))
             subs.append(SubRegionNight(row=row, sub_region=sr, status=STATUS_MISSING,
                                        row_offset_m=info.get("row_offset_m"), length_m=info.get("length_m"),
-                                       message="captured but not processed"))
+                                       message=CAPTURED_NOT_PROCESSED))
     for e in expected:
         key = (e["row"], e["sub_region"])
         if key not in seen:

@@ -10,7 +10,7 @@ from pathlib import Path
 from pepperq.simulate.coco import DEFAULT_MIN_VISIBLE_FRACTION, export_coco
 from pepperq.simulate.preview import render_preview
 from pepperq.simulate.spec import FOLIAGE_LEVELS, VIDEO_CONTAINERS, FarmSpec
-from pepperq.simulate.writer import read_counts, simulate_farm
+from pepperq.simulate.writer import read_counts, replace_farm, simulate_farm
 
 
 def _csv(text: str) -> tuple[str, ...]:
@@ -42,7 +42,9 @@ def register(subparsers) -> None:
         "with per-frame ground-truth boxes and true counts beside each capture.",
     )
     d = FarmSpec()
-    p.add_argument("--out", required=True, type=Path, help="captures folder to write")
+    p.add_argument("--out", required=True, type=Path, help="captures folder to write (new or empty)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the whole farm in a non-empty --out (nothing of the old farm is kept)")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--start-date", type=dt.date.fromisoformat, default=d.start_date, help="first night, YYYY-MM-DD")
     p.add_argument("--days", type=int, default=d.days)
@@ -72,6 +74,15 @@ def register(subparsers) -> None:
     p.set_defaults(func=_run)
 
 
+def _check_out(out: Path, overwrite: bool) -> None:
+    """Refuse an ``--out`` that is a file, or a non-empty folder without ``--overwrite``."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: --out is a file, not a captures folder")
+    if not overwrite and out.is_dir() and any(out.iterdir()):
+        raise ValueError(f"{out}: --out is not empty (an earlier farm?); give a new or empty folder, or "
+                         "--overwrite to replace the whole farm")
+
+
 def _run(args: argparse.Namespace) -> int:
     try:
         w, h = (int(v) for v in args.size.lower().split("x"))
@@ -85,7 +96,8 @@ def _run(args: argparse.Namespace) -> int:
         jpeg_quality=args.jpeg_quality, fruit_per_m=args.fruit_per_m, write_depth=args.depth,
         video_container=args.video_container,
     )
-    refs = simulate_farm(args.out, spec)
+    _check_out(args.out, args.overwrite)
+    refs = replace_farm(args.out, spec) if args.overwrite else simulate_farm(args.out, spec)
     head = ("date", "row", "sub-region", "foliage")
     print(f"{head[0]:<10}  {head[1]:<10} {head[2]:<10} {head[3]:<7} {'green':>5} {'mixed':>5} {'red':>5} {'total':>5}")
     for ref in refs:

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import json
 import logging
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -26,6 +28,7 @@ __all__ = [
     "counts_document",
     "iter_farm_frames",
     "iter_frames",
+    "replace_farm",
     "simulate_farm",
     "simulate_sub_region",
     "truth_table",
@@ -43,6 +46,8 @@ COUNT_RULE = (
     f"(visible pixels / full silhouette) is >= {COUNT_MIN_VISIBLE_FRACTION}"
 )
 CAMERA = "simulated-realsense-sr300"
+#: What a simulated farm's folder holds at its top: date folders and the preview sheet.
+_FARM_ENTRY = re.compile(r"^(\d{4}-\d{2}-\d{2}|preview\.png)$")
 
 
 def _scene(spec: FarmSpec, date: dt.date, row: str, sub_region: str | int) -> SubRegionScene:
@@ -282,6 +287,37 @@ def simulate_farm(out_dir: str | Path, spec: FarmSpec) -> list[SubRegionRef]:
             for k in range(spec.sub_regions_per_row):
                 refs.append(simulate_sub_region(out, spec, date, row, k))
     return refs
+
+
+def replace_farm(out_dir: str | Path, spec: FarmSpec) -> list[SubRegionRef]:
+    """Simulate ``spec`` as the whole of ``out_dir``, replacing the farm there: nothing of it is left.
+
+    The new farm is written beside the old one and swapped in by renames; if writing fails, the old
+    farm stays as it was.
+
+    Returns:
+        As :func:`simulate_farm`.
+
+    Raises:
+        ValueError: ``out_dir`` holds something a simulated farm does not (named; nothing is removed).
+    """
+    out = Path(out_dir)
+    foreign = sorted(p.name for p in out.iterdir() if not _FARM_ENTRY.fullmatch(p.name)) if out.is_dir() else []
+    if foreign:
+        raise ValueError(f"{out}: not a simulated farm, it also holds {foreign[:5]}; not replaced")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    new = Path(tempfile.mkdtemp(prefix=f".{out.name}.new-", dir=out.parent))
+    try:
+        refs = simulate_farm(new, spec)
+    except BaseException:
+        shutil.rmtree(new, ignore_errors=True)
+        raise
+    old = new.with_name(new.name.replace(".new-", ".old-", 1))
+    if out.exists():
+        out.rename(old)
+    new.rename(out)
+    shutil.rmtree(old, ignore_errors=True)
+    return [dataclasses.replace(ref, captures=out) for ref in refs]
 
 
 def read_counts(ref: SubRegionRef) -> dict:

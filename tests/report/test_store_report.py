@@ -207,10 +207,12 @@ def test_empty_night_after_earlier_nights(farm_store):
     day = NIGHT3 + dt.timedelta(days=1)
     res = build_night_reports(store, day, root / "reports-empty", models_dir=models, pdf_engine="none")
     assert all(s.status == "missing" for s in res.data.sub_regions) and len(res.data.sub_regions) == 6
+    # No run or attempt of the night: the report says there is no data (not a farm of zero fruit) and names
+    # the sub-regions seen on earlier nights.
     text = visible_text(res.index_html.read_text())
-    assert "No sub-region was counted this night (6 missing)" in text
-    assert cell_values(res.index_html.read_text(), row="all", quality="all")[()] == 0
-    assert "no capture tonight" in visible_text((res.out_dir / "row-row-01.html").read_text())
+    assert f"No data for night {day.isoformat()}" in text
+    assert "Seen on earlier nights, missing this night (6)" in text and "no capture tonight" in text
+    assert [p.name for p in res.pages] == ["index.html"] and res.csv_files == ()
 
 
 def test_empty_store_renders(tmp_path):
@@ -219,9 +221,8 @@ def test_empty_store_renders(tmp_path):
     res = build_night_reports(store, NIGHT1, tmp_path / "reports", pdf_engine="none")
     assert res.data.sub_regions == ()
     text = visible_text(res.index_html.read_text())
-    assert "No sub-region was captured or processed this night" in text
-    assert "First night in the store" in text
-    assert [p.name for p in res.pages] == ["index.html", "labour.html"]
+    assert f"No data for night {NIGHT1.isoformat()} in the store {store.root}" in text
+    assert [p.name for p in res.pages] == ["index.html"]
 
 
 def test_farm_config_sets_timezone_and_labour(farm_store):
