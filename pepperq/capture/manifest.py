@@ -66,6 +66,7 @@ __all__ = [
     "SubRegionRef",
     "find_sub_regions",
     "load_manifest",
+    "night_of",
     "parse_date",
     "write_manifest",
 ]
@@ -176,9 +177,9 @@ def _metres(d: dict, key: str, where: str, allow_zero: bool) -> float | None:
     return float(value)
 
 
-def _night_of(folder: Path) -> dt.date | None:
+def night_of(folder: str | Path) -> dt.date | None:
     """The date folder two levels above a sub-region folder (``<captures>/<date>/<row>/<sub>``), if any."""
-    name = folder.parent.parent.name
+    name = Path(folder).absolute().parent.parent.name
     if not _DATE_RE.fullmatch(name):
         return None
     try:
@@ -306,7 +307,7 @@ def load_manifest(folder: str | Path) -> Manifest:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise CaptureError(f"{path}: not valid JSON: {exc}") from None
-    return manifest_from_json(data, str(path), night=_night_of(Path(folder).absolute()))
+    return manifest_from_json(data, str(path), night=night_of(folder))
 
 
 def write_manifest(folder: str | Path, manifest: Manifest) -> Path:

@@ -29,7 +29,7 @@ from typing import Iterable, Iterator
 import cv2
 import numpy as np
 
-from pepperq.capture.manifest import MANIFEST_NAME, MAX_NUM_FRAMES, CaptureError, Manifest
+from pepperq.capture.manifest import MANIFEST_NAME, MAX_NUM_FRAMES, CaptureError, Manifest, night_of
 from pepperq.config import CaptureConfig
 
 __all__ = ["Frame", "FrameSource", "Gaps", "SkipLog", "Skip", "batched", "image_size", "open_frames"]
@@ -217,7 +217,8 @@ class FrameSource:
         start: first frame index to yield (for resuming); frames before it are not decoded.
         config: the pixel limit and the symlink policy (default :class:`~pepperq.config.CaptureConfig`).
         root: the capture root; symlinks may lead anywhere inside it or inside the sub-region's own
-            folder (default: only the latter).
+            folder (default: ``<captures>`` of a ``<captures>/<date>/<row>/<sub_region>`` folder, else
+            the sub-region folder alone).
 
     Raises:
         CaptureError: the manifest's frame size is above ``config.max_frame_pixels``.
@@ -231,6 +232,8 @@ class FrameSource:
         self.config = config or CaptureConfig()
         self.skips = SkipLog()
         self.frames_read = 0
+        if root is None and night_of(folder) is not None:
+            root = Path(folder).absolute().parents[2]
         self._roots = tuple(Path(p).resolve() for p in ((folder, root) if root is not None else (folder,)))
         width, height = manifest.frame_size
         if width * height > self.config.max_frame_pixels:
@@ -264,7 +267,7 @@ class FrameSource:
             raise CaptureError(f"{path}: {what} is a symlink to {real}, outside the capture root {self._roots[-1]}; "
                                "not read (follow_symlinks / --follow-symlinks allows it)")
 
-    def _too_large(self, index: int, path: Path) -> bool:
+    def _bad_header_size(self, index: int, path: Path) -> bool:
         """Skip (and log) a frame whose header gives too many pixels or another size, before decoding it."""
         try:
             size = image_size(path)
@@ -336,7 +339,7 @@ class FrameSource:
             if problem:
                 self.skips.add(idx, path, problem)
                 continue
-            if self._too_large(idx, path):
+            if self._bad_header_size(idx, path):
                 continue
             image = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if image is None:
@@ -364,6 +367,13 @@ class FrameSource:
                         self.folder, len(gaps), shown, "..." if len(gaps) > 10 else "")
 
     # -- video ---------------------------------------------------------------------------------------------------
+    def _check_video_pixels(self, path: Path, cap: cv2.VideoCapture) -> None:
+        """Refuse a video whose frames (from its header) are above the pixel limit, before decoding one."""
+        width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        if width * height > self.config.max_frame_pixels:
+            raise CaptureError(f"{path}: video frames of {width}x{height} = {width * height} px are above the pixel "
+                               f"limit {self.config.max_frame_pixels} (max_frame_pixels); not decoded")
+
     def _iter_video(self) -> Iterator[Frame]:
         path = self.folder / self.manifest.source_path
         if not path.is_file():
@@ -380,6 +390,7 @@ class FrameSource:
                         "and this one has none, so no frame can be read. Record MKV or fragmented MP4, whose "
                         "frames before a cut stay readable (pepperq simulate --video writes MKV)")
                 raise CaptureError(f"{path}: video cannot be opened (corrupt or unsupported codec)")
+            self._check_video_pixels(path, cap)
             idx = -1
             while True:
                 ok, image = cap.read()

@@ -1,3 +1,4 @@
+import dataclasses
 import gc
 import resource
 import weakref
@@ -134,3 +135,12 @@ def test_long_video_bounded_memory(tmp_path):
 def test_batched_rejects_zero():
     with pytest.raises(ValueError):
         list(batched([], 0))
+
+
+def test_a_video_above_the_pixel_limit_is_refused_before_decoding(tmp_path):
+    from pepperq.config import CaptureConfig
+
+    m = make_video_capture(tmp_path, n=3)  # 32x24 = 768 px frames
+    small = dataclasses.replace(m, frame_size=(8, 8))  # the manifest's size is within the limit, the video's not
+    with pytest.raises(CaptureError, match=r"video\.avi: video frames of 32x24 = 768 px are above the pixel limit 100"):
+        list(open_frames(tmp_path, small, config=CaptureConfig(max_frame_pixels=100)))

@@ -151,6 +151,38 @@ def huge_png(tmp_path_factory) -> Path:
     return path
 
 
+def _jpeg_claiming(source: Path, width: int, height: int) -> bytes:
+    """A real JPEG whose frame header (SOF0) is patched to claim ``width`` x ``height``."""
+    data = bytearray(source.read_bytes())
+    sof = data.index(b"\xff\xc0")
+    data[sof + 5:sof + 9] = struct.pack(">HH", height, width)
+    return bytes(data)
+
+
+def test_a_jpeg_whose_header_claims_20000x20000_is_refused_undecoded(night) -> None:
+    captures, _store = night
+    folder = bad_folder(captures)
+    frame = _frames(folder) / "000010.jpg"
+    frame.write_bytes(_jpeg_claiming(frame, 20000, 20000))
+    with memory_bound(extra_bytes=400 * 2**20) as mem:
+        source, indices = _read(folder)
+    assert mem["peak"] < 50 * 2**20, mem
+    assert indices == [i for i in range(BAD_FRAMES) if i != 10]
+    [skip] = source.skips.skipped
+    assert skip.path == str(frame) and skip.reason.startswith("too large: 20000x20000 = 400000000 px")
+
+
+def test_a_pixel_limit_in_the_farm_config_is_range_checked(tmp_path: Path) -> None:
+    from pepperq.config import ConfigError, load_farm_config
+
+    toml = tmp_path / "farm.toml"
+    toml.write_text("[capture]\nmax_frame_pixels = 10\n")
+    with pytest.raises(ConfigError, match=r"farm\.toml\.capture: CaptureConfig: max_frame_pixels = 10 is out of range"):
+        load_farm_config(toml)
+    toml.write_text("[capture]\nmax_frame_pixels = 1000000\nfollow_symlinks = true\n")
+    assert load_farm_config(toml).capture == CaptureConfig(max_frame_pixels=1_000_000, follow_symlinks=True)
+
+
 def test_a_20000x20000_png_is_refused_from_its_header_in_bounded_memory(night, huge_png: Path) -> None:
     captures, _store = night
     folder = bad_folder(captures)
