@@ -51,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", default="auto", help="'auto', 'oracle', or a weights file")
     p.add_argument("--max-parallel", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--farm-config", default="configs/farm.toml", help="farm TOML (tuned tracker, labour); '' = defaults")
+    p.add_argument("--farm-config", default="configs/farm.toml",
+                   help="farm TOML (tracker, labour); '' = the model's tuned tracker settings, default labour")
     p.add_argument("--reports", default="reports", help="reports root; each night's go to <reports>/<date>/")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -60,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     from pepperq.simulate import FarmSpec, simulate_farm
     from pepperq.store import TrackStore
 
-    from flows.nightly import nightly
+    from flows.nightly import nightly, tracker_settings_of
 
     out = Path(args.out).absolute()
     captures, store = out / "captures", out / "store"
@@ -74,8 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     refs = simulate_farm(captures, spec)
     print(f"  {len(refs)} sub-region captures in {time.perf_counter() - t0:.1f} s", flush=True)
     model = pick_model(args.model)
-    print(f"detector: {'the shipped model (pepperq/models/)' if model is None else model}; tracker and labour "
-          f"settings: {args.farm_config or 'built-in defaults'}", flush=True)
+    settings = tracker_settings_of({"model": model, "farm_config": args.farm_config or None})
+    print(f"detector: {'the shipped model (pepperq/models/)' if model is None else model}; tracker settings: "
+          f"{settings.source}; labour settings: {args.farm_config or 'built-in defaults'}", flush=True)
     statuses = {}
     for day in spec.dates:
         t1 = time.perf_counter()

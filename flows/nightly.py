@@ -14,7 +14,13 @@ Run one night without a server (Prefect's ephemeral mode)::
 
 A sub-region that fails (after ``io_retries`` retries for I/O errors) fails alone: the others
 finish, its failed attempt is recorded in the store (``attempts`` / ``failures`` views) and in the
-night's summary, and the flow ends in a ``Failed`` state named ``Partial``.
+night's summary, and the flow ends in a ``Failed`` state named ``Partial``. So does a night with
+capture folders refused at planning (a name that is not allowed, a link leaving the captures).
+
+Tracker settings: the ``tracker`` parameter, else the farm config's ``[tracker]`` table, else the
+settings tuned for the model (recorded in its own config beside its weights); the paper's defaults
+only with ``tracker_settings="paper"`` (see :func:`pepperq.pipeline.resolve_tracker_settings`). A
+model that records no tuned settings is refused unless one of those is given.
 """
 
 from __future__ import annotations
@@ -36,11 +42,11 @@ from prefect.states import Completed, Failed
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from pepperq import pipeline
-from pepperq.capture.manifest import iter_dates
 from pepperq.config import load_farm_config
 from pepperq.store.track_store import new_run_id
 
-__all__ = ["nightly", "backfill", "process_sub_regions", "make_task_runner", "default_night", "main"]
+__all__ = ["nightly", "backfill", "process_sub_regions", "make_task_runner", "default_night", "tracker_settings_of",
+           "main"]
 
 #: The farm's timezone when none is given (the paper's farm is in Queensland).
 DEFAULT_TIMEZONE = "Australia/Brisbane"
@@ -51,6 +57,17 @@ def default_night(timezone: str = DEFAULT_TIMEZONE, now: dt.datetime | None = No
     now = now or dt.datetime.now(dt.timezone.utc)
     local = now.astimezone(zoneinfo.ZoneInfo(timezone))
     return (local - dt.timedelta(hours=12)).date().isoformat()
+
+
+def tracker_settings_of(parameters: dict[str, Any]) -> pipeline.TrackerSettings:
+    """The tracker settings a :func:`nightly` run with these parameters uses (a deployment's, say).
+
+    Raises:
+        ConfigError: bad settings, or a model without tuned settings and none given.
+    """
+    return pipeline.resolve_tracker_settings(
+        parameters.get("model"), parameters.get("farm_config"), parameters.get("tracker"),
+        parameters.get("tracker_settings") or "auto", require_tuned=True)
 
 
 def _is_io_error(task, task_run, state) -> bool:
@@ -70,7 +87,8 @@ def plan_task(captures: str, date: str, store: str, rows: list[str] | None, nigh
 @task(name="process-sub-region", task_run_name="{row}/{sub_region}", retries=2, retry_delay_seconds=[2, 10],
       retry_condition_fn=_is_io_error)
 def process_task(captures: str, date: str, row: str, sub_region: str, store: str, model: str | None,
-                 tracker: dict | None, batch_size: int, night_run_id: str, detector_threads: int | None) -> dict:
+                 tracker: dict | None, batch_size: int, night_run_id: str, detector_threads: int | None,
+                 tracker_source: str | None = None) -> dict:
     logger = get_run_logger()
     marks = {25, 50, 75}
 
@@ -84,7 +102,8 @@ def process_task(captures: str, date: str, row: str, sub_region: str, store: str
 
     result = pipeline.run_sub_region(captures, date, row, sub_region, store, model=model, tracker=tracker,
                                      batch_size=batch_size, night_run_id=night_run_id, progress=progress,
-                                     detector_threads=detector_threads, publish=False)
+                                     detector_threads=detector_threads, publish=False,
+                                     tracker_source=tracker_source)
     c = result["counts"]
     logger.info("%s/%s done: %d frames (%d skipped), %d tracks, %d fruit (%s) in %.2f s", row, sub_region,
                 result["frames_read"], result["frames_skipped"], result["num_tracks"], c["total"],
@@ -131,11 +150,11 @@ def make_task_runner(max_parallel: int = 2, dask_address: str | None = None, das
 @flow(name="process-sub-regions")
 def process_sub_regions(captures: str, date: str, items: list[dict], store: str, model: str | None,
                         tracker: dict | None, batch_size: int, night_run_id: str,
-                        detector_threads: int | None = None) -> list[dict]:
+                        detector_threads: int | None = None, tracker_source: str | None = None) -> list[dict]:
     """Run every sub-region task on this flow's task runner; a failure is returned, not raised."""
     futures = [
         process_task.submit(captures, date, it["row"], it["sub_region"], store, model, tracker, batch_size,
-                            night_run_id, detector_threads)
+                            night_run_id, detector_threads, tracker_source)
         for it in items
     ]
     outcomes = []
@@ -166,6 +185,7 @@ def nightly(
     timezone: str | None = None,
     farm_config: str | None = None,
     lock_wait_s: float = 0.0,
+    tracker_settings: str = "auto",
 ):
     """Process one capture night: plan -> detect/track/write per sub-region -> views -> reports.
 
@@ -177,15 +197,17 @@ def nightly(
         rows: only these rows (default: all); their slices are replaced, others untouched.
         max_parallel: sub-regions processed at once on the local thread pool.
         batch_size: frames per detector call.
-        tracker: TrackerConfig overrides.
+        tracker: TrackerConfig values (keys not given: the paper's defaults); overrides everything else.
         dask_address / dask_workers: run the sub-region tasks on Dask (see :func:`make_task_runner`).
         reports_dir: reports root (default ``<store>/reports``); the night's go to ``<reports_dir>/<date>``.
         timezone: the farm's timezone, for the default date (default: the farm config's, else Brisbane).
         farm_config: the farm TOML file: its ``[tracker]`` table is used when ``tracker`` is not given, its
-            timezone and labour parameters by the reports.
+            timezone and labour parameters by the reports. Without one (or without a ``[tracker]``
+            table), the tracker runs the settings tuned for the model.
         lock_wait_s: how long to wait when another run holds the same night (0: refuse at once).
             One run per night at a time (:func:`pepperq.pipeline.night_lock`): a second is
             refused, never mixed in.
+        tracker_settings: ``"auto"`` (the precedence above) or ``"paper"``: the paper's defaults.
 
     Returns:
         The night's summary dict (:func:`pepperq.pipeline.summarise_night`) in a ``Completed`` state,
@@ -193,8 +215,9 @@ def nightly(
     """
     logger = get_run_logger()
     farm = load_farm_config(farm_config)
-    if tracker is None and farm_config is not None:
-        tracker = dataclasses.asdict(farm.tracker)
+    settings = tracker_settings_of({"model": model, "farm_config": farm_config, "tracker": tracker,
+                                    "tracker_settings": tracker_settings})
+    tracker = dataclasses.asdict(settings.config)
     date = date or default_night(timezone or farm.timezone)
     from prefect.runtime import flow_run
 
@@ -202,15 +225,19 @@ def nightly(
     captures, store = str(Path(captures).absolute()), str(Path(store).absolute())
     with pipeline.night_lock(store, date, wait_s=lock_wait_s):
         plan = plan_task(captures, date, store, rows, night_run_id)
-        logger.info("night %s: %d sub-region(s) to process, %d invalid manifest(s)", date, len(plan["valid"]),
-                    len(plan["invalid"]))
+        logger.info("night %s: %d sub-region(s) to process, %d invalid manifest(s), %d folder(s) refused; "
+                    "tracker settings: %s", date, len(plan["valid"]), len(plan["invalid"]), len(plan["refused"]),
+                    settings.source)
+        for r in plan["refused"]:
+            logger.warning("night %s: folder %s refused, not counted: %s", date, r["folder"], r["reason"])
         parallel = max_parallel if not (dask_address or dask_workers) else (dask_workers or max_parallel)
         detector_threads = max(1, (os.cpu_count() or 1) // max(1, parallel))
         outcomes = []
         if plan["valid"]:
             runner = make_task_runner(max_parallel, dask_address, dask_workers)
             outcomes = process_sub_regions.with_options(task_runner=runner)(
-                captures, date, plan["valid"], store, model, tracker, batch_size, night_run_id, detector_threads)
+                captures, date, plan["valid"], store, model, tracker, batch_size, night_run_id, detector_threads,
+                settings.source)
         results = [o["result"] for o in outcomes if o["ok"]]
         failures = [{k: v for k, v in i.items()} for i in plan["invalid"]] + [
             {"row": o["row"], "sub_region": o["sub_region"], "error": o["error"]} for o in outcomes if not o["ok"]]
@@ -228,11 +255,20 @@ def nightly(
             logger.warning("night %s: reports failed (%s); wrote the summary table instead", date,
                            summary["report_error"])
         if summary["status"] in ("partial", "failed"):
-            failed = ", ".join(f"{f['row']}/{f['sub_region']}" for f in failures)
             name = "Partial" if summary["status"] == "partial" else "Failed"
-            return Failed(name=name, message=f"night {date}: {len(failures)} sub-region(s) failed: {failed}",
-                          data=summary)
+            return Failed(name=name, message=_not_counted(date, failures, summary["refused"]), data=summary)
         return Completed(message=f"night {date}: {summary['sub_regions_ok']} sub-region(s) processed", data=summary)
+
+
+def _not_counted(date: str, failures: list[dict], refused: list[dict]) -> str:
+    """The state message of a night that did not count everything."""
+    parts = []
+    if failures:
+        parts.append(f"{len(failures)} sub-region(s) failed: " + ", ".join(f"{f['row']}/{f['sub_region']}"
+                                                                           for f in failures))
+    if refused:
+        parts.append(f"{len(refused)} folder(s) refused: " + ", ".join(repr(r["folder"]) for r in refused))
+    return f"night {date}: " + "; ".join(parts)
 
 
 def _publish(summary: dict) -> None:
@@ -261,31 +297,39 @@ def backfill(
     dask_address: str | None = None,
     dask_workers: int | None = None,
     farm_config: str | None = None,
+    tracker_settings: str = "auto",
 ) -> dict[str, str]:
     """Run :func:`nightly` for every capture night from ``start`` to ``end`` (inclusive).
 
-    Nights without a capture folder are skipped; a partial night does not stop the others.
+    Nights without a capture folder are skipped. A folder in the range that looks like a date but is
+    not one (``2026-02-30``, ``2026-2-28``, ``20260228``, ``2026-02-28.bak``) is not run: it is logged
+    as a warning and returned as ``refused: <reason>``. A partial night does not stop the others.
 
     Returns:
-        ``{date: status}`` for the nights run (``complete``, ``partial``, ``failed``).
+        ``{date: status}`` for the nights run (``complete``, ``partial``, ``failed``) and ``{folder:
+        "refused: <reason>"}`` for the refused folders; a ``Failed`` state named ``Partial`` carries it
+        when any night is not complete or any folder was refused.
     """
     logger = get_run_logger()
-    lo, hi = dt.date.fromisoformat(start), dt.date.fromisoformat(end)
-    if hi < lo:
-        raise ValueError(f"backfill: end {end} is before start {start}")
-    nights = [d for d in iter_dates(captures) if lo <= d <= hi]
-    logger.info("backfill %s..%s: %d capture night(s)", start, end, len(nights))
+    found = pipeline.find_nights(captures, start, end)
+    logger.info("backfill %s..%s: %d capture night(s), %d date folder(s) refused", start, end, len(found["nights"]),
+                len(found["refused"]))
     statuses: dict[str, str] = {}
-    for d in nights:
+    for r in found["refused"]:
+        logger.warning("backfill: folder %s skipped, not a capture night: %s", r["folder"], r["reason"])
+        statuses[r["folder"]] = f"refused: {r['reason']}"
+    for d in found["nights"]:
         state = nightly(d.isoformat(), captures, store, model, rows, max_parallel, batch_size, tracker,
-                        dask_address, dask_workers, farm_config=farm_config, return_state=True)
+                        dask_address, dask_workers, farm_config=farm_config, tracker_settings=tracker_settings,
+                        return_state=True)
         try:
             statuses[d.isoformat()] = state.result(raise_on_failure=False)["status"]
         except Exception:  # noqa: BLE001 - the night failed before producing a summary
             statuses[d.isoformat()] = "failed"
-    if any(s != "complete" for s in statuses.values()):
-        bad = [d for d, s in statuses.items() if s != "complete"]
-        return Failed(name="Partial", message=f"backfill: {len(bad)} night(s) not complete: {bad}", data=statuses)
+    bad = sorted(k for k, s in statuses.items() if s != "complete")
+    if bad:
+        return Failed(name="Partial", message=f"backfill: {len(bad)} night(s) or folder(s) not complete: {bad}",
+                      data=statuses)
     return statuses
 
 
@@ -303,8 +347,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dask-address", default=None, help="Dask scheduler address, e.g. tcp://10.0.0.5:8786")
     p.add_argument("--dask-workers", type=int, default=None, help="start a local Dask cluster of N workers")
     p.add_argument("--timezone", default=None, help=f"farm timezone (default: the farm config's, else {DEFAULT_TIMEZONE})")
-    p.add_argument("--farm-config", default=None, help="farm TOML file ([tracker], timezone, [labour]); "
-                   "configs/farm.toml holds the tracker settings tuned on the simulator")
+    p.add_argument("--farm-config", default=None, help="farm TOML file ([tracker], timezone, [labour]); without "
+                   "a [tracker] table the tracker runs the settings tuned for the model")
+    p.add_argument("--tracker-settings", choices=pipeline.TRACKER_SETTINGS, default="auto",
+                   help="auto: the farm config's [tracker] table, else the settings tuned for the model (default); "
+                        "paper: the paper's defaults")
     p.add_argument("--lock-wait-s", type=float, default=0.0,
                    help="wait this long for another run of the same night to finish (default: refuse at once)")
     args = p.parse_args(argv)
@@ -313,11 +360,12 @@ def main(argv: list[str] | None = None) -> int:
             p.error("--end needs --date")
         state = backfill(args.date, args.end, args.captures, args.store, args.model, args.rows, args.max_parallel,
                          args.batch_size, None, args.dask_address, args.dask_workers, farm_config=args.farm_config,
-                         return_state=True)
+                         tracker_settings=args.tracker_settings, return_state=True)
     else:
         state = nightly(args.date, args.captures, args.store, args.model, args.rows, args.max_parallel,
                         args.batch_size, None, args.dask_address, args.dask_workers, None, args.timezone,
-                        farm_config=args.farm_config, lock_wait_s=args.lock_wait_s, return_state=True)
+                        farm_config=args.farm_config, lock_wait_s=args.lock_wait_s,
+                        tracker_settings=args.tracker_settings, return_state=True)
     value = state.result(raise_on_failure=False)
     if isinstance(value, dict):
         print(json.dumps({k: v for k, v in value.items() if k != "summary_markdown"}, indent=2, default=str))

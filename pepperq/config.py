@@ -20,6 +20,7 @@ __all__ = [
     "LabourConfig",
     "CaptureConfig",
     "FarmConfig",
+    "farm_tracker",
     "from_mapping",
     "load_farm_config",
 ]
@@ -312,11 +313,26 @@ def load_farm_config(path: str | Path | None) -> FarmConfig:
     """
     if path is None:
         return FarmConfig()
-    p = Path(path)
+    return from_mapping(FarmConfig, _read_toml(Path(path)), str(path))
+
+
+def farm_tracker(path: str | Path) -> TrackerConfig | None:
+    """The tracker settings of a farm TOML file's ``[tracker]`` table; ``None`` when it has none.
+
+    Keys the table does not give take :class:`TrackerConfig`'s defaults (the paper's), so an empty
+    ``[tracker]`` table asks for the paper's settings.
+
+    Raises:
+        ConfigError: as :func:`load_farm_config` (the whole file is validated).
+    """
+    farm = load_farm_config(path)
+    return farm.tracker if "tracker" in _read_toml(Path(path)) else None
+
+
+def _read_toml(p: Path) -> dict[str, Any]:
     try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
+        return tomllib.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{p}: config file not found") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    return from_mapping(FarmConfig, data, str(p))

@@ -15,6 +15,7 @@ import datetime as dt
 import functools
 import json
 import logging
+import re
 import time
 import traceback
 from pathlib import Path
@@ -25,20 +26,26 @@ import pyarrow as pa
 
 from pepperq.capture.manifest import CaptureError, Manifest, SubRegionRef, find_sub_regions, load_manifest, parse_date
 from pepperq.capture.sources import batched, open_frames
-from pepperq.config import CaptureConfig, TrackerConfig, from_mapping, load_farm_config
+from pepperq.config import CaptureConfig, ConfigError, TrackerConfig, farm_tracker, from_mapping, load_farm_config
 from pepperq.report import build_night_reports
 from pepperq.store.schema import COUNTS, DETECTIONS, RUNS, SCHEMA_VERSION, TRACKS
-from pepperq.store.track_store import StoreError, TrackStore, host_name, new_run_id
-from pepperq.types import Detections, FrameDetector, QualityClasses
+from pepperq.store.track_store import ATTEMPTS_DIR, StoreError, TrackStore, host_name, new_run_id
+from pepperq.types import Detections, FrameDetector, QualityClasses, validate_name
 
 __all__ = [
     "DetectorFactory",
     "ORACLE_MODEL",
+    "REFUSED_KEY",
+    "TRACKER_SETTINGS",
+    "TrackerSettings",
+    "find_nights",
     "make_detector_factory",
+    "model_tracker_settings",
     "night_lock",
     "plan_night",
     "process_sub_region",
     "refresh_store",
+    "resolve_tracker_settings",
     "run_sub_region",
     "summarise_night",
     "tracks_table",
@@ -56,6 +63,18 @@ ORACLE_MIN_VISIBLE_FRACTION = 0.3
 DETECTION_FLUSH_ROWS = 65536
 #: At most this many skipped frames are listed one by one in the run record (all are counted).
 MAX_LISTED_SKIPS = 1000
+
+#: The shipped model's own config (its model card, beside its weights): names it, holds its measured
+#: count error and, under ``"tracker"``, the tracker settings tuned for it (read without importing torch).
+SHIPPED_MODEL_CARD = Path(__file__).resolve().parent / "models" / "parallel_frcnn_pepper.json"
+#: The store key (row, sub-region) of a night's record of capture folders refused at planning: a refused
+#: name is never a key itself, so one attempt record per planning lists them all in ``skipped_frames``
+#: (``[{"path": <folder inside the night>, "reason"}]``); status ``failed`` while any is refused, ``ok`` once
+#: none is. The views ``refused_folders`` and ``failures`` read it (sql/02_summaries.sql); the sub-region
+#: views and the report's sub-region queries leave it out.
+REFUSED_KEY = ("refused-folders", "planning")
+#: ``tracker_settings`` choices: "auto" (the precedence of :func:`resolve_tracker_settings`) or "paper".
+TRACKER_SETTINGS = ("auto", "paper")
 
 ProgressFn = Callable[[int, "int | None"], None]
 
@@ -100,6 +119,109 @@ def make_detector_factory(model: str | None, num_threads: int | None = None) -> 
     if model == ORACLE_MODEL:
         return _oracle
     return lambda folder, manifest: _load_model(model, num_threads)
+
+
+# --------------------------------------------------------------------------------------------- tracker settings
+@dataclasses.dataclass(frozen=True)
+class TrackerSettings:
+    """The tracker settings a run uses and where they came from (both go into every run record)."""
+
+    config: TrackerConfig
+    #: In plain words, e.g. "tuned for model parallel_frcnn_pepper 250e52d3bf99 (<card path>)".
+    source: str
+
+    def record(self) -> str:
+        """The run record's ``tracker_params``: the settings' values plus ``settings_source``, as JSON."""
+        return json.dumps({"settings_source": self.source, **dataclasses.asdict(self.config)}, sort_keys=True)
+
+
+def _model_card(model: str | None) -> Path:
+    """The model's own config file: the shipped model's card, or ``<weights>.json`` beside a weights file."""
+    return SHIPPED_MODEL_CARD if model is None else Path(model).with_suffix(".json")
+
+
+def model_tracker_settings(model: str | None) -> TrackerSettings | None:
+    """The tracker settings tuned for ``model``, recorded under ``"tracker"`` in its own config file.
+
+    Args:
+        model: ``None`` (the shipped model) or a weights file; its config is ``<weights>.json``.
+
+    Returns:
+        The settings, or ``None`` when the model's config file is missing or has no ``"tracker"`` table.
+
+    Raises:
+        ConfigError: the config file is not JSON, or its tracker table has unknown keys or bad values.
+    """
+    card = _model_card(model)
+    if not card.is_file():
+        return None
+    try:
+        doc = json.loads(card.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{card}: model config unreadable: {exc}") from None
+    if not isinstance(doc, dict) or "tracker" not in doc:
+        return None
+    config = from_mapping(TrackerConfig, doc["tracker"], f"{card}: tracker")
+    name = " ".join(str(doc[k]) for k in ("name", "version") if doc.get(k)) or card.stem
+    return TrackerSettings(config, f"tuned for model {name} ({card})")
+
+
+def resolve_tracker_settings(
+    model: str | None,
+    farm_config: str | Path | None = None,
+    tracker: dict[str, Any] | None = None,
+    tracker_settings: str = "auto",
+    require_tuned: bool = False,
+) -> TrackerSettings:
+    """The tracker settings a night runs, and their source.
+
+    Precedence: ``tracker`` (explicit values) > ``tracker_settings="paper"`` > the farm config's
+    ``[tracker]`` table > the settings tuned for ``model`` (its own config, see
+    :func:`model_tracker_settings`). The paper's defaults (``TrackerConfig()``) are used when asked for,
+    and for the ground-truth oracle: its boxes are exact, while the tuned filters (a track needs 10
+    detections and a mean score, re-linking) were tuned for a detector's misses and false positives.
+    Explicit values and a ``[tracker]`` table take the paper's defaults for keys they do not give.
+
+    Args:
+        model: the flow's ``model`` (``"oracle"``, a weights file, or ``None`` for the shipped model).
+        farm_config: the farm TOML file, or ``None``.
+        tracker: explicit TrackerConfig values (the flow's ``tracker`` parameter), or ``None``.
+        tracker_settings: ``"auto"`` or ``"paper"`` (see :data:`TRACKER_SETTINGS`).
+        require_tuned: refuse a model that records no tuned settings (the flows); otherwise such a
+            model runs the paper's defaults with a warning.
+
+    Raises:
+        ConfigError: a bad choice, farm config or model config, or (``require_tuned``) a model without
+            tuned settings and nothing else given.
+    """
+    if tracker_settings not in TRACKER_SETTINGS:
+        raise ConfigError(f"tracker_settings must be one of {TRACKER_SETTINGS}, got {tracker_settings!r}")
+    if tracker is not None:
+        if tracker_settings == "paper":
+            raise ConfigError("give either tracker values or tracker_settings='paper', not both")
+        return TrackerSettings(from_mapping(TrackerConfig, tracker, "tracker"),
+                               "the tracker values given to the run (keys not given: the paper's defaults)")
+    if tracker_settings == "paper":
+        return TrackerSettings(TrackerConfig(), "the paper's defaults (asked for)")
+    if farm_config is not None:
+        table = farm_tracker(farm_config)
+        if table is not None:
+            return TrackerSettings(table, f"farm config {Path(farm_config).absolute()} [tracker] "
+                                          "(keys not given: the paper's defaults)")
+    if model == ORACLE_MODEL:
+        return TrackerSettings(TrackerConfig(), "the paper's defaults (model 'oracle': ground-truth boxes)")
+    tuned = model_tracker_settings(model)
+    if tuned is not None:
+        return tuned
+    card = _model_card(model)
+    if require_tuned:
+        raise ConfigError(
+            f"model {model}: no tracker settings tuned for it ({card} has no \"tracker\" table); give a farm "
+            "config whose [tracker] table was tuned for it (--farm-config, see pepperq tune-tracker), record them "
+            f"in {card}, or ask for the paper's defaults (--tracker-settings paper)")
+    log.warning("model %s: no tracker settings tuned for it (%s has no \"tracker\" table): running the paper's "
+                "defaults", model, card)
+    return TrackerSettings(TrackerConfig(), f"the paper's defaults (model {model} records no tuned settings)")
 
 
 # --------------------------------------------------------------------------------------------- tables
@@ -251,6 +373,7 @@ def process_sub_region(
     min_detections: int = 1,
     capture: CaptureConfig | None = None,
     publish: bool = True,
+    tracker_source: str = "a TrackerConfig given by the caller",
 ) -> dict[str, Any]:
     """Detect, track and count one sub-region and replace its slice in the store atomically.
 
@@ -271,6 +394,8 @@ def process_sub_region(
             default :class:`~pepperq.config.CaptureConfig`.
         publish: re-publish the night for the SQL views at the end (a flow leaves it to its
             refresh step, once for the whole night).
+        tracker_source: where ``tracker_cfg`` came from, in plain words (recorded with its values in
+            the run record's ``tracker_params``; see :class:`TrackerSettings`).
 
     Returns:
         ``{"key", "run_id", "status": "ok", "frames_read", "frames_skipped", "frames_missing",
@@ -291,7 +416,7 @@ def process_sub_region(
     t_start = time.perf_counter()
     durations = {"read_s": 0.0, "detect_s": 0.0, "track_s": 0.0, "write_s": 0.0}
     info: dict[str, Any] = {"run_id": run_id, "night_run_id": night_run_id, "batch_size": batch_size,
-                            "tracker_params": json.dumps(dataclasses.asdict(tracker_cfg), sort_keys=True),
+                            "tracker_params": TrackerSettings(tracker_cfg, tracker_source).record(),
                             "started_at": started, "schema_version": SCHEMA_VERSION,
                             "pepperq_version": _pepperq_version(), "host": host_name()}
     try:
@@ -429,6 +554,7 @@ def run_sub_region(
     detector_threads: int | None = None,
     capture: dict[str, Any] | None = None,
     publish: bool = True,
+    tracker_source: str | None = None,
 ) -> dict[str, Any]:
     """:func:`process_sub_region` from plain values (what a flow task calls).
 
@@ -438,19 +564,22 @@ def run_sub_region(
         row, sub_region: names (validated).
         store_root: the track store folder.
         model: see :func:`make_detector_factory`.
-        tracker: TrackerConfig fields to override (e.g. ``{"min_score": 0.6}``).
+        tracker: TrackerConfig values (e.g. ``{"min_score": 0.6}``; keys not given: the paper's defaults);
+            ``None``: the settings tuned for ``model`` (:func:`resolve_tracker_settings`).
         batch_size, night_run_id, progress, publish: as for :func:`process_sub_region`.
         detector_threads: torch threads of a model detector (share the cores between parallel tasks).
         capture: CaptureConfig values, e.g. ``{"follow_symlinks": True}`` (the flows' ``--follow-symlinks``).
+        tracker_source: where ``tracker`` came from (recorded; the flow passes its resolved source).
 
     Returns:
         :func:`process_sub_region`'s result dict.
     """
-    cfg = from_mapping(TrackerConfig, tracker or {}, "tracker")
+    settings = resolve_tracker_settings(model, tracker=tracker)
     ref = SubRegionRef(Path(captures), parse_date(date, f"{captures}/{date}"), row, sub_region)
     capture_cfg = from_mapping(CaptureConfig, capture or {}, "capture")
-    return process_sub_region(ref, make_detector_factory(model, detector_threads), cfg, TrackStore(store_root), batch_size,
-                              night_run_id=night_run_id, progress=progress, capture=capture_cfg, publish=publish)
+    return process_sub_region(ref, make_detector_factory(model, detector_threads), settings.config,
+                              TrackStore(store_root), batch_size, night_run_id=night_run_id, progress=progress,
+                              capture=capture_cfg, publish=publish, tracker_source=tracker_source or settings.source)
 
 
 # --------------------------------------------------------------------------------------------- the night
@@ -474,20 +603,31 @@ def plan_night(
     """Find a night's sub-regions and validate their manifests.
 
     Invalid manifests are recorded as failed attempts in the store (so the night's record says
-    what failed and why) and left out of ``valid``.
+    what failed and why) and left out of ``valid``. Folders refused by discovery (a name that is not
+    allowed, a sub-region linked outside the captures), of every row even when ``rows`` is given, are
+    logged as warnings and recorded in the store under :data:`REFUSED_KEY` (views ``refused_folders``
+    and ``failures``); the record is replaced at every planning, so a fixed folder drops out.
 
     Returns:
         ``{"date", "valid": [{"row", "sub_region", "num_frames"}], "invalid": [{"row", "sub_region",
-        "error"}], "refused": [{"path", "reason"}]}``.
+        "error"}], "refused": [{"folder", "path", "reason"}]}`` (``folder``: the path inside the night folder).
 
     Raises:
         CaptureError: there is no capture folder for ``date``.
+        ValueError: a name in ``rows`` is not allowed.
     """
-    found = find_sub_regions(captures, date, list(rows) if rows is not None else None)
+    wanted = None if rows is None else {validate_name(r, "row") for r in rows}
+    found = find_sub_regions(captures, date)
     store = TrackStore(store_root)
-    plan: dict[str, Any] = {"date": str(date), "valid": [], "invalid": [],
-                            "refused": [{"path": p, "reason": r} for p, r in found.refused]}
+    night = Path(captures) / str(date)
+    refused = [{"folder": str(Path(p).relative_to(night)), "path": p, "reason": r} for p, r in found.refused]
+    plan: dict[str, Any] = {"date": str(date), "valid": [], "invalid": [], "refused": refused}
+    for r in refused:
+        log.warning("%s: capture folder %s refused, not counted: %s", date, r["folder"], r["reason"])
+    _record_refused(store, str(date), refused, night_run_id)
     for ref in found.found:
+        if wanted is not None and ref.row not in wanted:
+            continue
         try:
             manifest = load_manifest(ref.path)
         except CaptureError as exc:
@@ -503,6 +643,63 @@ def plan_night(
     log.info("%s: %d sub-region(s) to process, %d invalid, %d refused", date, len(plan["valid"]),
              len(plan["invalid"]), len(plan["refused"]))
     return plan
+
+
+def _record_refused(store: TrackStore, date: str, refused: list[dict[str, str]], night_run_id: str | None) -> None:
+    """Record the night's refused folders under :data:`REFUSED_KEY` (status ``failed``; ``ok`` when none)."""
+    row, sub_region = REFUSED_KEY
+    if not refused and not (store.root / ATTEMPTS_DIR / f"date={date}" / f"row={row}" / f"sub_region={sub_region}").is_dir():
+        return  # nothing refused tonight or earlier: no record needed
+    now = _utcnow()
+    listed = "; ".join(f"{r['folder']!r}: {r['reason']}" for r in refused)
+    store.record_attempt(date, row, sub_region, _run_record({
+        "run_id": new_run_id(), "night_run_id": night_run_id, "status": "failed" if refused else "ok",
+        "error_type": "RefusedFolder" if refused else None,
+        "error": f"{len(refused)} capture folder(s) refused at planning, not counted: {listed}"[:2000] if refused else None,
+        "skipped_frames": json.dumps([{"path": r["folder"], "reason": r["reason"]} for r in refused]),
+        "started_at": now, "finished_at": now, "schema_version": SCHEMA_VERSION,
+        "pepperq_version": _pepperq_version(), "host": host_name()}))
+
+
+#: A folder name that looks like a date (year, month, day; dashes optional), valid or not.
+_DATE_LIKE = re.compile(r"^(\d{4})-?(\d{1,2})-?(\d{1,2})")
+
+
+def find_nights(captures: str | Path, start: str, end: str) -> dict[str, Any]:
+    """The capture nights from ``start`` to ``end`` (inclusive), and the folders that look like dates
+    in that range but are not capture nights (``2026-02-30``, ``2026-2-28``, ``20260228``, ``2026-02-28.bak``).
+
+    Each refused folder is logged as a warning. Folders that do not look like dates (``latest``,
+    ``tmp``) are not nights and are left alone.
+
+    Returns:
+        ``{"nights": [date, ...] oldest first, "refused": [{"folder", "path", "reason"}]}``.
+
+    Raises:
+        ValueError: ``start`` or ``end`` is not ``YYYY-MM-DD``, or ``end`` is before ``start``.
+        CaptureError: ``captures`` is not a folder.
+    """
+    lo, hi = dt.date.fromisoformat(start), dt.date.fromisoformat(end)
+    if hi < lo:
+        raise ValueError(f"backfill: end {end} is before start {start}")
+    root = Path(captures)
+    if not root.is_dir():
+        raise CaptureError(f"{root}: the captures folder does not exist")
+    found: dict[str, Any] = {"nights": [], "refused": []}
+    for p in sorted(root.iterdir()):
+        m = _DATE_LIKE.match(p.name)
+        if m is None or not (lo.timetuple()[:3] <= tuple(int(g) for g in m.groups()) <= hi.timetuple()[:3]):
+            continue
+        try:
+            day = parse_date(p.name, str(p))
+            if not p.is_dir():
+                raise CaptureError(f"{p}: is not a folder")
+        except CaptureError as exc:
+            found["refused"].append({"folder": p.name, "path": str(p), "reason": str(exc)})
+            log.warning("%s: not a capture night, skipped: %s", p, exc)
+            continue
+        found["nights"].append(day)
+    return found
 
 
 def refresh_store(store_root: str | Path) -> list[str]:
@@ -571,7 +768,9 @@ def summarise_night(
 
     Returns:
         ``{"date", "night_run_id", "status": "complete" | "partial" | "failed" | "empty", "rows": [...],
-        "qualities", "failures", "frames_read", "sub_regions_ok", "sub_regions_failed", "reports": [...],
+        "qualities", "failures", "frames_read", "sub_regions_ok", "sub_regions_failed", "folders_refused",
+        "refused": [{"folder", "reason"}] (capture folders refused at planning: the night is then
+        ``partial``), "tracker_settings": [{"source", "tracker_params", "sub_regions"}], "reports": [...],
         "report_dir", "summary_markdown", "report_markdown" (when the report stage made one),
         "report_error" (when it failed: the summary table is written instead)}``.
     """
@@ -586,11 +785,16 @@ def summarise_night(
             qualities.append(r["quality_name"])
         per_row.setdefault(r["row"], {})[r["quality_name"]] = int(r["n"])
     rows = [{"row": row, **c, "total": sum(c.values())} for row, c in per_row.items()]
+    refused = store.query("SELECT folder, reason FROM refused_folders WHERE date = ?::DATE ORDER BY folder",
+                          [day]).to_pylist()
+    settings = store.query("SELECT source, tracker_params, sub_regions FROM tracker_settings WHERE date = ?::DATE "
+                           "ORDER BY sub_regions DESC, source", [day]).to_pylist()
     n_ok, n_failed = len(results), len(failures)
-    status = "empty" if n_ok + n_failed == 0 else "complete" if n_failed == 0 else "failed" if n_ok == 0 else "partial"
     summary: dict[str, Any] = {
-        "date": day, "night_run_id": night_run_id, "status": status, "qualities": qualities, "rows": rows,
+        "date": day, "night_run_id": night_run_id, "status": _night_status(n_ok, n_failed, len(refused)),
+        "qualities": qualities, "rows": rows,
         "sub_regions_ok": n_ok, "sub_regions_failed": n_failed, "failures": list(failures),
+        "folders_refused": len(refused), "refused": refused, "tracker_settings": settings,
         "frames_read": int(sum(r.get("frames_read", 0) for r in results)),
         "frames_skipped": int(sum(r.get("frames_skipped", 0) for r in results)),
         "processing_s": round(float(sum(r.get("durations_s", {}).get("total_s", 0.0) for r in results)), 3),
@@ -621,6 +825,15 @@ def summarise_night(
     return summary
 
 
+def _night_status(n_ok: int, n_failed: int, n_refused: int) -> str:
+    """``empty``, ``complete``, ``failed`` (nothing counted) or ``partial`` (failed sub-regions or refused folders)."""
+    if n_ok + n_failed + n_refused == 0:
+        return "empty"
+    if n_failed + n_refused == 0:
+        return "complete"
+    return "failed" if n_ok == 0 else "partial"
+
+
 def night_markdown(summary: dict[str, Any]) -> str:
     """A Markdown table of a night summary's per-row counts and its failures."""
     q = summary["qualities"]
@@ -638,4 +851,11 @@ def night_markdown(summary: dict[str, Any]) -> str:
         for f in summary["failures"]:
             err = str(f.get("error", "")).replace("|", "\\|").replace("\n", " ")[:300]
             lines.append(f"| {f['row']} | {f['sub_region']} | {err} |")
+    if summary.get("refused"):
+        lines += ["", "## Refused folders (not counted)", "", "| folder | reason |", "|---|---|"]
+        for r in summary["refused"]:
+            cells = [str(r[k]).replace("|", "\\|").replace("\n", " ")[:300] for k in ("folder", "reason")]
+            lines.append(f"| {cells[0]} | {cells[1]} |")
+    for t in summary.get("tracker_settings", []):
+        lines += ["", f"Tracker settings: {t['source']} ({t['sub_regions']} sub-region(s))."]
     return "\n".join(lines) + "\n"

@@ -5,6 +5,7 @@
 CREATE OR REPLACE TEMP MACRO report_expected(p_start, p_night) AS TABLE
 SELECT row, sub_region, max(date) AS last_seen
 FROM (SELECT row, sub_region, date FROM attempts WHERE date >= p_start AND date < p_night
+        AND NOT (row = 'refused-folders' AND sub_region = 'planning')  -- refused folders: report_refused.sql
       UNION ALL
       SELECT row, sub_region, date FROM runs WHERE date >= p_start AND date < p_night)
 GROUP BY row, sub_region

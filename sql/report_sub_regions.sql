@@ -14,6 +14,7 @@ WITH latest AS (
     SELECT *, row_number() OVER (PARTITION BY row, sub_region ORDER BY finished_at DESC, run_id DESC) AS rn
     FROM attempts
     WHERE date = p_night
+      AND NOT (row = 'refused-folders' AND sub_region = 'planning')  -- refused folders: report_refused.sql
 ), published AS (
     SELECT * FROM runs WHERE date = p_night
 )

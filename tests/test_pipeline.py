@@ -123,7 +123,10 @@ def test_plan_night_validates_manifests(tmp_path: Path) -> None:
     assert plan["invalid"][0]["sub_region"] == "s02" and "direction" in plan["invalid"][0]["error"]
     assert plan["refused"] and "bad name" in plan["refused"][0]["path"]
     TrackStore(store).refresh_views()
-    assert TrackStore(store).query("SELECT sub_region FROM failures").column("sub_region").to_pylist() == ["s02"]
+    fails = TrackStore(store).query("SELECT row, sub_region, folder, error FROM failures ORDER BY folder").to_pylist()
+    assert [(f["row"], f["sub_region"], f["folder"]) for f in fails] == [("r01", "s02", "r01/s02"),
+                                                                         ("r02", None, "r02/bad name")]
+    assert "direction" in fails[0]["error"] and "'bad name' is not allowed" in fails[1]["error"]
     only = pipeline.plan_night(tmp_path / "cap", DATE, store, rows=["r02"])
     assert [v["row"] for v in only["valid"]] == ["r02"]
 

@@ -25,6 +25,7 @@ __all__ = [
     "HistoryPoint",
     "ModelInfo",
     "NightReportData",
+    "RefusedFolder",
     "SubRegionNight",
     "Transition",
     "natural_key",
@@ -175,6 +176,19 @@ class ModelInfo:
 
 
 @dataclass(frozen=True)
+class RefusedFolder:
+    """A capture folder of the night refused at planning: its fruit are in no count.
+
+    Attributes:
+        folder: its path inside the night folder, as found (``Row 3``, ``row-01/ряд-01``): data, never a key.
+        reason: why it was refused, in plain words.
+    """
+
+    folder: str
+    reason: str
+
+
+@dataclass(frozen=True)
 class NightReportData:
     """Everything one night's reports show.
 
@@ -193,6 +207,8 @@ class NightReportData:
         labour: labour-planning parameters.
         generated_at: when the report was built (aware datetime).
         history_days: length of the trend window, days.
+        refused_folders: capture folders refused at planning (not counted).
+        tracker_settings: where the tracker settings of tonight's counts came from (usually one).
     """
 
     farm_name: str
@@ -209,10 +225,13 @@ class NightReportData:
     labour: LabourConfig = field(default_factory=LabourConfig)
     generated_at: dt.datetime | None = None
     history_days: int = 28
+    refused_folders: tuple[RefusedFolder, ...] = ()
+    tracker_settings: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         k = len(self.qualities)
-        for name in ("sub_regions", "history", "positions", "transitions", "models"):
+        for name in ("sub_regions", "history", "positions", "transitions", "models", "refused_folders",
+                     "tracker_settings"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
         if not 0 <= self.harvest_ready < k:
             raise ValueError(f"harvest_ready must be a quality index 0..{k - 1}, got {self.harvest_ready}")

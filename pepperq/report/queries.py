@@ -26,6 +26,7 @@ from pepperq.report.model import (
     FruitPosition,
     HistoryPoint,
     NightReportData,
+    RefusedFolder,
     SubRegionNight,
     Transition,
 )
@@ -40,7 +41,7 @@ log = logging.getLogger(__name__)
 
 #: The report's query macros, one per ``sql/<name>.sql`` file.
 REPORT_QUERIES = ("report_sub_regions", "report_counts", "report_expected", "report_positions", "report_transitions",
-                  "report_unusable")
+                  "report_unusable", "report_refused", "report_tracker")
 
 #: The message of a sub-region found in the captures but with no run or attempt in the store.
 CAPTURED_NOT_PROCESSED = "captured but not processed"
@@ -220,6 +221,8 @@ def load_night_data(
             con, "report_transitions", [start, date, float(farm.labour.ripening_match_tolerance_m)]
         )
         unusable = _unusable_notes(run_report_query(con, "report_unusable", [date]))
+        refused = tuple(RefusedFolder(r["folder"], r["reason"]) for r in run_report_query(con, "report_refused", [date]))
+        tracker_sources = tuple(r["source"] for r in run_report_query(con, "report_tracker", [date]))
     finally:
         con.close()
 
@@ -317,4 +320,6 @@ def load_night_data(
         labour=farm.labour,
         generated_at=now or dt.datetime.now(dt.timezone.utc),
         history_days=history_days,
+        refused_folders=refused,
+        tracker_settings=tracker_sources,
     )

@@ -132,7 +132,7 @@ def build_context(data: NightReportData) -> ReportContext:
         colours=charts.quality_colours(k),
         first_night=not previous_nights,
         empty_night=totals.ok == 0,
-        partial_night=totals.ok > 0 and (totals.failed > 0 or totals.missing > 0),
+        partial_night=totals.ok > 0 and (totals.failed > 0 or totals.missing > 0 or bool(data.refused_folders)),
     )
 
 
@@ -303,8 +303,11 @@ def row_status_sentences(ctx: ReportContext, r: RowSummary) -> list[str]:
     """Plain-words completeness statements for one row's page."""
     out = []
     n = len(r.sub_regions)
+    refused = [f for f in ctx.data.refused_folders if f.folder.startswith(f"{r.row}/")]
     if not r.ok:
         out.append("No sub-region of this row was counted this night: there are no counts.")
+    elif r.complete and refused:
+        out.append(f"{n} sub-regions of this row were counted, but not every folder: {refused_sentence(refused)}")
     elif r.complete:
         out.append(f"All {n} sub-regions of this row were counted.")
     else:
@@ -471,21 +474,35 @@ def _not_counted(t: FarmTotals) -> str:
     return ", ".join(parts)
 
 
+def refused_sentence(refused) -> str:
+    """One sentence naming capture folders refused at planning, with their reasons."""
+    n = len(refused)
+    names = "; ".join(f"{f.folder} ({f.reason})" for f in refused)
+    return f"{n} folder{'s were' if n != 1 else ' was'} refused: {names}; not counted."
+
+
 def status_sentences(ctx: ReportContext) -> list[str]:
     """Plain-words statements about completeness, shared by the pages and the Markdown summary."""
     t, d = ctx.totals, ctx.data
+    refused = d.refused_folders
     out = []
     if t.sub_regions == 0:
-        out.append("No sub-region was captured or processed this night: there are no counts.")
+        out.append("No sub-region was captured or processed this night: there are no counts." if not refused else
+                   "No sub-region was counted this night: there are no counts.")
     elif ctx.empty_night:
         out.append(f"No sub-region was counted this night ({_not_counted(t)}): there are no counts.")
-    elif ctx.partial_night:
+    elif t.failed or t.missing:
         out.append(
             f"Partial night: {t.ok} of {t.sub_regions} sub-regions were counted ({_not_counted(t)}). "
             "Totals cover the counted sub-regions only."
         )
+    elif refused:
+        out.append(f"Partial night: {t.ok} sub-regions of {t.rows} rows were counted, but capture folders were "
+                   "refused. Totals cover the counted sub-regions only.")
     else:
         out.append(f"All {t.sub_regions} sub-regions of {t.rows} rows were counted.")
+    if refused:
+        out.append(refused_sentence(refused))
     if t.frames_skipped:
         out.append(f"{t.frames_skipped:,} frames could not be read and were skipped (of {t.frames_processed + t.frames_skipped:,}).")
     if ctx.first_night:
@@ -493,6 +510,8 @@ def status_sentences(ctx: ReportContext) -> list[str]:
     for m in d.models:
         if m.count_error_pct is None:
             out.append(f"Count error of model {m.name}: not measured — treat the counts as approximate.")
+    if d.tracker_settings:
+        out.append("Tracker settings: " + "; ".join(d.tracker_settings) + ".")
     return out
 
 
