@@ -145,13 +145,15 @@ def _jpeg_size(fh) -> tuple[int, int] | None:
     """Width and height from a JPEG's start-of-frame marker, reading only the marker segments before it."""
     fh.seek(2)
     for _ in range(256):  # segments before the frame header: APPn, DQT, DHT, COM ...
+        if fh.read(1) != b"\xff":
+            return None
         byte = fh.read(1)
-        while byte == b"\xff":
+        while byte == b"\xff":  # fill bytes
             byte = fh.read(1)
         if not byte:
             return None
         marker = byte[0]
-        if marker in (0x01, *range(0xD0, 0xD8)):
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:
             continue  # markers without a length
         if marker in (0xD9, 0xDA):
             return None  # end of image or start of scan before any frame header
@@ -159,8 +161,8 @@ def _jpeg_size(fh) -> tuple[int, int] | None:
         if len(length) < 2:
             return None
         if marker in _JPEG_SOF:
-            head = fh.read(5)
-            return None if len(head) < 5 else (struct.unpack(">H", head[3:5])[0], struct.unpack(">H", head[1:3])[0])
+            head = fh.read(5)  # precision, height, width
+            return None if len(head) < 5 else tuple(reversed(struct.unpack(">HH", head[1:5])))
         fh.seek(struct.unpack(">H", length)[0] - 2, 1)
     return None
 
@@ -168,25 +170,33 @@ def _jpeg_size(fh) -> tuple[int, int] | None:
 def image_size(path: str | Path) -> tuple[int, int] | None:
     """An image's (width, height) in px from its header, without decoding it; ``None`` if unknown.
 
-    PNG (``IHDR``) and JPEG (``SOF`` marker) are read here; other formats through Pillow's lazy open.
+    PNG (``IHDR``), JPEG (``SOF`` marker) and BMP are read here; other formats (TIFF) through Pillow's
+    lazy open.
+
+    Raises:
+        OSError: the file cannot be read.
+        CaptureError: Pillow refuses the image as a decompression bomb (above about 179 Mpx).
     """
     path = Path(path)
     with open(path, "rb") as fh:
-        head = fh.read(24)
+        head = fh.read(26)
         if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
             return struct.unpack(">II", head[16:24])
         if head[:2] == b"\xff\xd8":
             return _jpeg_size(fh)
-    from PIL import Image  # bmp / tiff: rare for captures
+        if head[:2] == b"BM" and len(head) == 26:
+            width, height = struct.unpack("<ii", head[18:26])
+            return abs(width), abs(height)  # a negative height: rows stored top-down
+    from PIL import Image
 
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             with Image.open(path) as im:
                 return im.size
-    except Image.DecompressionBombError:
-        return (1 << 16, 1 << 16)  # Pillow refuses it above 179 Mpx: above any pixel limit allowed here
-    except Exception:  # noqa: BLE001 - not an image Pillow knows: left to the decoder's check
+    except Image.DecompressionBombError as exc:
+        raise CaptureError(str(exc)) from None
+    except Exception:  # noqa: BLE001 - not an image Pillow knows: left to the decoder's checks
         return None
 
 
@@ -273,6 +283,9 @@ class FrameSource:
             size = image_size(path)
         except OSError as exc:
             self.skips.add(index, path, f"unreadable: {exc}")
+            return True
+        except CaptureError as exc:
+            self.skips.add(index, path, f"too large: {exc}; not decoded")
             return True
         if size is None:
             return False
