@@ -14,7 +14,7 @@ A night the store has no data of (no run and no attempt, no refused folder) is n
 ``report.pdf``), or raises :class:`NoNightData` when asked not to (``pepperq report`` without
 ``--allow-empty``).
 
-A report writer holds an ``flock`` on ``<out_dir>`` itself from the creation of its hidden
+A report writer holds an ``flock`` on ``<out_dir>/.lock`` from the creation of its hidden
 ``.<date>.tmp-*`` folder to the swap, so writers take turns (a report takes seconds). Holding it, a writer
 removes the temp folders a killed writer of that night left (``kill -9``); those of other nights only
 when older than an hour (:data:`STALE_TMP_AGE_S`). A live writer's folder is never touched: it holds the lock.
@@ -59,6 +59,8 @@ log = logging.getLogger(__name__)
 STALE_TMP_AGE_S = 3600.0
 #: How long a writer waits for another report writer of the same folder, seconds.
 LOCK_WAIT_S = 120.0
+#: The lock file of the reports folder (see the module doc).
+LOCK_NAME = ".lock"
 _TEMP_NAME = re.compile(r"^\.(\d{4}-\d{2}-\d{2})\.(tmp|old)-")
 
 
@@ -106,12 +108,12 @@ def _parse_date(date: dt.date | str) -> dt.date:
 
 @contextlib.contextmanager
 def _report_lock(root: Path) -> Iterator[None]:
-    """Hold an ``flock`` on the reports folder itself (the kernel drops it when the holder dies; no lock file).
+    """Hold an ``flock`` on ``<root>/.lock`` (the kernel drops it when the holder dies, so it never goes stale).
 
     Raises:
         TimeoutError: another report writer held it for longer than :data:`LOCK_WAIT_S`.
     """
-    fd = os.open(root, os.O_RDONLY | os.O_DIRECTORY)
+    fd = os.open(root / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         deadline = time.monotonic() + LOCK_WAIT_S
         while True:
@@ -228,8 +230,7 @@ def write_reports(data: NightReportData, out_dir: str | Path, pdf_engine: str = 
 
 def has_night_data(data: NightReportData) -> bool:
     """Whether the store holds anything of the night: a sub-region processed or attempted, or a refused folder."""
-    refused = getattr(data, "refused_folders", ())  # the field lands with the refused-folders work of issue 14
-    return bool(refused) or any(s.status != STATUS_MISSING for s in data.sub_regions)
+    return bool(data.refused_folders) or any(s.status != STATUS_MISSING for s in data.sub_regions)
 
 
 def _no_data_lines(data: NightReportData, store_name: str) -> list[str]:

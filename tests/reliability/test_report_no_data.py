@@ -108,3 +108,16 @@ def test_the_nightly_flow_step_still_writes_a_report_on_a_night_without_data(sto
     text = (tmp_path / "flow-reports" / EMPTY.isoformat() / "summary.md").read_text()
     assert f"No data for night {EMPTY.isoformat()}" in text
     assert summary["report_markdown"] == text
+
+
+def test_a_night_whose_every_folder_was_refused_is_not_a_night_without_data(tmp_path, capsys):
+    """Only refused folders: the store records them, so the report is the night's, banner and all."""
+    from tests.reliability.night import run_night
+    from tests.store.captures import make_capture
+
+    captures, store = tmp_path / "captures", tmp_path / "store"
+    make_capture(captures / NIGHTS[0].isoformat() / "Row 3" / "s01", ["red", "mixed"], 40)
+    run_night(captures, NIGHTS[0].isoformat(), store)
+    assert _report(TrackStore(store), NIGHTS[0], tmp_path / "reports") == 0, capsys.readouterr().err
+    text = (tmp_path / "reports" / NIGHTS[0].isoformat() / "index.html").read_text()
+    assert "No data for night" not in text and "Row 3" in text

@@ -1,7 +1,7 @@
 """A report writer killed mid-write leaves a hidden ``reports/.<date>.tmp-*`` folder: the next write of the
 reports removes it, never the folder of a writer still alive (issue 14).
 
-A report writer holds an ``flock`` on the reports folder from its temp folder's creation to the swap (see
+A report writer holds an ``flock`` on ``reports/.lock`` from its temp folder's creation to the swap (see
 :mod:`pepperq.report.build`): under it every temp folder of its night is a dead writer's; another night's
 is removed only when older than an hour.
 """
@@ -79,7 +79,7 @@ def _leftover(root: Path, name: str, mtime: float | None = None) -> Path:
 
 
 def _hidden(root: Path) -> list[str]:
-    return sorted(p.name for p in root.iterdir() if p.name.startswith("."))
+    return sorted(p.name for p in root.iterdir() if p.name.startswith(".") and p.name != ".lock")
 
 
 def _write(store, root: Path):
@@ -141,13 +141,13 @@ def test_kill_9_during_report_writing_then_next_write_cleans_up(store, reference
 
 
 class _holding_lock:
-    """A child process holding the reports folder's lock, as a live writer does, until the block ends."""
+    """A child process holding the reports folder's lock file, as a live writer does, until the block ends."""
 
     def __init__(self, root: Path) -> None:
-        self.path = root
+        self.path = root / ".lock"
 
     def __enter__(self):
-        code = ("import fcntl, os, sys, time; fd = os.open(sys.argv[1], os.O_RDONLY | os.O_DIRECTORY); "
+        code = ("import fcntl, os, sys, time; fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT); "
                 "fcntl.flock(fd, fcntl.LOCK_EX); print('locked', flush=True); time.sleep(120)")
         self.proc = subprocess.Popen([sys.executable, "-c", code, str(self.path)], stdout=subprocess.PIPE, text=True)
         assert self.proc.stdout.readline().strip() == "locked"

@@ -148,7 +148,7 @@ def test_write_reports_replaces_a_night_atomically(tmp_path):
     (first.out_dir / "stale.txt").write_text("old")
     second = write_reports(sample(), tmp_path, pdf_engine="none")
     assert not (second.out_dir / "stale.txt").exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == [D.isoformat()]  # no temp folders left behind
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".lock", D.isoformat()]  # no temp folders left behind
     assert second.markdown == second.markdown_path.read_text()
 
 
