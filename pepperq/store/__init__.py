@@ -10,11 +10,15 @@ Public API::
     store.refresh_views()                                         # publish changed nights, (re)create views
     store.query("SELECT row, sum(count) FROM counts WHERE date = ? GROUP BY row", ["2026-12-01"])
 
-See :mod:`pepperq.store.track_store` for the layout and the atomicity guarantees, and
-:mod:`pepperq.store.schema` for the versioned table schemas.
+See :mod:`pepperq.store.track_store` for the layout and the atomicity guarantees,
+:mod:`pepperq.store.schema` for the versioned table schemas, and :mod:`pepperq.store.sandbox` for how
+a query is kept read-only (DuckDB's parser, then DuckDB's sandbox).
 """
 
 from pepperq.store.schema import SCHEMA_VERSION
-from pepperq.store.track_store import FileAccessError, SliceKey, SliceWriter, StoreError, TrackStore, new_run_id
+from pepperq.store.track_store import (
+    FileAccessError, QueryRefused, QueryResult, QueryTimeout, SliceKey, SliceWriter, StoreError, TrackStore, new_run_id,
+)
 
-__all__ = ["SCHEMA_VERSION", "FileAccessError", "SliceKey", "SliceWriter", "StoreError", "TrackStore", "new_run_id"]
+__all__ = ["SCHEMA_VERSION", "FileAccessError", "QueryRefused", "QueryResult", "QueryTimeout", "SliceKey",
+           "SliceWriter", "StoreError", "TrackStore", "new_run_id"]

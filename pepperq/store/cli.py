@@ -1,8 +1,10 @@
 """``pepperq sql``: read-only SQL over the track store, printed as a table, CSV or JSON.
 
-The query may read only the store's own folder unless ``--allow-files`` is given: DuckDB's table
-functions (``read_csv('/etc/passwd')``, ``glob``, ...) would otherwise read any local file the user
-running it can read.
+The query runs only if DuckDB's parser shows it to be one read-only query, on an in-memory
+connection locked in DuckDB's sandbox (:mod:`pepperq.store.sandbox`). It may read only the store's
+published files unless ``--allow-files`` is given: DuckDB's table functions (``read_csv('/etc/passwd')``,
+``glob``, ...) would otherwise read any local file the user running it can read. It never writes.
+It is interrupted after ``--timeout`` seconds, and at most ``--max-rows`` rows are fetched and printed.
 """
 
 from __future__ import annotations
@@ -24,6 +26,10 @@ __all__ = ["register", "format_table"]
 
 #: Cells wider than this are cut in the text table (CSV and JSON are never cut).
 MAX_CELL = 60
+#: Default --max-rows: rows printed in table format, and in CSV / JSON (an export).
+DEFAULT_MAX_ROWS = {"table": 200, "csv": 1_000_000, "json": 1_000_000}
+#: Default --timeout, seconds.
+DEFAULT_TIMEOUT_S = 60.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -33,8 +39,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Run one read-only query (SELECT, WITH, DESCRIBE, SHOW, EXPLAIN) over the store's views: "
             "detections, tracks, counts, runs, attempts, quality_by_row_day, row_day_summary, "
-            "sub_region_summary, night_runs, failures. Writes are refused, and files outside the store "
-            "cannot be read unless --allow-files is given."
+            "sub_region_summary, night_runs, failures. Anything else (COPY, EXPLAIN ANALYZE, SET, ATTACH, "
+            "INSTALL, more than one statement, a table function that acts) is refused with exit code 2; "
+            "files other than the store's published files cannot be read unless --allow-files is given."
         ),
     )
     p.add_argument("query", help='the SQL, e.g. "SELECT row, sum(count) FROM counts GROUP BY row"')
@@ -42,25 +49,46 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--format", choices=("table", "csv", "json"), default="table", help="output format")
     p.add_argument("--param", action="append", default=[], metavar="VALUE",
                    help="a value bound to the next '?' in the query (repeatable)")
-    p.add_argument("--max-rows", type=int, default=200, help="rows shown in table format (default 200)")
+    p.add_argument("--max-rows", type=_non_negative(int), default=None,
+                   help="rows fetched and printed, the rest cut with a note (default 200 in table format, "
+                        "1000000 in csv/json; 0: no cap)")
+    p.add_argument("--timeout", type=_non_negative(float), default=DEFAULT_TIMEOUT_S, metavar="SECONDS",
+                   help=f"interrupt the query after this many seconds (default {DEFAULT_TIMEOUT_S:g}; 0: no limit)")
     p.add_argument("--allow-files", action="store_true",
                    help="let the query read any local file (read_csv, read_parquet, glob, ...); "
-                        "by default only the store's own folder is readable")
+                        "by default only the store's published files are readable. Nothing is ever written")
     p.set_defaults(func=_run)
 
 
+def _non_negative(kind: type) -> Any:
+    def parse(text: str) -> Any:
+        value = kind(text)
+        if not value >= 0:
+            raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+        return value
+    return parse
+
+
 def _run(args: argparse.Namespace) -> int:
+    max_rows = DEFAULT_MAX_ROWS[args.format] if args.max_rows is None else args.max_rows
     try:
-        result = TrackStore(args.store).query(args.query, list(args.param) if args.param else None,
-                                              allow_files=args.allow_files)
+        result = TrackStore(args.store).run_query(
+            args.query, list(args.param) if args.param else None, allow_files=args.allow_files,
+            timeout_s=args.timeout or None, max_rows=max_rows or None)
     except FileAccessError as exc:
         print(f"pepperq sql: error: {exc}\n(--allow-files lets a query read local files)", file=sys.stderr)
         return 2
     except StoreError as exc:
         print(f"pepperq sql: error: {exc}", file=sys.stderr)
         return 2
-    sys.stdout.write(render(result, args.format, args.max_rows))
+    sys.stdout.write(render(result.table, args.format, max_rows, truncated=result.truncated))
+    if result.truncated and args.format != "table":
+        print(f"pepperq sql: note: {_cut_note(max_rows)}", file=sys.stderr)
     return 0
+
+
+def _cut_note(max_rows: int) -> str:
+    return f"result cut at --max-rows {max_rows}: more rows follow (raise --max-rows, or add LIMIT / a filter)"
 
 
 def _plain(value: Any) -> Any:
@@ -75,8 +103,11 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def render(table: pa.Table, fmt: str, max_rows: int = 200) -> str:
-    """``table`` as text: ``"table"`` (aligned columns), ``"csv"`` or ``"json"`` (a list of objects)."""
+def render(table: pa.Table, fmt: str, max_rows: int = 200, truncated: bool = False) -> str:
+    """``table`` as text: ``"table"`` (aligned columns), ``"csv"`` or ``"json"`` (a list of objects).
+
+    ``truncated`` says the query had more rows than ``table`` (the table format says so in its last line).
+    """
     rows = table.to_pylist()
     if fmt == "json":
         return json.dumps([_plain(r) for r in rows], indent=2) + "\n"
@@ -87,7 +118,7 @@ def render(table: pa.Table, fmt: str, max_rows: int = 200) -> str:
         for r in rows:
             w.writerow([json.dumps(_plain(v)) if isinstance(v, (list, dict)) else _plain(v) for v in r.values()])
         return buf.getvalue()
-    return format_table(table.column_names, [tuple(r.values()) for r in rows], max_rows)
+    return format_table(table.column_names, [tuple(r.values()) for r in rows], max_rows, truncated)
 
 
 def _cell(v: Any) -> str:
@@ -102,12 +133,16 @@ def _cell(v: Any) -> str:
     return text if len(text) <= MAX_CELL else text[: MAX_CELL - 1] + "…"
 
 
-def format_table(columns: list[str], rows: list[tuple], max_rows: int = 200) -> str:
-    """An aligned text table with a header rule and a row count line."""
+def format_table(columns: list[str], rows: list[tuple], max_rows: int = 200, truncated: bool = False) -> str:
+    """An aligned text table with a header rule and a row count line (``truncated``: the query had more rows)."""
+    max_rows = max_rows or len(rows)
     shown = [[_cell(v) for v in r] for r in rows[:max_rows]]
     widths = [max([len(c)] + [len(r[i]) for r in shown]) for i, c in enumerate(columns)]
     line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths)).rstrip()  # noqa: E731
     out = [line(columns), line(["-" * w for w in widths])] + [line(r) for r in shown]
-    more = f" (showing {max_rows})" if len(rows) > max_rows else ""
-    out.append(f"({len(rows)} row{'s' if len(rows) != 1 else ''}{more})")
+    if truncated:
+        out.append(f"(first {len(shown)} rows shown; {_cut_note(max_rows)})")
+    else:
+        more = f" (showing {max_rows})" if len(rows) > max_rows else ""
+        out.append(f"({len(rows)} row{'s' if len(rows) != 1 else ''}{more})")
     return "\n".join(out) + "\n"

@@ -34,8 +34,10 @@ sub-region, and a reader sees a night before or after an update, never a mix. ``
 derived: delete it and :meth:`TrackStore.refresh_views` rebuilds it.
 
 The views' SQL uses paths relative to the store root, so any DuckDB client started in the store
-folder (``cd store && duckdb pepperq.duckdb``) can query them; :meth:`TrackStore.query` sets
-DuckDB's ``file_search_path`` to the root instead.
+folder (``cd store && duckdb pepperq.duckdb``) can query them. :meth:`TrackStore.query` (and
+``pepperq sql``) runs on an in-memory connection whose views are pinned to the published night
+folders, locked in DuckDB's sandbox, and runs a statement only once DuckDB's parser shows it to be one
+read-only query (:mod:`pepperq.store.sandbox`).
 """
 
 from __future__ import annotations
@@ -59,11 +61,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pepperq.resources import sql_dir
+from pepperq.store.errors import FileAccessError, QueryRefused, QueryTimeout, StoreError
+from pepperq.store.sandbox import lock_down, read_only_statement, run_limited, store_table_macros
 from pepperq.store.schema import PUBLISHED, RUNS, SCHEMA_VERSION, SLICE_TABLES, TABLES
 from pepperq.types import validate_name
 
 __all__ = [
-    "FileAccessError", "StoreError", "TrackStore", "SliceWriter", "SliceKey", "new_run_id", "default_sql_dir",
+    "FileAccessError", "QueryRefused", "QueryResult", "QueryTimeout", "StoreError", "TrackStore", "SliceWriter",
+    "SliceKey", "new_run_id", "default_sql_dir",
 ]
 
 log = logging.getLogger(__name__)
@@ -79,15 +84,14 @@ SEED_DATE = "1970-01-01"
 SOURCES_NAME = "sources.json"
 #: Hidden directories of crashed writers older than this are removed at the next commit of their slice.
 STALE_TMP_AGE_S = 3600.0
-_READ_STATEMENTS = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN}
 
 
-class StoreError(RuntimeError):
-    """The store is unusable (wrong schema version, locked, a bad query); the message names the path."""
+@dataclass(frozen=True)
+class QueryResult:
+    """A query's result as fetched: at most ``max_rows`` rows, and whether the result had more."""
 
-
-class FileAccessError(StoreError):
-    """A query tried to read a file outside the store while file access was limited to the store."""
+    table: pa.Table
+    truncated: bool
 
 
 def new_run_id(now: dt.datetime | None = None) -> str:
@@ -706,9 +710,8 @@ class TrackStore:
     ) -> duckdb.DuckDBPyConnection:
         """A read-only DuckDB connection with the views, paths resolved against the store root.
 
-        Uses ``pepperq.duckdb`` when it exists, else (and always when pinned: ``snapshot`` or not
-        ``allow_files``) an in-memory database with the views of ``sql/`` (the store is never written
-        by a reader).
+        Uses ``pepperq.duckdb`` (opened read-only) when it exists, else (and always when ``snapshot``)
+        an in-memory database with the views of ``sql/`` (the store is never written by a reader).
 
         Args:
             retries, delay_s: how long to wait while a writer holds the database file.
@@ -717,86 +720,117 @@ class TrackStore:
                 so feed the summary views), so a night re-published meanwhile does not mix into later
                 queries. A pinned night stays readable through one more re-publish (the previous
                 generation is kept until the next).
-            allow_files: ``False`` limits the connection to the store's own folder: DuckDB's
-                ``enable_external_access`` is switched off with ``allowed_directories`` = the store root,
-                so ``read_csv('/etc/passwd')``, ``glob``, ``ATTACH`` of other files and extensions are
-                refused. The views read the published nights through absolute paths pinned as in
-                ``snapshot`` (DuckDB checks a relative path before ``file_search_path`` resolves it).
-                The configuration is then locked, so a query cannot switch access back on.
+            allow_files: ``False`` returns :meth:`sandboxed`: pinned views, and DuckDB's sandbox limits
+                the connection to the store's published files (see :mod:`pepperq.store.sandbox`).
         """
-        pinned = snapshot or not allow_files
-        if self.db_path.is_file() and not pinned:
+        if not allow_files:
+            return self.sandboxed(allow_files=False)
+        if self.db_path.is_file() and not snapshot:
             con = _connect_with_retry(self.db_path, read_only=True, retries=retries, delay_s=delay_s)
             con.execute("SET file_search_path = ?", [str(self.root)])
         else:
-            # A pinned reader builds its own in-memory views, so the pinned table views replace the
-            # plain ones (a TEMP view over the read-only file would list every table twice in SHOW TABLES).
-            if not (self.root / PUBLISHED_DIR).is_dir():
-                raise StoreError(f"{self.root}: not a pepperq store (no {PUBLISHED_DIR}/ folder); run a night first")
-            con = duckdb.connect(":memory:")
-            con.execute("SET file_search_path = ?", [str(self.root)])
-            for f in self.sql_files():
-                con.execute(f.read_text(encoding="utf-8"))
-        if pinned:
+            con = self._memory_views()
             self._pin_published(con)
-        if not allow_files:
-            # Order matters: the allowed folder must be set while access is still on.
-            con.execute("SET allowed_directories = ?", [[os.path.abspath(self.root)]])
-            con.execute("SET enable_external_access = false")
         con.execute("SET lock_configuration = true")
         return con
 
-    def _pin_published(self, con: duckdb.DuckDBPyConnection) -> None:
-        """Replace the table views of an in-memory connection with views over the night generations published now."""
-        pub = Path(os.path.abspath(self.root)) / PUBLISHED_DIR  # absolute, no "..": see connect(allow_files)
-        folders = [pub / os.readlink(p) if p.is_symlink() else p for p in sorted(pub.glob("date=*"))]
+    def sandboxed(self, allow_files: bool = False) -> duckdb.DuckDBPyConnection:
+        """An in-memory connection for SQL typed by a user, locked in DuckDB's sandbox.
+
+        The views are pinned to the nights published now (as ``connect(snapshot=True)``), then
+        :func:`pepperq.store.sandbox.lock_down` switches extension autoload/autoinstall, Python
+        replacement scans and spilling off and locks the configuration; without ``allow_files`` the
+        only files it may open are the published ones (``read_csv('/etc/passwd')``, ``glob``, the
+        database file, ``data/`` and any write elsewhere are refused). The views read them through
+        absolute paths, since DuckDB checks a relative path before ``file_search_path`` resolves it.
+
+        Args:
+            allow_files: let the connection read any local file (it still writes none only because
+                :meth:`query` runs read-only statements alone).
+        """
+        con = self._memory_views()
+        try:
+            readable = self._pin_published(con)
+            lock_down(con, None if allow_files else readable)
+        except BaseException:
+            con.close()
+            raise
+        return con
+
+    def _memory_views(self) -> duckdb.DuckDBPyConnection:
+        # A pinned reader builds its own in-memory views, so the pinned table views replace the
+        # plain ones (a TEMP view over the read-only file would list every table twice in SHOW TABLES).
+        if not (self.root / PUBLISHED_DIR).is_dir():
+            raise StoreError(f"{self.root}: not a pepperq store (no {PUBLISHED_DIR}/ folder); run a night first")
+        con = duckdb.connect(":memory:")
+        con.execute("SET file_search_path = ?", [str(self.root)])
+        for f in self.sql_files():
+            con.execute(f.read_text(encoding="utf-8"))
+        return con
+
+    def _pin_published(self, con: duckdb.DuckDBPyConnection) -> list[str]:
+        """Replace the table views of an in-memory connection with views over the night generations published now.
+
+        Returns:
+            The absolute paths of the files the views read, and of their ``published/date=<date>/`` names.
+        """
+        pub = Path(os.path.abspath(self.root)) / PUBLISHED_DIR  # absolute, no "..": see sandboxed()
+        links = sorted(pub.glob("date=*"))
+        folders = [pub / os.readlink(p) if p.is_symlink() else p for p in links]
         if not folders:
-            return  # nothing published (the plain views then fail as they would anyway)
+            return []  # nothing published (the plain views then fail as they would anyway)
         # The night is the date in the file's folder name (.night~<date>~<id> or the seed's date=<date>).
         date = r"regexp_extract(filename, '(\d{4}-\d{2}-\d{2})[^/]*/[^/]+$', 1)::DATE"
         for name in PUBLISHED:
             files = ", ".join("'" + str(f / f"{name}.parquet").replace("'", "''") + "'" for f in folders)
             con.execute(f"CREATE OR REPLACE VIEW {name} AS SELECT {date} AS date, * EXCLUDE (filename) "
                         f"FROM read_parquet([{files}], filename = true)")
+        return sorted({str(d / f"{name}.parquet") for d in links + folders for name in PUBLISHED})
 
-    def query(self, sql: str, params: Sequence[Any] | dict | None = None, allow_files: bool = True) -> pa.Table:
+    def query(self, sql: str, params: Sequence[Any] | dict | None = None, allow_files: bool = True,
+              timeout_s: float | None = None) -> pa.Table:
         """Run one read-only query (SELECT / WITH / DESCRIBE / SHOW / EXPLAIN); returns a pyarrow Table.
+
+        See :meth:`run_query` (this is it without a row cap).
+        """
+        return self.run_query(sql, params, allow_files=allow_files, timeout_s=timeout_s).table
+
+    def run_query(self, sql: str, params: Sequence[Any] | dict | None = None, *, allow_files: bool = True,
+                  timeout_s: float | None = None, max_rows: int | None = None) -> QueryResult:
+        """Run one read-only query on a :meth:`sandboxed` connection, under a time limit and a row cap.
+
+        DuckDB's parser must show the SQL to be one read-only query, else it does not run (see
+        :func:`pepperq.store.sandbox.read_only_statement`); the sandbox is the second layer.
 
         Args:
             sql: one SQL statement; values should be bound with ``?`` or ``$name`` parameters.
             params: the bound values.
-            allow_files: ``False`` lets the query read only the store's own folder (see :meth:`connect`);
-                use it for SQL typed by a user (``pepperq sql``).
+            allow_files: ``False`` lets the query read only the store's published files; use it for
+                SQL typed by a user (``pepperq sql``). ``True`` lets it read any local file, never write.
+            timeout_s: interrupt the query after this many seconds (``None``: no limit).
+            max_rows: fetch at most this many rows (``None``: all); the result says whether it was cut.
 
         Raises:
-            FileAccessError: with ``allow_files=False``, the query reads a file outside the store.
-            StoreError: the SQL is not a single read-only statement, or it fails.
+            QueryRefused: the SQL is not a single read-only query.
+            QueryTimeout: it ran longer than ``timeout_s``.
+            FileAccessError: with ``allow_files=False``, the query reads a file outside the published files.
+            StoreError: the query fails.
         """
-        con = self.connect(allow_files=allow_files)
+        con = self.sandboxed(allow_files=allow_files)
         try:
+            text = read_only_statement(con, sql, store_table_macros(con))
             try:
-                statements = con.extract_statements(sql)
-            except duckdb.Error as exc:
-                raise StoreError(f"SQL does not parse: {exc}") from None
-            if len(statements) != 1:
-                raise StoreError(f"expected exactly one SQL statement, got {len(statements)}")
-            if statements[0].type not in _READ_STATEMENTS:
-                raise StoreError(
-                    f"only read-only queries are allowed (SELECT, WITH, DESCRIBE, SHOW, EXPLAIN); "
-                    f"got a {statements[0].type.name} statement"
-                )
-            try:
-                return con.execute(sql, params).to_arrow_table() if params is not None else \
-                    con.execute(sql).to_arrow_table()
+                table, truncated = run_limited(con, text, params, timeout_s, max_rows)
             except duckdb.PermissionException as exc:
                 if allow_files:
                     raise StoreError(f"query failed: {exc}") from None
                 raise FileAccessError(
-                    f"query refused: it reads a file outside the store {os.path.abspath(self.root)}, and file access "
-                    f"is limited to the store: {exc}"
+                    f"query refused: it opens a file other than the store's published files under "
+                    f"{os.path.abspath(self.root / PUBLISHED_DIR)}, and file access is limited to them: {exc}"
                 ) from None
             except duckdb.Error as exc:
                 raise StoreError(f"query failed: {exc}") from None
+            return QueryResult(table, truncated)
         finally:
             con.close()
 

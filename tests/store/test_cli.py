@@ -65,7 +65,7 @@ def test_reading_local_files_is_refused_by_default(store: Path, outside_file: Pa
         assert main(["sql", sql, "--store", str(store)]) == 2, sql
         captured = capsys.readouterr()
         assert "secret" not in captured.out
-        assert "reads a file outside the store" in captured.err and "--allow-files" in captured.err
+        assert "other than the store's published files" in captured.err and "--allow-files" in captured.err
         assert str(outside_file.parent) in captured.err or "outside/secret.csv" in captured.err
 
 
