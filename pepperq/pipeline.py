@@ -785,10 +785,7 @@ def summarise_night(
             qualities.append(r["quality_name"])
         per_row.setdefault(r["row"], {})[r["quality_name"]] = int(r["n"])
     rows = [{"row": row, **c, "total": sum(c.values())} for row, c in per_row.items()]
-    refused = store.query("SELECT folder, reason FROM refused_folders WHERE date = ?::DATE ORDER BY folder",
-                          [day]).to_pylist()
-    settings = store.query("SELECT source, tracker_params, sub_regions FROM tracker_settings WHERE date = ?::DATE "
-                           "ORDER BY sub_regions DESC, source", [day]).to_pylist()
+    refused, settings = _night_notes(store, day)
     n_ok, n_failed = len(results), len(failures)
     summary: dict[str, Any] = {
         "date": day, "night_run_id": night_run_id, "status": _night_status(n_ok, n_failed, len(refused)),
@@ -823,6 +820,31 @@ def summarise_night(
     record_dir.mkdir(parents=True, exist_ok=True)
     (record_dir / f"{night_run_id}.json").write_text(json.dumps(summary, indent=2, default=str), encoding="utf-8")
     return summary
+
+
+def _night_notes(store: TrackStore, day: str) -> tuple[list[dict], list[dict]]:
+    """The night's refused folders and tracker-settings sources, from the store's views.
+
+    Read from the published attempts themselves when the views are older than this pepperq (a reader
+    held the database when they were to be refreshed), so a refused folder is never left out.
+    """
+    refused_sql = "SELECT folder, reason FROM refused_folders WHERE date = ?::DATE ORDER BY folder"
+    settings_sql = ("SELECT source, tracker_params, sub_regions FROM tracker_settings WHERE date = ?::DATE "
+                    "ORDER BY sub_regions DESC, source")
+    try:
+        return store.query(refused_sql, [day]).to_pylist(), store.query(settings_sql, [day]).to_pylist()
+    except StoreError as exc:
+        log.warning("%s: the store's views are out of date (%s); reading a snapshot", day, exc)
+    con = store.connect(snapshot=True)
+    try:
+        return _rows(con.execute(refused_sql, [day])), _rows(con.execute(settings_sql, [day]))
+    finally:
+        con.close()
+
+
+def _rows(cur) -> list[dict]:
+    names = [d[0] for d in cur.description]
+    return [dict(zip(names, r)) for r in cur.fetchall()]
 
 
 def _night_status(n_ok: int, n_failed: int, n_refused: int) -> str:
