@@ -5,7 +5,7 @@ Layout::
     <captures>/<YYYY-MM-DD>/<row>/<sub_region>/
         manifest.json
         frames/000000.jpg, 000001.jpg, ...      (source.kind == "frames"), or
-        video.mp4                                (source.kind == "video")
+        video.mkv                                (source.kind == "video"; MKV survives a cut, an MP4 does not)
         depth/000000.png ...                     (optional, 16-bit depth in mm)
         ground_truth/boxes.parquet               (optional, simulator or annotated)
         ground_truth/counts.json                 (optional)
@@ -20,7 +20,7 @@ Layout::
       "direction": "right_to_left",        # how the scene moves across the image
       "start_time": "2026-12-12T22:00:00+10:00",
       "source": {"kind": "frames", "pattern": "frames/{index:06d}.jpg"}
-             or {"kind": "video", "path": "video.mp4"},
+             or {"kind": "video", "path": "video.mkv"},
       "num_frames": 300,                   # optional: expected frame count
       "depth": {"pattern": "depth/{index:06d}.png"},          # optional
       "ground_truth": {"boxes": "ground_truth/boxes.parquet",
