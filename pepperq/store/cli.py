@@ -1,10 +1,12 @@
-"""``pepperq sql``: read-only SQL over the track store, printed as a table, CSV or JSON.
+"""``pepperq sql``: read-only SQL over the track store, printed as a table, CSV or JSON; ``pepperq store verify``.
 
 The query runs only if DuckDB's parser shows it to be one read-only query, on an in-memory
 connection locked in DuckDB's sandbox (:mod:`pepperq.store.sandbox`). It may read only the store's
 published files unless ``--allow-files`` is given: DuckDB's table functions (``read_csv('/etc/passwd')``,
 ``glob``, ...) would otherwise read any local file the user running it can read. It never writes.
 It is interrupted after ``--timeout`` seconds, and at most ``--max-rows`` rows are fetched and printed.
+
+``pepperq store verify`` checks every published night against its manifest (:meth:`TrackStore.verify`).
 """
 
 from __future__ import annotations
@@ -33,6 +35,49 @@ DEFAULT_TIMEOUT_S = 60.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    _register_sql(subparsers)
+    _register_store(subparsers)
+
+
+def _register_store(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("store", help="check the track store", description="Check the track store.")
+    sub = p.add_subparsers(dest="store_command", metavar="COMMAND", required=True)
+    v = sub.add_parser(
+        "verify",
+        help="check every published night against its manifest and its slices; republish the wrong ones",
+        description=(
+            "Hash every published file and compare it with the night's manifest (size, sha256), check each "
+            "night was built from the slices now in data/, and republish every night found wrong from its "
+            "slices (unless --check-only). Exit 0: everything matched; 1: problems found (each listed; "
+            "repaired unless --check-only, so a second run exits 0); 2: not a store, or a repair failed."
+        ),
+    )
+    v.add_argument("--store", default="store", help="track store folder (default: ./store)")
+    v.add_argument("--check-only", action="store_true", help="report problems, change nothing")
+    v.set_defaults(func=_verify)
+
+
+def _verify(args: argparse.Namespace) -> int:
+    try:
+        report = TrackStore(args.store).verify(repair=not args.check_only)
+    except StoreError as exc:
+        print(f"pepperq store verify: error: {exc}", file=sys.stderr)
+        return 2
+    for night, problem in report.problems:
+        print(f"night {night}: {problem}")
+    for night in report.repaired:
+        print(f"night {night}: republished from its slices")
+    nights = f"{report.nights_checked} night{'s' if report.nights_checked != 1 else ''}"
+    if not report.problems:
+        print(f"store {args.store}: {nights} checked, every published file matches its manifest and the slices")
+        return 0
+    wrong = len({n for n, _ in report.problems})
+    action = "nothing changed (--check-only)" if args.check_only else f"{len(report.repaired)} republished"
+    print(f"store {args.store}: {nights} checked, {wrong} wrong; {action}")
+    return 1
+
+
+def _register_sql(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "sql",
         help="run a read-only SQL query on the track store",

@@ -62,13 +62,14 @@ import pyarrow.parquet as pq
 
 from pepperq.resources import sql_dir
 from pepperq.store.errors import FileAccessError, QueryRefused, QueryTimeout, StoreError
+from pepperq.store.manifest import MANIFEST_NAME, empty_file_problems, manifest_problems, write_manifest
 from pepperq.store.sandbox import lock_down, read_only_statement, run_limited, store_table_macros
 from pepperq.store.schema import PUBLISHED, RUNS, SCHEMA_VERSION, SLICE_TABLES, TABLES
 from pepperq.types import validate_name
 
 __all__ = [
     "FileAccessError", "QueryRefused", "QueryResult", "QueryTimeout", "StoreError", "TrackStore", "SliceWriter",
-    "SliceKey", "new_run_id", "default_sql_dir",
+    "SliceKey", "VerifyReport", "new_run_id", "default_sql_dir",
 ]
 
 log = logging.getLogger(__name__)
@@ -82,6 +83,8 @@ LOCKS_DIR = "locks"
 #: Placeholder night holding zero-row published files so the views bind on an empty store.
 SEED_DATE = "1970-01-01"
 SOURCES_NAME = "sources.json"
+#: The files of a published night folder that its manifest lists (the manifest itself is written last).
+NIGHT_FILES = tuple(f"{name}.parquet" for name in PUBLISHED) + (SOURCES_NAME,)
 #: Hidden directories of crashed writers older than this are removed at the next commit of their slice.
 STALE_TMP_AGE_S = 3600.0
 
@@ -92,6 +95,15 @@ class QueryResult:
 
     table: pa.Table
     truncated: bool
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    """What :meth:`TrackStore.verify` found: ``(night, what is wrong)`` pairs, and the nights it republished."""
+
+    nights_checked: int
+    problems: list[tuple[str, str]]
+    repaired: list[str]
 
 
 def new_run_id(now: dt.datetime | None = None) -> str:
@@ -321,11 +333,15 @@ class TrackStore:
             doc = {"schema_version": SCHEMA_VERSION, "created_at": dt.datetime.now(dt.timezone.utc).isoformat(),
                    "layout": "data/date=*/row=*/sub_region=*/<table>.parquet (see pepperq.store.track_store)"}
             _atomic_write_text(meta, json.dumps(doc, indent=2))
+        self._write_seed(rewrite=False)
+
+    def _write_seed(self, rewrite: bool) -> None:
+        """The zero-row files of the seed night (each replaced atomically when ``rewrite``, else only if missing)."""
         seed = self.root / PUBLISHED_DIR / f"date={SEED_DATE}"
         seed.mkdir(parents=True, exist_ok=True)
         for name, schema in PUBLISHED.items():
             path = seed / f"{name}.parquet"
-            if not path.is_file():
+            if rewrite or not path.is_file():
                 tmp = path.with_name(path.name + f".{uuid.uuid4().hex[:8]}.tmp")
                 pq.write_table(schema.empty_table().replace_schema_metadata(_file_metadata()), tmp)
                 os.replace(tmp, path)
@@ -521,15 +537,22 @@ class TrackStore:
         """The ``published/date=<date>`` link of a night (may not exist)."""
         return self.root / PUBLISHED_DIR / f"date={_date_text(date)}"
 
-    def publish_night(self, date: dt.date | str, force: bool = False, retries: int = 3) -> bool:
-        """Rebuild a night's published files (what the views read) if its slices or attempts changed.
+    def publish_night(self, date: dt.date | str, force: bool = False, retries: int = 3, deep: bool = False) -> bool:
+        """Rebuild a night's published files (what the views read) if its slices or attempts changed,
+        or if they were changed behind the store's back.
 
         Concatenates every published slice's tables (with ``row`` and ``sub_region`` columns) and
-        every attempt record into ``published/.night~<date>~<id>/``, then swaps the
-        ``published/date=<date>`` symlink: readers see the night before or after, never a mix.
-        Views then read one file per table per night instead of one per sub-region, which keeps a
-        season's queries fast. Concurrent publishers are safe (the last swap wins, and a stale one
-        is rebuilt by the next call, since the night's sources differ).
+        every attempt record into ``published/.night~<date>~<id>/``, writes its manifest (size, mtime,
+        sha256 of each file: :mod:`pepperq.store.manifest`), then swaps the ``published/date=<date>``
+        symlink: readers see the night before or after, never a mix. Views then read one file per
+        table per night instead of one per sub-region, which keeps a season's queries fast.
+        Concurrent publishers are safe (the last swap wins, and a stale one is rebuilt by the next
+        call, since the night's sources differ).
+
+        A night whose sources did not change is checked against its manifest (size and mtime, hashing
+        a file whose mtime moved; every file's hash with ``deep``); a mismatch is logged as a warning
+        naming the files, and the night is rebuilt from its slices. A ``published/date=<date>`` that is
+        a real folder or a link elsewhere is not the store's: it is logged and removed.
 
         Returns:
             Whether the night was (re)built.
@@ -537,15 +560,15 @@ class TrackStore:
         day = _date_text(date)
         self.init()
         link = self.published_dir(day)
+        self._remove_foreign(link)
         for attempt in range(retries):
             sources = self._night_sources(day)
-            current = link / SOURCES_NAME
-            if not force and current.is_file():
-                try:
-                    if json.loads(current.read_text(encoding="utf-8")) == sources:
-                        return False
-                except ValueError:
-                    pass
+            if not force and _read_json(link / SOURCES_NAME) == sources:
+                problems = self._manifest_problems(day, deep)
+                if not problems:
+                    return False
+                log.warning("night %s: published files changed behind the store's back (%s); republishing the "
+                            "night from its slices", day, "; ".join(problems))
             if not sources["slices"] and not sources["attempts"]:
                 existed = link.is_symlink()
                 if existed:
@@ -586,6 +609,7 @@ class TrackStore:
                                tmp / f"{name}.parquet", compression="zstd")
                 _fsync_path(tmp / f"{name}.parquet")
             (tmp / SOURCES_NAME).write_text(json.dumps(sources, indent=1, sort_keys=True), encoding="utf-8")
+            write_manifest(tmp, NIGHT_FILES)
             os.replace(tmp, pub_root / gen_name)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -612,15 +636,123 @@ class TrackStore:
             except FileNotFoundError:
                 continue
 
-    def publish_all(self, force: bool = False) -> list[str]:
-        """:meth:`publish_night` for every night with slices, attempts or published files; returns those rebuilt."""
+    def publish_all(self, force: bool = False, deep: bool = False) -> list[str]:
+        """:meth:`publish_night` for every night with slices, attempts or published files; returns those rebuilt.
+
+        Also rewrites the seed night's files if they are not empty, and removes ``published/date=<x>``
+        entries whose ``<x>`` is not a date (both logged as warnings: the views would read them).
+        """
+        for name in self._undated_published():
+            log.warning("published/%s: not a night (not a date), removed: the views would read it", name)
+            _remove_entry(self.root / PUBLISHED_DIR / name)
+        seed = self._seed_problems()
+        if seed:
+            log.warning("seed night changed behind the store's back (%s); rewritten", "; ".join(seed))
+            self._write_seed(rewrite=True)
+        return [d for d in self._days() if self.publish_night(d, force=force, deep=deep)]
+
+    def _days(self) -> list[str]:
+        """Every night (YYYY-MM-DD) with slices, attempts or a published entry, sorted; the seed excluded."""
         days: set[str] = set()
         for sub in (DATA_DIR, ATTEMPTS_DIR, PUBLISHED_DIR):
             base = self.root / sub
             if base.is_dir():
-                days |= {p.name[5:] for p in base.glob("date=*")}
+                days |= {p.name[5:] for p in base.glob("date=*") if _is_date(p.name[5:])}
         days.discard(SEED_DATE)
-        return [d for d in sorted(days) if self.publish_night(d, force=force)]
+        return sorted(days)
+
+    def _undated_published(self) -> list[str]:
+        base = self.root / PUBLISHED_DIR
+        return sorted(p.name for p in base.glob("date=*") if not _is_date(p.name[5:])) if base.is_dir() else []
+
+    def _seed_problems(self) -> list[str]:
+        shown = f"{PUBLISHED_DIR}/date={SEED_DATE}"
+        return empty_file_problems(self.root / shown, shown, PUBLISHED)
+
+    def _remove_foreign(self, link: Path) -> None:
+        """Remove ``published/date=<date>`` if the store did not make it (a real folder, a link elsewhere)."""
+        problem = self._foreign_problem(link)
+        if problem:
+            log.warning("%s; removed (the night is republished from its slices)", problem)
+            _remove_entry(link)
+
+    def _foreign_problem(self, link: Path) -> str | None:
+        day = link.name[5:]
+        if day == SEED_DATE:
+            return None
+        shown = f"{PUBLISHED_DIR}/{link.name}"
+        if link.is_symlink():
+            target = os.readlink(link)
+            if "/" in target or not target.startswith(f".night~{day}~") or target.endswith(".tmp"):
+                return f"{shown}: links to {target!r}, not to a night folder of the store"
+            return None
+        if link.exists():
+            return f"{shown}: a real folder, not a night published by the store (a link to .night~{day}~<id>)"
+        return None
+
+    def _manifest_problems(self, day: str, deep: bool) -> list[str]:
+        link = self.published_dir(day)
+        if not link.is_symlink():
+            return []
+        folder = link.parent / os.readlink(link)  # resolved once: every file from the same generation
+        return manifest_problems(folder, f"{PUBLISHED_DIR}/{link.name}", NIGHT_FILES, deep)
+
+    def night_problems(self, date: dt.date | str, deep: bool = True) -> list[str]:
+        """Everything wrong with one night's published copy; ``[]`` when it is what the slices give.
+
+        Checked: ``published/date=<date>`` is the store's link; it exists exactly when the night has
+        slices or attempts; its files match its manifest (every file's sha256, or size and mtime
+        first unless ``deep``); it was built from the slices and attempts now in ``data/``.
+        """
+        day = _date_text(date)
+        link = self.published_dir(day)
+        shown = f"{PUBLISHED_DIR}/{link.name}"
+        foreign = self._foreign_problem(link)
+        if foreign:
+            return [foreign]
+        sources = self._night_sources(day)
+        has_data = bool(sources["slices"] or sources["attempts"])
+        if not link.is_symlink():
+            return [f"{shown}: not published, though the night has slices or attempts"] if has_data else []
+        if not has_data:
+            return [f"{shown}: published, but the night has no slices or attempts any more"]
+        problems = self._manifest_problems(day, deep)
+        if not problems and _read_json(link / SOURCES_NAME) != sources:
+            problems.append(f"{shown}: stale (built from other slices or attempts than data/ and attempts/ hold)")
+        return problems
+
+    def verify(self, repair: bool = True) -> VerifyReport:
+        """Check every published night (every file's sha256 against its manifest, and against ``data/``);
+        republish each night found wrong from its slices unless ``repair`` is false.
+
+        Raises:
+            StoreError: not a store, or a night is still wrong after it was republished.
+        """
+        if not (self.root / STORE_META).is_file():
+            raise StoreError(f"{self.root}: not a pepperq store (no {STORE_META})")
+        problems: list[tuple[str, str]] = []
+        repaired: list[str] = []
+        undated = self._undated_published()
+        problems += [(n, f"{PUBLISHED_DIR}/{n}: not a night (the name is not a date)") for n in undated]
+        seed = self._seed_problems()
+        problems += [(SEED_DATE, p) for p in seed]
+        days = self._days()
+        found = {d: self.night_problems(d, deep=True) for d in days}
+        problems += [(d, p) for d in days for p in found[d]]
+        if repair:
+            for name in undated:
+                _remove_entry(self.root / PUBLISHED_DIR / name)
+            if seed:
+                self._write_seed(rewrite=True)
+                repaired.append(SEED_DATE)
+            for day in [d for d in days if found[d]]:
+                self.publish_night(day, force=True)
+                left = self.night_problems(day, deep=True)
+                if left:
+                    raise StoreError(f"night {day}: still wrong after republishing it: {'; '.join(left)}")
+                repaired.append(day)
+            repaired += undated
+        return VerifyReport(nights_checked=len(days), problems=problems, repaired=repaired)
 
     # ------------------------------------------------------------------ reads
     def slices(self, date: dt.date | str | None = None, row: str | None = None) -> list[SliceKey]:
@@ -850,6 +982,29 @@ def _connect_with_retry(path: Path, read_only: bool, retries: int, delay_s: floa
             last = exc
             time.sleep(delay_s)
     raise StoreError(f"{path}: the store database stays locked by another process: {last}")
+
+
+def _is_date(text: str) -> bool:
+    try:
+        dt.date.fromisoformat(text)
+        return len(text) == 10
+    except ValueError:
+        return False
+
+
+def _read_json(path: Path) -> Any:
+    """The JSON in ``path``, or ``None`` when it is missing or not JSON."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def _remove_entry(path: Path) -> None:
+    if path.is_symlink() or path.is_file():
+        path.unlink(missing_ok=True)
+    elif path.is_dir():
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
