@@ -62,13 +62,13 @@ _ALLOWED = ("only read-only queries are allowed (one SELECT / WITH / FROM / VALU
             "or EXPLAIN of one; not EXPLAIN ANALYZE, which runs the statement)")
 
 
-def read_only_statement(con: duckdb.DuckDBPyConnection, sql: str, table_macros: frozenset[str]) -> str:
+def read_only_statement(con: duckdb.DuckDBPyConnection, sql: str) -> str:
     """The statement to run for ``sql``, if DuckDB's parser shows it to be one read-only query.
 
     Args:
-        con: a connection (used only to parse).
+        con: the connection the query will run on (used here only to parse, and to list the table
+            macros the store's SQL defined on it, which the query may call besides :data:`READ_TABLE_FUNCTIONS`).
         sql: the user's SQL.
-        table_macros: table macros the query may call besides :data:`READ_TABLE_FUNCTIONS`.
 
     Returns:
         The parser's text of the one statement (``EXPLAIN`` + the checked query for an EXPLAIN).
@@ -85,10 +85,14 @@ def read_only_statement(con: duckdb.DuckDBPyConnection, sql: str, table_macros: 
         text = "EXPLAIN " + query.query
     else:
         raise QueryRefused(f"{_ALLOWED}; got a {statement.type.name} statement")
-    refused = sorted(set(_table_functions(_syntax_tree(con, query.query))) - READ_TABLE_FUNCTIONS - table_macros)
+    refused = set(_table_functions(_syntax_tree(con, query.query))) - READ_TABLE_FUNCTIONS
     if refused:
-        raise QueryRefused(f"table function(s) {refused} are not allowed in a read-only query (they may act, not "
-                           f"only read); allowed: the store's views and macros, and {sorted(READ_TABLE_FUNCTIONS)}")
+        refused -= store_table_macros(con)  # listing functions costs ~40 ms: only when needed
+    if refused:
+        raise QueryRefused(f"table function(s) {sorted(refused)} are not allowed in a read-only query (they may act, "
+                           "not only read); allowed: the store's views and macros, read_parquet, read_csv, read_json, "
+                           "glob, range, unnest, the duckdb_* and pragma_* catalog functions and a few more "
+                           "(pepperq.store.sandbox.READ_TABLE_FUNCTIONS)")
     return text
 
 

@@ -63,7 +63,7 @@ import pyarrow.parquet as pq
 from pepperq.resources import sql_dir
 from pepperq.store.errors import FileAccessError, QueryRefused, QueryTimeout, StoreError
 from pepperq.store.manifest import MANIFEST_NAME, empty_file_problems, manifest_problems, write_manifest
-from pepperq.store.sandbox import lock_down, read_only_statement, run_limited, store_table_macros
+from pepperq.store.sandbox import lock_down, read_only_statement, run_limited
 from pepperq.store.schema import PUBLISHED, RUNS, SCHEMA_VERSION, SLICE_TABLES, TABLES
 from pepperq.types import validate_name
 
@@ -950,7 +950,7 @@ class TrackStore:
         """
         con = self.sandboxed(allow_files=allow_files)
         try:
-            text = read_only_statement(con, sql, store_table_macros(con))
+            text = read_only_statement(con, sql)
             try:
                 table, truncated = run_limited(con, text, params, timeout_s, max_rows)
             except duckdb.PermissionException as exc:
