@@ -63,16 +63,16 @@ def _verify(args: argparse.Namespace) -> int:
     except StoreError as exc:
         print(f"pepperq store verify: error: {exc}", file=sys.stderr)
         return 2
-    for night, problem in report.problems:
-        print(f"night {night}: {problem}")
-    for night in report.repaired:
-        print(f"night {night}: republished from its slices")
+    for where, problem in report.problems:
+        print(f"{where}: {problem}")
+    for line in report.repaired:
+        print(line)
     nights = f"{report.nights_checked} night{'s' if report.nights_checked != 1 else ''}"
     if not report.problems:
         print(f"store {args.store}: {nights} checked, every published file matches its manifest and the slices")
         return 0
     wrong = len({n for n, _ in report.problems})
-    action = "nothing changed (--check-only)" if args.check_only else f"{len(report.repaired)} republished"
+    action = "nothing changed (--check-only)" if args.check_only else f"{len(report.repaired)} repaired"
     print(f"store {args.store}: {nights} checked, {wrong} wrong; {action}")
     return 1
 

@@ -99,7 +99,7 @@ class QueryResult:
 
 @dataclass(frozen=True)
 class VerifyReport:
-    """What :meth:`TrackStore.verify` found: ``(night, what is wrong)`` pairs, and the nights it republished."""
+    """What :meth:`TrackStore.verify` found: ``(where, what is wrong)`` pairs, and what it repaired (one line each)."""
 
     nights_checked: int
     problems: list[tuple[str, str]]
@@ -722,36 +722,43 @@ class TrackStore:
         return problems
 
     def verify(self, repair: bool = True) -> VerifyReport:
-        """Check every published night (every file's sha256 against its manifest, and against ``data/``);
-        republish each night found wrong from its slices unless ``repair`` is false.
+        """Check every published night (every file's sha256 against its manifest, and against ``data/``),
+        the empty seed night and the views' database; repair what is wrong unless ``repair`` is false.
+
+        Repairs: a wrong night is republished from its slices, a ``published/date=<x>`` that is not a
+        date is removed, the seed night's files are rewritten empty, a ``pepperq.duckdb`` that is not a
+        DuckDB file is made again (:meth:`refresh_views`).
 
         Raises:
             StoreError: not a store, or a night is still wrong after it was republished.
         """
         if not (self.root / STORE_META).is_file():
             raise StoreError(f"{self.root}: not a pepperq store (no {STORE_META})")
-        problems: list[tuple[str, str]] = []
-        repaired: list[str] = []
-        undated = self._undated_published()
-        problems += [(n, f"{PUBLISHED_DIR}/{n}: not a night (the name is not a date)") for n in undated]
-        seed = self._seed_problems()
-        problems += [(SEED_DATE, p) for p in seed]
-        days = self._days()
+        undated, seed, days = self._undated_published(), self._seed_problems(), self._days()
         found = {d: self.night_problems(d, deep=True) for d in days}
-        problems += [(d, p) for d in days for p in found[d]]
-        if repair:
-            for name in undated:
-                _remove_entry(self.root / PUBLISHED_DIR / name)
-            if seed:
-                self._write_seed(rewrite=True)
-                repaired.append(SEED_DATE)
-            for day in [d for d in days if found[d]]:
-                self.publish_night(day, force=True)
-                left = self.night_problems(day, deep=True)
-                if left:
-                    raise StoreError(f"night {day}: still wrong after republishing it: {'; '.join(left)}")
-                repaired.append(day)
-            repaired += undated
+        database = self._database_problem()
+        problems = [(f"{PUBLISHED_DIR}/{n}", "not a night (the name is not a date)") for n in undated]
+        problems += [(f"seed night {SEED_DATE}", p) for p in seed]
+        problems += [(f"night {d}", p) for d in days for p in found[d]]
+        problems += [("database", f"{DB_NAME}: {database}")] if database else []
+        repaired: list[str] = []
+        if not repair:
+            return VerifyReport(nights_checked=len(days), problems=problems, repaired=repaired)
+        for name in undated:
+            _remove_entry(self.root / PUBLISHED_DIR / name)
+            repaired.append(f"{PUBLISHED_DIR}/{name}: removed")
+        if seed:
+            self._write_seed(rewrite=True)
+            repaired.append(f"seed night {SEED_DATE}: rewritten empty")
+        for day in [d for d in days if found[d]]:
+            self.publish_night(day, force=True)
+            left = self.night_problems(day, deep=True)
+            if left:
+                raise StoreError(f"night {day}: still wrong after republishing it: {'; '.join(left)}")
+            repaired.append(f"night {day}: republished from its slices")
+        if database:
+            self.refresh_views()
+            repaired.append(f"database: {DB_NAME} moved aside and made again")
         return VerifyReport(nights_checked=len(days), problems=problems, repaired=repaired)
 
     # ------------------------------------------------------------------ reads
@@ -809,7 +816,9 @@ class TrackStore:
     def refresh_views(self, retries: int = 20, delay_s: float = 0.25) -> list[str]:
         """Publish changed nights, then (re)create the SQL views from ``sql/*.sql``; returns the view names.
 
-        Also copies the SQL applied into ``<root>/sql/`` so the store is self-describing.
+        Also copies the SQL applied into ``<root>/sql/`` so the store is self-describing. A
+        ``pepperq.duckdb`` that is not a DuckDB database any more (overwritten) holds nothing but
+        views: it is moved aside to ``pepperq.duckdb.broken-<id>`` (logged) and made again.
 
         Raises:
             StoreError: the database stays locked by another process, or a view fails to bind.
@@ -817,6 +826,11 @@ class TrackStore:
         self.init()
         self.publish_all()
         files = self.sql_files()
+        problem = self._database_problem()
+        if problem:
+            broken = self.db_path.with_name(f"{DB_NAME}.broken-{new_run_id()}")
+            os.replace(self.db_path, broken)
+            log.warning("%s: %s; moved to %s and made again from sql/", self.db_path, problem, broken.name)
         con = _connect_with_retry(self.db_path, read_only=False, retries=retries, delay_s=delay_s)
         try:
             con.execute("SET file_search_path = ?", [str(self.root)])
@@ -836,6 +850,18 @@ class TrackStore:
             _atomic_write_text(sql_copy / f.name, f.read_text(encoding="utf-8"))
         log.info("store %s: %d views refreshed", self.root, len(views))
         return views
+
+    def _database_problem(self) -> str | None:
+        """Why ``pepperq.duckdb`` cannot be the views' database (it exists but is not a DuckDB file), or ``None``."""
+        try:
+            with open(self.db_path, "rb") as f:
+                header = f.read(16)
+        except FileNotFoundError:
+            return None
+        # A DuckDB file starts with an 8-byte checksum and the magic "DUCK" (duckdb/storage/storage_info.hpp).
+        if header[8:12] != b"DUCK":
+            return f"not a valid DuckDB database file (header {header[:12]!r})"
+        return None
 
     def connect(
         self, retries: int = 20, delay_s: float = 0.25, snapshot: bool = False, allow_files: bool = True

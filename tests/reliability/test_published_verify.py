@@ -135,3 +135,28 @@ def test_a_removed_manifest_gets_the_night_republished(store: Path) -> None:
     assert TrackStore(store).publish_all() == [DATE]
     assert per_slice(store) == TRUTH
     assert (store / f"published/date={DATE}/manifest.json").is_file()
+
+
+def test_a_database_file_overwritten_with_text_is_made_again(store: Path, caplog, capsys) -> None:
+    """What ``EXPLAIN ANALYZE COPY ... TO 'pepperq.duckdb'`` did before pepperq sql was sandboxed: every later
+    nightly run failed at refresh-views. The file holds only views, so refresh and verify make it again."""
+    import duckdb
+
+    db = store / "pepperq.duckdb"
+    db.write_text("x\nx\n")
+    with caplog.at_level(logging.WARNING, logger="pepperq.store.track_store"):
+        TrackStore(store).refresh_views()
+    assert any("pepperq.duckdb" in r.getMessage() and "not a valid DuckDB database file" in r.getMessage()
+               for r in caplog.records)
+    assert len(list(store.glob("pepperq.duckdb.broken-*"))) == 1  # kept for a look, never read
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        assert "counts" in {r[0] for r in con.execute("SELECT view_name FROM duckdb_views()").fetchall()}
+    finally:
+        con.close()
+    db.write_text("x\nx\n")
+    assert main(["store", "verify", "--store", str(store)]) == 1
+    out = capsys.readouterr().out
+    assert "database: pepperq.duckdb: not a valid DuckDB database file" in out and "made again" in out
+    assert main(["store", "verify", "--store", str(store)]) == 0
+    assert per_slice(store) == TRUTH
