@@ -122,3 +122,13 @@ def test_limited_connection_cannot_switch_file_access_back_on(store: Path, outsi
         assert con.execute("SELECT sum(count)::INT FROM counts").fetchone() == (5,)
     finally:
         con.close()
+
+
+def test_store_verify_of_a_missing_store_is_a_clear_error(tmp_path: Path, capsys) -> None:
+    assert main(["store", "verify", "--store", str(tmp_path / "nope")]) == 2
+    assert "not a pepperq store" in capsys.readouterr().err
+
+
+def test_store_verify_of_a_clean_store_exits_0(store: Path, capsys) -> None:
+    assert main(["store", "verify", "--store", str(store), "--check-only"]) == 0
+    assert "1 night checked" in capsys.readouterr().out
