@@ -14,6 +14,7 @@ Layout under the store root (hive-partitioned by date and row)::
                                                  every processing attempt, ok or failed
     published/date=YYYY-MM-DD -> .night~<date>~<id>   symlink: the night as the views read it
         .night~<date>~<id>/{detections,tracks,counts,runs,attempts}.parquet + sources.json
+                                                 + manifest.json (size, mtime, sha256 of each file)
     published/date=1970-01-01/                   zero-row files so the views bind on an empty store
     locks/date=YYYY-MM-DD.lock                   held (flock) by the nightly run writing that night
 
@@ -31,7 +32,10 @@ Views read ``published/``: per night, the concatenation of its slices (rebuilt f
 :meth:`TrackStore.publish_night` when a slice or attempt changed, then swapped in with one
 symlink replace), so a season's query opens one file per night and table instead of one per
 sub-region, and a reader sees a night before or after an update, never a mix. ``published/`` is
-derived: delete it and :meth:`TrackStore.refresh_views` rebuilds it.
+derived: delete it and :meth:`TrackStore.refresh_views` rebuilds it. Each night folder's manifest lets
+a change behind the store's back be found: every publish checks size and mtime (hashing a file whose
+mtime moved), :meth:`TrackStore.verify` (``pepperq store verify``) hashes every file, and a night found
+changed is republished from its slices.
 
 The views' SQL uses paths relative to the store root, so any DuckDB client started in the store
 folder (``cd store && duckdb pepperq.duckdb``) can query them. :meth:`TrackStore.query` (and
