@@ -35,6 +35,7 @@ from pepperq.types import Detections, FrameDetector, QualityClasses, validate_na
 __all__ = [
     "DetectorFactory",
     "ORACLE_MODEL",
+    "ORACLE_TRACKER",
     "REFUSED_KEY",
     "TRACKER_SETTINGS",
     "TrackerSettings",
@@ -59,6 +60,15 @@ ORACLE_MODEL = "oracle"
 #: rule uses 0.3 (``pepperq.simulate.COUNT_MIN_VISIBLE_FRACTION``); slivers seen through leaves otherwise
 #: break into many short tracks (3x over-count on a dense night).
 ORACLE_MIN_VISIBLE_FRACTION = 0.3
+#: The tracker settings of the oracle (its own "model config": it has no file): tuned on the ground truth of
+#: farms 2, 6 and 7 (``pepperq tune-tracker --detections gt --grid extended``, then ``--grid relink``;
+#: benchmarks/results/tracker_tuning/session4/tune_gt_relink_farms267.json, README: 0.30 % pooled on five
+#: unseen farms). The paper's defaults over-count ground-truth boxes too (fragments of half-hidden fruit):
+#: on ``pepperq simulate --seed 32 --days 2 --rows 2 --sub-regions 4 --start-date 2026-12-07`` (138 fruit)
+#: ``pepperq evaluate-counts --detections gt`` gave +22.5 % with them, -10.9 % with the shipped detector's
+#: configs/farm.toml and -2.9 % with these.
+ORACLE_TRACKER = {"min_match_iou": 0.2, "boundary_containment": 0.9, "start_zone_frac": 0.1, "stop_zone_frac": 0.1,
+                  "relink_max_gap_frames": 60, "relink_max_area_ratio": 3.0}
 #: Detection rows buffered before a Parquet row group is written.
 DETECTION_FLUSH_ROWS = 65536
 #: At most this many skipped frames are listed one by one in the run record (all are counted).
@@ -177,10 +187,9 @@ def resolve_tracker_settings(
 
     Precedence: ``tracker`` (explicit values) > ``tracker_settings="paper"`` > the farm config's
     ``[tracker]`` table > the settings tuned for ``model`` (its own config, see
-    :func:`model_tracker_settings`). The paper's defaults (``TrackerConfig()``) are used when asked for,
-    and for the ground-truth oracle: its boxes are exact, while the tuned filters (a track needs 10
-    detections and a mean score, re-linking) were tuned for a detector's misses and false positives.
-    Explicit values and a ``[tracker]`` table take the paper's defaults for keys they do not give.
+    :func:`model_tracker_settings`; the oracle's: :data:`ORACLE_TRACKER`). The paper's defaults
+    (``TrackerConfig()``) only when asked for. Explicit values and a ``[tracker]`` table take the
+    paper's defaults for keys they do not give.
 
     Args:
         model: the flow's ``model`` (``"oracle"``, a weights file, or ``None`` for the shipped model).
@@ -209,17 +218,18 @@ def resolve_tracker_settings(
             return TrackerSettings(table, f"farm config {Path(farm_config).absolute()} [tracker] "
                                           "(keys not given: the paper's defaults)")
     if model == ORACLE_MODEL:
-        return TrackerSettings(TrackerConfig(), "the paper's defaults (model 'oracle': ground-truth boxes)")
+        return TrackerSettings(from_mapping(TrackerConfig, ORACLE_TRACKER, "ORACLE_TRACKER"),
+                               "tuned for model 'oracle' on ground-truth boxes (pepperq.pipeline.ORACLE_TRACKER)")
     tuned = model_tracker_settings(model)
     if tuned is not None:
         return tuned
     card = _model_card(model)
     if require_tuned:
         raise ConfigError(
-            f"model {model}: no tracker settings tuned for it ({card} has no \"tracker\" table); give a farm "
+            f"model {model}: no tracker settings tuned for it (no \"tracker\" table in {card}); give a farm "
             "config whose [tracker] table was tuned for it (--farm-config, see pepperq tune-tracker), record them "
             f"in {card}, or ask for the paper's defaults (--tracker-settings paper)")
-    log.warning("model %s: no tracker settings tuned for it (%s has no \"tracker\" table): running the paper's "
+    log.warning("model %s: no tracker settings tuned for it (no \"tracker\" table in %s): running the paper's "
                 "defaults", model, card)
     return TrackerSettings(TrackerConfig(), f"the paper's defaults (model {model} records no tuned settings)")
 

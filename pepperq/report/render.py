@@ -288,6 +288,7 @@ def _common(ctx: ReportContext, link_mode: str) -> dict[str, Any]:
         gt_rows=ground_truth_rows(ctx),
         status=status_sentences(ctx),
         row_status=lambda r: row_status_sentences(ctx, r),
+        row_refused=lambda row: _row_refused(d, row),
         crew=farm_crew(ctx),
         row_subs=lambda row: sorted((s for s in d.sub_regions if s.row == row), key=lambda s: natural_key(s.sub_region)),
     )
@@ -299,11 +300,16 @@ def farm_crew(ctx: ReportContext) -> int:
     return math.ceil(hours / ctx.data.labour.shift_hours - 1e-9) if hours > 0 else 0
 
 
+def _row_refused(d: NightReportData, row: str) -> list:
+    """The refused sub-region folders of one row (``<row>/<name>``)."""
+    return [f for f in d.refused_folders if f.folder.startswith(f"{row}/")]
+
+
 def row_status_sentences(ctx: ReportContext, r: RowSummary) -> list[str]:
     """Plain-words completeness statements for one row's page."""
     out = []
     n = len(r.sub_regions)
-    refused = [f for f in ctx.data.refused_folders if f.folder.startswith(f"{r.row}/")]
+    refused = _row_refused(ctx.data, r.row)
     if not r.ok:
         out.append("No sub-region of this row was counted this night: there are no counts.")
     elif r.complete and refused:

@@ -132,4 +132,9 @@ def test_the_report_says_which_tracker_settings_ran(tmp_path: Path) -> None:
     tiny_night(captures)
     out = run_night(captures, DATE, store, summarise=True)
     text = (Path(out["summary"]["report_dir"]) / "summary.md").read_text(encoding="utf-8")
-    assert "Tracker settings: the paper's defaults (model 'oracle'" in text, text
+    assert "Tracker settings: tuned for model 'oracle' on ground-truth boxes" in text, text
+    params = TrackStore(store).query("SELECT DISTINCT tracker_params FROM runs").column("tracker_params").to_pylist()
+    assert len(params) == 1
+    values = json.loads(params[0])
+    values.pop("settings_source")
+    assert from_mapping(TrackerConfig, values) == from_mapping(TrackerConfig, pipeline.ORACLE_TRACKER) != TrackerConfig()

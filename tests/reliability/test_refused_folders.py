@@ -84,6 +84,8 @@ def test_refused_folders_are_recorded_failures_named_in_the_report(hostile_night
     html = (report / "index.html").read_text(encoding="utf-8")
     assert "4 folders were refused" in html and "Not everything was counted" in html
     assert "All 1 sub-regions" not in text and "All 1 sub-regions" not in html
+    row_page = (report / "row-r01.html").read_text(encoding="utf-8")  # the row holding the refused link
+    assert "Not everything was counted" in row_page and "r01/s09" in row_page and "All 1 sub-regions" not in row_page
     # The store stays consistent; the SQL-looking name stayed data (tracks is still there).
     assert store_problems(store) == []
     assert TrackStore(store).query("SELECT count(*)::INT AS n FROM tracks").column("n").to_pylist() == [3]
