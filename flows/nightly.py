@@ -88,7 +88,7 @@ def plan_task(captures: str, date: str, store: str, rows: list[str] | None, nigh
       retry_condition_fn=_is_io_error)
 def process_task(captures: str, date: str, row: str, sub_region: str, store: str, model: str | None,
                  tracker: dict | None, batch_size: int, night_run_id: str, detector_threads: int | None,
-                 tracker_source: str | None = None) -> dict:
+                 tracker_source: str | None = None, capture: dict | None = None) -> dict:
     logger = get_run_logger()
     marks = {25, 50, 75}
 
@@ -103,7 +103,7 @@ def process_task(captures: str, date: str, row: str, sub_region: str, store: str
     result = pipeline.run_sub_region(captures, date, row, sub_region, store, model=model, tracker=tracker,
                                      batch_size=batch_size, night_run_id=night_run_id, progress=progress,
                                      detector_threads=detector_threads, publish=False,
-                                     tracker_source=tracker_source)
+                                     tracker_source=tracker_source, capture=capture)
     c = result["counts"]
     logger.info("%s/%s done: %d frames (%d skipped), %d tracks, %d fruit (%s) in %.2f s", row, sub_region,
                 result["frames_read"], result["frames_skipped"], result["num_tracks"], c["total"],
@@ -150,11 +150,15 @@ def make_task_runner(max_parallel: int = 2, dask_address: str | None = None, das
 @flow(name="process-sub-regions")
 def process_sub_regions(captures: str, date: str, items: list[dict], store: str, model: str | None,
                         tracker: dict | None, batch_size: int, night_run_id: str,
-                        detector_threads: int | None = None, tracker_source: str | None = None) -> list[dict]:
-    """Run every sub-region task on this flow's task runner; a failure is returned, not raised."""
+                        detector_threads: int | None = None, tracker_source: str | None = None,
+                        capture: dict | None = None) -> list[dict]:
+    """Run every sub-region task on this flow's task runner; a failure is returned, not raised.
+
+    ``capture``: CaptureConfig values (the farm config's ``[capture]`` table: frame-size limit, symlinks).
+    """
     futures = [
         process_task.submit(captures, date, it["row"], it["sub_region"], store, model, tracker, batch_size,
-                            night_run_id, detector_threads, tracker_source)
+                            night_run_id, detector_threads, tracker_source, capture=capture)
         for it in items
     ]
     outcomes = []
@@ -237,7 +241,7 @@ def nightly(
             runner = make_task_runner(max_parallel, dask_address, dask_workers)
             outcomes = process_sub_regions.with_options(task_runner=runner)(
                 captures, date, plan["valid"], store, model, tracker, batch_size, night_run_id, detector_threads,
-                settings.source)
+                settings.source, capture=dataclasses.asdict(farm.capture))
         results = [o["result"] for o in outcomes if o["ok"]]
         failures = [{k: v for k, v in i.items()} for i in plan["invalid"]] + [
             {"row": o["row"], "sub_region": o["sub_region"], "error": o["error"]} for o in outcomes if not o["ok"]]

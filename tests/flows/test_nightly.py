@@ -149,3 +149,25 @@ def test_only_io_errors_are_retried(exc: BaseException, retried: bool) -> None:
     from flows.nightly import _is_io_error
 
     assert _is_io_error(None, None, _State(exc)) is retried
+
+
+@pytest.mark.slow
+def test_nightly_reads_capture_limits_from_the_farm_config(prefect_harness, tmp_path: Path) -> None:
+    """The farm TOML's ``[capture]`` table reaches every sub-region task (here: following a linked frames folder)."""
+    import shutil
+
+    from flows.nightly import nightly
+
+    captures, store = tmp_path / "captures", tmp_path / "store"
+    expected = make_night(captures, DATE, num_frames=40)
+    linked = captures / DATE / "r01" / "s01"
+    shutil.move(linked / "frames", tmp_path / "elsewhere")
+    (linked / "frames").symlink_to(tmp_path / "elsewhere")
+    farm = tmp_path / "farm.toml"
+    farm.write_text("[capture]\nfollow_symlinks = true\n")
+
+    refused = nightly(DATE, str(captures), str(store), "oracle", return_state=True)
+    assert refused.is_failed() and "r01/s01" in refused.message
+    followed = nightly(DATE, str(captures), str(store), "oracle", farm_config=str(farm), return_state=True)
+    assert followed.is_completed(), followed.message
+    assert per_row(store) == expected
