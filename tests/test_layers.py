@@ -35,8 +35,11 @@ def _module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-def _imports(path: Path) -> set[str]:
-    """The ``pepperq...`` modules a file imports, anywhere in it (relative imports resolved)."""
+def _imports(path: Path, modules: set[str]) -> set[str]:
+    """The ``pepperq...`` modules a file imports, anywhere in it (relative imports resolved).
+
+    ``from package import submodule`` depends on the submodule, not on the package's ``__init__``.
+    """
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
     package = _module_name(path) if path.name == "__init__.py" else _module_name(path).rpartition(".")[0]
     found = set()
@@ -49,8 +52,10 @@ def _imports(path: Path) -> set[str]:
                 mod = ".".join(base + ([node.module] if node.module else []))
             else:
                 mod = node.module or ""
-            found.add(mod)
-            found.update(f"{mod}.{a.name}" for a in node.names)
+            subs = {f"{mod}.{a.name}" for a in node.names}
+            found.update(s for s in subs if s in modules)
+            if not subs <= modules:
+                found.add(mod)
     return {m for m in found if m == "pepperq" or m.startswith("pepperq.")}
 
 
@@ -62,7 +67,7 @@ def _part(module: str) -> str | None:
 def module_graph() -> dict[str, set[str]]:
     """Module -> the pepperq modules (that exist) it imports."""
     files = {_module_name(p): p for p in ROOT.rglob("*.py")}
-    return {name: {m for m in _imports(path) if m in files and m != name} for name, path in files.items()}
+    return {name: {m for m in _imports(path, set(files)) if m in files and m != name} for name, path in files.items()}
 
 
 def part_graph() -> dict[str, set[str]]:
