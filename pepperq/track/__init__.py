@@ -18,7 +18,9 @@ ByteTrack, OC-SORT adapters), :mod:`~pepperq.track.synthetic` (box sequences for
 :mod:`~pepperq.track.cli` (the commands).
 """
 
-from pepperq.track.paper import PaperTracker, Track, count_by_quality, fuse_quality, greedy_match
+from pepperq.track.count_rule import count_by_quality
+from pepperq.track.paper import PaperTracker, greedy_match
+from pepperq.track.tracks import Track, fuse_quality
 from pepperq.track.relink import relink_tracks
 
 __all__ = ["PaperTracker", "Track", "count_by_quality", "fuse_quality", "greedy_match", "relink_tracks"]

@@ -13,7 +13,9 @@ from typing import Callable
 
 import numpy as np
 
-from pepperq.track.paper import Track, mark_centre_line_crossings, tracks_from_log
+from pepperq.track.building import tracks_from_log
+from pepperq.track.count_rule import mark_centre_line_crossings
+from pepperq.track.tracks import Track
 from pepperq.types import Detections
 
 __all__ = ["BASELINES", "BaselineTracker", "make_tracker"]

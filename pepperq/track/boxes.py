@@ -8,12 +8,17 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["box_areas", "centres_x", "containment_matrix", "intersection_matrix", "iou_matrix"]
+__all__ = ["box_areas", "centres_2d", "centres_x", "containment_matrix", "intersection_matrix", "iou_matrix"]
 
 
 def box_areas(xyxy: np.ndarray) -> np.ndarray:
     """(N, 4) xyxy -> (N,) areas in px^2 (negative widths clip to 0)."""
     return np.clip(xyxy[:, 2] - xyxy[:, 0], 0, None) * np.clip(xyxy[:, 3] - xyxy[:, 1], 0, None)
+
+
+def centres_2d(xyxy: np.ndarray) -> np.ndarray:
+    """(N, 4) xyxy -> (N, 2) box centres px."""
+    return 0.5 * (xyxy[:, :2] + xyxy[:, 2:])
 
 
 def centres_x(xyxy: np.ndarray) -> np.ndarray:

@@ -49,16 +49,21 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import logging
-from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
 from pepperq.config import TrackerConfig
+from pepperq.track.boxes import centres_2d
+from pepperq.track.building import filter_tracks, tracks_from_log
+from pepperq.track.count_rule import count_by_quality, mark_centre_line_crossings, track_velocities_x
 from pepperq.track.kernel import associate
 from pepperq.track.motion import ImageShiftEstimator
-from pepperq.types import Detections, QualityClasses
+from pepperq.track.relink import merge_forward_backward, relink_tracks
+from pepperq.track.tracks import Track, fuse_quality
+from pepperq.types import Detections
 
+# Track, its building and the counting rule live in their own modules (tracks, building, count_rule);
+# they are re-exported here, where callers have always found them.
 __all__ = [
     "DIRECTIONS",
     "PaperTracker",
@@ -69,104 +74,12 @@ __all__ = [
     "filter_tracks",
     "mark_centre_line_crossings",
     "track_velocities_x",
+    "tracks_from_log",
 ]
 
 log = logging.getLogger(__name__)
 
 DIRECTIONS = ("right_to_left", "left_to_right")
-
-
-@dataclass(frozen=True)
-class Track:
-    """One tracked fruit over a run.
-
-    Attributes:
-        track_id: id unique within its tracker run, from 1.
-        first_frame: frame index of its first detection (the initialisation frame).
-        last_frame: frame index of its last detection.
-        frames: (F,) int64 consecutive frame indices first_frame..last_frame.
-        xyxy: (F, 4) float32 box per frame, px (the held / predicted box on missed frames).
-        detected: (F,) bool whether a detection was matched in that frame.
-        scores: (F,) float32 fruit score per frame (0 where not detected).
-        quality_probs: (F, K) float32 quality probabilities per frame (zeros where not detected).
-        quality: fused final quality index.
-        quality_votes: (K,) int64 number of detected frames whose argmax quality is each class.
-        counted: whether the track counts as a fruit of this run (``TrackerConfig.count_rule``).
-    """
-
-    track_id: int
-    first_frame: int
-    last_frame: int
-    frames: np.ndarray
-    xyxy: np.ndarray
-    detected: np.ndarray
-    scores: np.ndarray
-    quality_probs: np.ndarray
-    quality: int
-    quality_votes: np.ndarray
-    counted: bool = True
-
-    def __post_init__(self) -> None:
-        f = self.frames.shape[0]
-        if f < 1:
-            raise ValueError(f"track {self.track_id}: needs at least one frame, got 0")
-        for name, shape in (("xyxy", (f, 4)), ("detected", (f,)), ("scores", (f,))):
-            if getattr(self, name).shape != shape:
-                raise ValueError(f"track {self.track_id}: {name} must be {shape}, got {getattr(self, name).shape}")
-        if self.quality_probs.ndim != 2 or self.quality_probs.shape[0] != f:
-            raise ValueError(f"track {self.track_id}: quality_probs must be ({f}, K), got {self.quality_probs.shape}")
-
-    @classmethod
-    def _trusted(cls, **fields) -> "Track":
-        """Build without the shape checks, for arrays the tracker made itself (finish() builds
-        hundreds of tracks per run; the checked constructor was a fifth of its time)."""
-        track = object.__new__(cls)
-        track.__dict__.update(fields)
-        return track
-
-    @property
-    def num_detections(self) -> int:
-        """Number of frames in which the track was matched to a detection."""
-        return int(self.detected.sum())
-
-    @property
-    def num_qualities(self) -> int:
-        return int(self.quality_probs.shape[1])
-
-    @property
-    def mean_score(self) -> float:
-        """Mean fruit score over the detected frames."""
-        return float(self.scores[self.detected].mean())
-
-
-def fuse_quality(quality_probs: np.ndarray, detected: np.ndarray, method: str = "majority") -> tuple[int, np.ndarray]:
-    """Fuse per-frame quality estimates of one track into its final quality.
-
-    Args:
-        quality_probs: (F, K) per-frame quality probabilities.
-        detected: (F,) bool; only detected frames vote.
-        method: ``"majority"`` (the paper: most frequent per-frame argmax; ties -> larger summed
-            probability, then lower index) or ``"mean_probs"`` (argmax of the mean probabilities).
-
-    Returns:
-        (quality index, (K,) int64 votes).
-
-    Raises:
-        ValueError: unknown method, or no detected frame.
-    """
-    probs = np.asarray(quality_probs, np.float64)[np.asarray(detected, bool)]
-    k = quality_probs.shape[1]
-    if probs.shape[0] == 0:
-        raise ValueError("fuse_quality needs at least one detected frame")
-    votes = np.bincount(probs.argmax(axis=1), minlength=k).astype(np.int64)
-    summed = probs.sum(axis=0)
-    if method == "majority":
-        # lexsort: last key is primary -> most votes, then larger summed probability, then lower index.
-        order = np.lexsort((np.arange(k), -summed, -votes))
-        return int(order[0]), votes
-    if method == "mean_probs":
-        return int(np.argmax(summed)), votes
-    raise ValueError(f"quality fusion must be 'majority' or 'mean_probs', got {method!r}")
 
 
 def greedy_match(similarity: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
@@ -448,8 +361,6 @@ class PaperTracker:
         frame, ids, boxes, scores, probs, detected, det_row = self._flat_log()
         cfg = self.cfg
         if cfg.backward_min_shared > 0 and self._log:
-            from pepperq.track.relink import merge_forward_backward
-
             back = PaperTracker(
                 dataclasses.replace(cfg, backward_min_shared=0, relink_max_gap_frames=0, min_track_detections=1,
                                     min_track_mean_score=0.0, min_track_mean_score_per_quality=(),
@@ -466,8 +377,6 @@ class PaperTracker:
         line_x = self.frame_size[0] * cfg.count_line_frac if cfg.count_rule == "centre_line" else None
         limits = cfg.mean_score_limits(self.num_qualities)
         if cfg.relink_max_gap_frames > 0 or cfg.relink_max_overlap_frames > 0:
-            from pepperq.track.relink import relink_tracks
-
             tracks = tracks_from_log(frame, ids, boxes, scores, probs, detected, fusion=cfg.quality_fusion)
             tracks = relink_tracks(tracks, cfg, direction=self.direction)
             tracks = filter_tracks(tracks, cfg.min_track_detections, limits)
@@ -482,279 +391,3 @@ class PaperTracker:
         self._finished = tracks
         log.debug("tracker finished after %d frames: %d tracks", self._frame, len(tracks))
         return tracks
-
-
-def centres_2d(xyxy: np.ndarray) -> np.ndarray:
-    """(N, 4) xyxy -> (N, 2) box centres px."""
-    return 0.5 * (xyxy[:, :2] + xyxy[:, 2:])
-
-
-def filter_tracks(tracks: Sequence[Track], min_detections: int = 1,
-                  min_mean_score: float | Sequence[float] = 0.0) -> list[Track]:
-    """Tracks matched in at least ``min_detections`` frames with a mean score of at least ``min_mean_score``.
-
-    ``min_mean_score`` is one limit, or one per quality index (a track is held to its fused quality's).
-    """
-    limits = np.asarray(min_mean_score, np.float64)
-
-    def passes(t: Track) -> bool:
-        limit = float(limits[t.quality] if limits.ndim else limits)
-        return t.num_detections >= min_detections and (limit <= 0 or t.mean_score >= limit)
-
-    return [t for t in tracks if passes(t)]
-
-
-def tracks_from_log(
-    frame: np.ndarray,
-    track_id: np.ndarray,
-    xyxy: np.ndarray,
-    scores: np.ndarray,
-    probs: np.ndarray,
-    detected: np.ndarray,
-    fusion: str = "majority",
-    min_detections: int = 1,
-    min_mean_score: float | Sequence[float] = 0.0,
-    count_line_x: float | None = None,
-    num_frames: int = 0,
-) -> list[Track]:
-    """Group per-(frame, track) rows into :class:`Track` objects.
-
-    Rows of one track must have distinct frames. Trailing (and leading) undetected rows are dropped;
-    a track with no detected row is dropped. Frames inside a track that have no row at all (e.g.
-    from a baseline tracker that does not report misses) are filled with ``detected = False`` and
-    the previous box.
-
-    Args:
-        frame: (R,) int64 frame per row.
-        track_id: (R,) int64.
-        xyxy: (R, 4) float32 px.
-        scores: (R,) float32.
-        probs: (R, K) float32.
-        detected: (R,) bool.
-        fusion: quality fusion method (see :func:`fuse_quality`).
-        min_detections, min_mean_score: keep only tracks that pass :func:`filter_tracks` (the
-            mean-score limit may be one per quality index).
-        count_line_x: when given, set ``counted`` by :func:`mark_centre_line_crossings` with
-            ``num_frames`` (over the kept tracks).
-        num_frames: frames of the run (for ``count_line_x``).
-
-    Returns:
-        list[Track] sorted by track_id.
-    """
-    if frame.size == 0:
-        return []
-    order = np.lexsort((frame, track_id))
-    frame, track_id, xyxy = frame[order], track_id[order], xyxy[order]
-    scores, probs, detected = scores[order], probs[order], np.asarray(detected, bool)[order]
-    probs = np.where(detected[:, None], probs, 0.0).astype(np.float32)
-    n = track_id.size
-    starts = np.flatnonzero(np.r_[True, track_id[1:] != track_id[:-1]])
-    ends = np.r_[starts[1:], n]
-    # Trim leading / trailing undetected rows of every track (vectorised over tracks).
-    idx = np.arange(n)
-    last_hit = np.maximum.reduceat(np.where(detected, idx, -1), starts)
-    first_hit = -np.maximum.reduceat(np.where(detected, -idx, -(n + 1)), starts)
-    ok = last_hit >= 0
-    starts, ends, first_hit, last_hit = starts[ok], ends[ok], first_hit[ok], last_hit[ok] + 1
-    if starts.size == 0:
-        return []
-    same_track = track_id[1:] == track_id[:-1]
-    if np.any(same_track & (frame[1:] == frame[:-1])):  # sorted: duplicates are adjacent
-        raise ValueError("a track has two rows for one frame")
-    contiguous = bool(np.all((frame[1:] - frame[:-1] == 1) | ~same_track))
-    if not contiguous:
-        tracks = _tracks_with_gaps(frame, track_id, xyxy, scores, probs, detected, first_hit, last_hit, fusion)
-        tracks = filter_tracks(tracks, min_detections, min_mean_score)
-        if count_line_x is not None:
-            tracks = mark_centre_line_crossings(tracks, num_frames, count_line_x)
-        return tracks
-    # Fuse every track's quality at once: votes per (track, class) and summed probabilities.
-    k = probs.shape[1]
-    lengths = last_hit - first_hit
-    inside = np.cumsum(np.bincount(first_hit, minlength=n + 1) - np.bincount(last_hit, minlength=n + 1))[:-1] > 0
-    rows = np.flatnonzero(inside)
-    seg_start = np.cumsum(lengths) - lengths  # each track's first position in `rows`
-    num = first_hit.size
-    seg_of = np.repeat(np.arange(num), lengths)
-    det_rows = detected[rows]
-    votes = np.bincount(seg_of[det_rows] * k + probs[rows[det_rows]].argmax(axis=1),
-                        minlength=num * k).reshape(num, k).astype(np.int64)
-    summed = np.add.reduceat(probs[rows].astype(np.float64), seg_start, axis=0)
-    n_det = votes.sum(axis=1)
-    if fusion == "majority":
-        quality = np.argmax(votes + summed / (n_det[:, None] + 1.0), axis=1)
-    elif fusion == "mean_probs":
-        quality = np.argmax(summed, axis=1)
-    else:
-        raise ValueError(f"quality fusion must be 'majority' or 'mean_probs', got {fusion!r}")
-    keep = n_det >= min_detections
-    limit = np.asarray(min_mean_score, np.float64)
-    if limit.ndim:  # one limit per quality: each track is held to its fused quality's
-        limit = limit[quality]
-    if np.any(limit > 0):
-        score_sum = np.add.reduceat(scores[rows].astype(np.float64), seg_start)
-        keep &= (limit <= 0) | (score_sum / n_det >= limit)
-    counted = np.ones(num, bool)
-    if count_line_x is not None and keep.any():
-        # The kept tracks' detected rows, grouped by track, for the centre-line rule.
-        det_pos = rows[det_rows]
-        det_seg = seg_of[det_rows]
-        sel = keep[det_seg]
-        det_pos, det_seg = det_pos[sel], det_seg[sel]
-        kept_n = n_det[keep]
-        d_ends = np.cumsum(kept_n)
-        cx = 0.5 * (xyxy[det_pos, 0] + xyxy[det_pos, 2]).astype(np.float64)
-        counted[keep] = _crosses_line(frame[det_pos], cx, d_ends - kept_n, d_ends, num_frames, count_line_x)
-    first_l, last_l, quality_l, counted_l = first_hit.tolist(), last_hit.tolist(), quality.tolist(), counted.tolist()
-    xyxy = np.ascontiguousarray(xyxy, np.float32)
-    scores = np.ascontiguousarray(scores, np.float32)
-    return [
-        Track._trusted(
-            track_id=int(track_id[first_l[i]]),
-            first_frame=int(frame[first_l[i]]),
-            last_frame=int(frame[last_l[i] - 1]),
-            frames=frame[first_l[i]:last_l[i]],
-            xyxy=xyxy[first_l[i]:last_l[i]],
-            detected=detected[first_l[i]:last_l[i]],
-            scores=scores[first_l[i]:last_l[i]],
-            quality_probs=probs[first_l[i]:last_l[i]],
-            quality=quality_l[i],
-            quality_votes=votes[i],
-            counted=counted_l[i],
-        )
-        for i in np.flatnonzero(keep).tolist()
-    ]
-
-
-def _tracks_with_gaps(frame, track_id, xyxy, scores, probs, detected, first_hit, last_hit, fusion) -> list[Track]:
-    """:func:`tracks_from_log` for rows with missing frames inside a track (filled, track by track)."""
-    tracks: list[Track] = []
-    for s, e in zip(first_hit.tolist(), last_hit.tolist()):
-        f = frame[s:e]
-        first, last = int(f[0]), int(f[-1])
-        if f.size != last - first + 1:
-            full = np.arange(first, last + 1)
-            pos = np.searchsorted(f, full, side="right") - 1  # previous row for gaps
-            exact = f[pos] == full
-            box = xyxy[s:e][pos]
-            sc = np.where(exact, scores[s:e][pos], 0.0).astype(np.float32)
-            pr = np.where(exact[:, None], probs[s:e][pos], 0.0).astype(np.float32)
-            dt = np.where(exact, detected[s:e][pos], False)
-            f = full
-        else:
-            box, sc, pr, dt = xyxy[s:e], scores[s:e], probs[s:e], detected[s:e]
-        quality, votes = fuse_quality(pr, dt, fusion)
-        tracks.append(
-            Track(
-                track_id=int(track_id[s]),
-                first_frame=first,
-                last_frame=last,
-                frames=f.astype(np.int64),
-                xyxy=np.ascontiguousarray(box, np.float32),
-                detected=np.ascontiguousarray(dt, bool),
-                scores=np.ascontiguousarray(sc, np.float32),
-                quality_probs=np.ascontiguousarray(pr, np.float32),
-                quality=quality,
-                quality_votes=votes,
-            )
-        )
-    return tracks
-
-
-def _detected_centres(tracks: Sequence[Track]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """All tracks' detected frames and centre x stacked: (frames, cx, segment starts, segment ends)."""
-    frames = [t.frames[t.detected] for t in tracks]
-    lengths = np.array([f.size for f in frames], np.int64)
-    ends = np.cumsum(lengths)
-    starts = ends - lengths
-    if not tracks:
-        return np.zeros(0, np.int64), np.zeros(0), starts, ends
-    boxes = np.concatenate([t.xyxy[t.detected] for t in tracks])
-    return np.concatenate(frames), 0.5 * (boxes[:, 0] + boxes[:, 2]).astype(np.float64), starts, ends
-
-
-def _velocities_x(frames: np.ndarray, cx: np.ndarray, starts: np.ndarray, ends: np.ndarray,
-                  min_detections: int = 3) -> np.ndarray:
-    """:func:`track_velocities_x` on detected rows grouped by track (segments ``starts:ends``)."""
-    span = (frames[ends - 1] - frames[starts]).astype(np.float64)
-    ok = ((ends - starts) >= min_detections) & (span > 0)
-    v = np.divide(cx[ends - 1] - cx[starts], span, out=np.zeros(starts.size), where=ok)
-    v[~ok] = np.median(v[ok]) if ok.any() else 0.0
-    return v
-
-
-def _crosses_line(frames: np.ndarray, cx: np.ndarray, starts: np.ndarray, ends: np.ndarray, num_frames: int,
-                  line_x: float) -> np.ndarray:
-    """:func:`mark_centre_line_crossings` on detected rows grouped by track: (T,) bool counted."""
-    vel = _velocities_x(frames, cx, starts, ends)
-    seg = np.repeat(np.arange(starts.size), ends - starts)
-    dist = np.abs(cx - line_x)
-    order = np.lexsort((dist, seg))  # by track, nearest detection first
-    nearest = order[starts]
-    moving = np.abs(vel) >= 1e-6
-    crossing = frames[nearest] + np.divide(line_x - cx[nearest], vel, out=np.zeros_like(vel), where=moving)
-    # The centre is at the line at `crossing`; it crossed during the run if that lies in
-    # [0, num_frames - 1] (+/- half a frame for sampling). Static tracks: do their centres span it?
-    spans = (np.minimum.reduceat(cx, starts) <= line_x) & (np.maximum.reduceat(cx, starts) >= line_x)
-    return np.where(moving, (crossing >= -0.5) & (crossing < num_frames - 0.5), spans)
-
-
-def track_velocities_x(tracks: Sequence[Track], min_detections: int = 3) -> np.ndarray:
-    """(T,) px/frame horizontal centre velocity per track: its own (first to last detection) when it
-    has ``min_detections`` detections, else the median of those that have (the scene moves as one),
-    else 0."""
-    if not tracks:
-        return np.zeros(0)
-    return _velocities_x(*_detected_centres(tracks), min_detections=min_detections)
-
-
-def mark_centre_line_crossings(tracks: Sequence[Track], num_frames: int, line_x: float) -> list[Track]:
-    """Set ``counted`` on each track: does its box centre cross ``x = line_x`` in frames [0, num_frames)?
-
-    The crossing frame is extrapolated from the detection nearest the line at the track's velocity
-    (:func:`track_velocities_x`), so a fruit hidden by a leaf as it passes the line still counts,
-    and one already past the line at frame 0 (counted in the previous sub-region) or not yet at it
-    in the last frame (the next sub-region's) does not. A track with no horizontal motion counts
-    when its detected centres span the line.
-
-    Args:
-        tracks: the run's tracks.
-        num_frames: frames processed in the run.
-        line_x: the counting line, px.
-
-    Returns:
-        the tracks with ``counted`` set.
-    """
-    if not tracks:
-        return []
-    counted = _crosses_line(*_detected_centres(tracks), num_frames, line_x)
-    return [t if bool(c) == t.counted else dataclasses.replace(t, counted=bool(c)) for t, c in zip(tracks, counted)]
-
-
-def count_by_quality(
-    tracks: Sequence[Track], qualities: QualityClasses, min_detections: int = 1
-) -> dict[str, int]:
-    """The fruit count: one per counted track (``Track.counted``), by fused quality.
-
-    Args:
-        tracks: a run's tracks (:meth:`PaperTracker.finish`).
-        qualities: the quality classes; every name appears in the result, 0 when none.
-        min_detections: tracks matched in fewer frames are not counted (1 = every track, the paper).
-
-    Returns:
-        ``{name: count for every quality} | {"total": sum}``; ``"total"`` is the number of counted
-        tracks (so it is also the sum of the per-quality counts).
-
-    Raises:
-        ValueError: a track's quality index is outside the classes.
-    """
-    k = len(qualities)
-    if "total" in qualities.names:
-        raise ValueError("a quality class may not be called 'total' (the key of the overall count)")
-    q = np.array([t.quality for t in tracks if t.counted and t.num_detections >= min_detections], np.int64)
-    if q.size and (q.min() < 0 or q.max() >= k):
-        raise ValueError(f"track quality index out of range 0..{k - 1}: got {q.min()}..{q.max()}")
-    per = np.bincount(q, minlength=k)
-    counts = {name: int(per[i]) for i, name in enumerate(qualities.names)}
-    counts["total"] = int(q.size)
-    return counts

@@ -17,7 +17,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from pepperq.config import TrackerConfig
-from pepperq.track.paper import Track, centres_2d, tracks_from_log
+from pepperq.track.boxes import centres_2d
+from pepperq.track.building import tracks_from_log
+from pepperq.track.tracks import Track
 
 __all__ = ["merge_forward_backward", "relink_tracks", "track_velocities"]
 
@@ -176,7 +178,7 @@ def merge_forward_backward(
 
     Returns:
         (frame, track id, box, score, quality probs, detected) rows of the merged forward tracks,
-        ready for :func:`pepperq.track.paper.tracks_from_log`.
+        ready for :func:`pepperq.track.building.tracks_from_log`.
 
     Raises:
         ValueError: ``min_shared`` < 1.
