@@ -37,7 +37,7 @@ MEMORY_CHILD = r"""
 import json, resource, sys, time, tracemalloc
 sys.path.insert(0, {repo!r})
 from pepperq import pipeline
-import pepperq.track, pepperq.detect.oracle  # imports before the baseline
+import pepperq.track, pepperq.evaluate.oracle  # imports before the baseline
 rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 tracemalloc.start()
 t0 = time.perf_counter()

@@ -35,7 +35,7 @@ def main() -> int:
 
     from pepperq.config import TrackerConfig
     from pepperq.track import PaperTracker
-    from pepperq.track.synthetic import synthetic_sequence
+    from pepperq.simulate.detections import synthetic_sequence
 
     speed = 8.0
     strip = args.frames * speed + 640

@@ -30,15 +30,20 @@ from pepperq.config import CaptureConfig, ConfigError, TrackerConfig, farm_track
 from pepperq.report import build_night_reports
 from pepperq.store.schema import COUNTS, DETECTIONS, RUNS, SCHEMA_VERSION, TRACKS
 from pepperq.store.track_store import ATTEMPTS_DIR, StoreError, TrackStore, host_name, new_run_id
+from pepperq.track.count_rule import count_by_quality
+from pepperq.track.registry import make_tracker, tracker_names
+from pepperq.track.sequence import SequenceRun
 from pepperq.types import Detections, FrameDetector, QualityClasses, validate_name
 
 __all__ = [
+    "DEFAULT_TRACKER",
     "DetectorFactory",
     "ORACLE_MODEL",
     "ORACLE_TRACKER",
     "REFUSED_KEY",
     "TRACKER_SETTINGS",
     "TrackerSettings",
+    "check_tracker_name",
     "find_nights",
     "make_detector_factory",
     "model_tracker_settings",
@@ -83,6 +88,8 @@ SHIPPED_MODEL_CARD = Path(__file__).resolve().parent / "models" / "parallel_frcn
 #: none is. The views ``refused_folders`` and ``failures`` read it (sql/02_summaries.sql); the sub-region
 #: views and the report's sub-region queries leave it out.
 REFUSED_KEY = ("refused-folders", "planning")
+#: The tracker a night runs unless asked for another (``tracker_name``; see pepperq.track.registry).
+DEFAULT_TRACKER = "paper"
 #: ``tracker_settings`` choices: "auto" (the precedence of :func:`resolve_tracker_settings`) or "paper".
 TRACKER_SETTINGS = ("auto", "paper")
 
@@ -99,16 +106,14 @@ class DetectorFactory(Protocol):
 @functools.lru_cache(maxsize=4)
 def _load_model(model: str | None, num_threads: int | None = None) -> FrameDetector:
     # torch lives in pepperq.detect; import it only when a model is used.
-    try:
-        from pepperq.detect import load_detector
-    except ImportError:
-        from pepperq.detect.inference import load_detector
+    from pepperq.detect import load_detector
+
     return load_detector(model, num_threads=num_threads)
 
 
 def _oracle(folder: Path, manifest: Manifest) -> FrameDetector:
     from pepperq.capture.ground_truth import load_ground_truth
-    from pepperq.detect.oracle import GroundTruthDetector
+    from pepperq.evaluate.oracle import GroundTruthDetector
 
     gt = load_ground_truth(folder, manifest)
     if gt is None:
@@ -139,10 +144,14 @@ class TrackerSettings:
     config: TrackerConfig
     #: In plain words, e.g. "tuned for model parallel_frcnn_pepper 250e52d3bf99 (<card path>)".
     source: str
+    #: The tracker that ran (:func:`pepperq.track.registry.tracker_names`).
+    tracker_name: str = DEFAULT_TRACKER
 
     def record(self) -> str:
-        """The run record's ``tracker_params``: the settings' values plus ``settings_source``, as JSON."""
-        return json.dumps({"settings_source": self.source, **dataclasses.asdict(self.config)}, sort_keys=True)
+        """The run record's ``tracker_params``: the settings' values plus ``settings_source`` and
+        ``tracker_name``, as JSON."""
+        return json.dumps({"settings_source": self.source, "tracker_name": self.tracker_name,
+                           **dataclasses.asdict(self.config)}, sort_keys=True)
 
 
 def _model_card(model: str | None) -> Path:
@@ -232,6 +241,17 @@ def resolve_tracker_settings(
     log.warning("model %s: no tracker settings tuned for it (no \"tracker\" table in %s): running the paper's "
                 "defaults", model, card)
     return TrackerSettings(TrackerConfig(), f"the paper's defaults (model {model} records no tuned settings)")
+
+
+def check_tracker_name(name: str) -> str:
+    """``name`` if it is a registered tracker.
+
+    Raises:
+        ValueError: it is not; the message lists the registered names.
+    """
+    if name not in tracker_names():
+        raise ValueError(f"unknown tracker {name!r}; registered trackers: {', '.join(tracker_names())}")
+    return name
 
 
 # --------------------------------------------------------------------------------------------- tables
@@ -384,6 +404,7 @@ def process_sub_region(
     capture: CaptureConfig | None = None,
     publish: bool = True,
     tracker_source: str = "a TrackerConfig given by the caller",
+    tracker_name: str = DEFAULT_TRACKER,
 ) -> dict[str, Any]:
     """Detect, track and count one sub-region and replace its slice in the store atomically.
 
@@ -406,6 +427,8 @@ def process_sub_region(
             refresh step, once for the whole night).
         tracker_source: where ``tracker_cfg`` came from, in plain words (recorded with its values in
             the run record's ``tracker_params``; see :class:`TrackerSettings`).
+        tracker_name: the tracker to run, one of :func:`pepperq.track.registry.tracker_names`
+            (``"paper"``, ``"sort"``, ``"bytetrack"``, ...; recorded in ``tracker_params``).
 
     Returns:
         ``{"key", "run_id", "status": "ok", "frames_read", "frames_skipped", "frames_missing",
@@ -414,19 +437,19 @@ def process_sub_region(
 
     Raises:
         CaptureError: the manifest or frames cannot be read at all.
-        ValueError: ``batch_size`` < 1, or the detector's qualities disagree with the manifest.
+        ValueError: ``batch_size`` < 1, an unknown ``tracker_name`` (before anything is recorded), or
+            the detector's qualities disagree with the manifest.
         OSError: the store cannot be written.
     """
-    from pepperq.track import PaperTracker, count_by_quality
-
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    check_tracker_name(tracker_name)
     run_id = run_id or new_run_id()
     started = _utcnow()
     t_start = time.perf_counter()
     durations = {"read_s": 0.0, "detect_s": 0.0, "track_s": 0.0, "write_s": 0.0}
     info: dict[str, Any] = {"run_id": run_id, "night_run_id": night_run_id, "batch_size": batch_size,
-                            "tracker_params": TrackerSettings(tracker_cfg, tracker_source).record(),
+                            "tracker_params": TrackerSettings(tracker_cfg, tracker_source, tracker_name).record(),
                             "started_at": started, "schema_version": SCHEMA_VERSION,
                             "pepperq_version": _pepperq_version(), "host": host_name()}
     try:
@@ -440,14 +463,14 @@ def process_sub_region(
                 f"{ref.path / 'manifest.json'}: qualities {list(manifest.qualities)} differ from the "
                 f"detector's {list(qualities.names)}"
             )
-        tracker = PaperTracker(tracker_cfg, frame_size=manifest.frame_size, direction=manifest.direction,
-                               num_qualities=len(qualities))
+        tracker = make_tracker(tracker_name, tracker_cfg, manifest.frame_size, manifest.direction, len(qualities),
+                               frame_rate_hz=manifest.frame_rate_hz)
+        run = SequenceRun(tracker, len(qualities), use_images=tracker_cfg.motion_compensation)
         source = open_frames(ref.path, manifest, config=capture, root=ref.captures)
         frames_iter = iter(source)
         pending: list[dict[str, np.ndarray]] = []
         pending_rows = 0
         frames_done = 0
-        last_index = -1
         with store.open_slice(ref.date, ref.row, ref.sub_region, run_id) as writer:
             batches = batched(frames_iter, batch_size)
             while True:
@@ -463,15 +486,7 @@ def process_sub_region(
                 if len(dets) != len(batch):
                     raise ValueError(f"detector {det.name} returned {len(dets)} results for {len(batch)} frames")
                 t0 = time.perf_counter()
-                use_image = tracker_cfg.motion_compensation
-                ids = []
-                for d, f in zip(dets, batch):
-                    # A skipped or missing frame is a frame in which nothing was seen: feeding it as empty keeps
-                    # the tracker's frame numbers equal to the capture's, and ages tracks as time really passed.
-                    for _ in range(f.index - (last_index + 1)):
-                        tracker.update(Detections.empty(len(qualities)))
-                    ids.append(tracker.update(d, image=f.image if use_image else None))
-                    last_index = f.index
+                ids = [run.step(f.index, d, f.image) for d, f in zip(dets, batch)]
                 durations["track_s"] += time.perf_counter() - t0
                 part = _detections_batch(run_id, indices, dets, ids)
                 if part is not None:
@@ -493,11 +508,12 @@ def process_sub_region(
                     "the sub-region's earlier result, if any, is kept"
                 )
             t0 = time.perf_counter()
-            tracks = tracker.finish()
+            # Frames missing at the end are frames in which nothing was seen, as the evaluation counts them.
+            num_frames = max(manifest.num_frames or 0, run.frames_fed)
+            tracks = run.finish(num_frames)
             durations["track_s"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             writer.write_detections(_detections_table(run_id, pending))
-            num_frames = max(manifest.num_frames or 0, last_index + 1)
             counts = count_by_quality(tracks, qualities, min_detections=min_detections)
             writer.write_table("tracks", tracks_table(tracks, qualities, run_id, manifest, num_frames, min_detections))
             writer.write_table("counts", _counts_table(counts, qualities, run_id))
@@ -565,6 +581,7 @@ def run_sub_region(
     capture: dict[str, Any] | None = None,
     publish: bool = True,
     tracker_source: str | None = None,
+    tracker_name: str = DEFAULT_TRACKER,
 ) -> dict[str, Any]:
     """:func:`process_sub_region` from plain values (what a flow task calls).
 
@@ -580,16 +597,23 @@ def run_sub_region(
         detector_threads: torch threads of a model detector (share the cores between parallel tasks).
         capture: CaptureConfig values, e.g. ``{"follow_symlinks": True}`` (the flows' ``--follow-symlinks``).
         tracker_source: where ``tracker`` came from (recorded; the flow passes its resolved source).
+        tracker_name: the tracker to run (``"paper"``, or e.g. ``"bytetrack"`` for a comparison night;
+            :func:`pepperq.track.registry.tracker_names`).
 
     Returns:
         :func:`process_sub_region`'s result dict.
+
+    Raises:
+        ValueError: an unknown ``tracker_name`` (the message lists the registered ones).
     """
+    check_tracker_name(tracker_name)
     settings = resolve_tracker_settings(model, tracker=tracker)
     ref = SubRegionRef(Path(captures), parse_date(date, f"{captures}/{date}"), row, sub_region)
     capture_cfg = from_mapping(CaptureConfig, capture or {}, "capture")
     return process_sub_region(ref, make_detector_factory(model, detector_threads), settings.config,
                               TrackStore(store_root), batch_size, night_run_id=night_run_id, progress=progress,
-                              capture=capture_cfg, publish=publish, tracker_source=tracker_source or settings.source)
+                              capture=capture_cfg, publish=publish, tracker_source=tracker_source or settings.source,
+                              tracker_name=tracker_name)
 
 
 # --------------------------------------------------------------------------------------------- the night

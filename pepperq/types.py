@@ -19,6 +19,7 @@ __all__ = [
     "QualityClasses",
     "Detections",
     "FrameDetector",
+    "Tracker",
     "validate_name",
     "xywh_to_xyxy",
     "xyxy_to_xywh",
@@ -209,3 +210,26 @@ class FrameDetector(Protocol):
     qualities: QualityClasses
 
     def detect_batch(self, images: Sequence[np.ndarray], frame_indices: Sequence[int]) -> list[Detections]: ...
+
+
+@runtime_checkable
+class Tracker(Protocol):
+    """What counting needs of a tracker (the paper's, or a baseline), one instance per sub-region run.
+
+    The shape of roboflow/trackers' ``BaseTracker``: ``update`` one frame at a time, ``reset`` to start
+    a new sequence with ids from 1 again; ``finish`` closes the run and returns its tracks
+    (:class:`pepperq.track.Track`, ``counted`` set by the counting rule). Trackers are built by name
+    through :mod:`pepperq.track.registry`.
+    """
+
+    def update(self, dets: Detections, image: np.ndarray | None = None) -> np.ndarray:
+        """Feed one frame; returns (N,) int64 track id per detection row, -1 when unassigned."""
+        ...
+
+    def finish(self) -> list:
+        """Close the run; returns every track of it, sorted by id."""
+        ...
+
+    def reset(self) -> None:
+        """Forget every track and restart ids and frames (a new sequence)."""
+        ...

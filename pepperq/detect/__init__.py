@@ -1,12 +1,12 @@
 """pepperq.detect: Parallel-FRCNN / MultiClass-FRCNN (torchvision), COCO import, training, inference.
 
-``load_detector`` and the torch-based parts are imported lazily, so that using the ground-truth
-oracle (``pepperq.detect.oracle``) does not import torch.
+``load_detector`` and the torch-based parts are imported lazily, so that importing the package does
+not import torch. The ground-truth oracle is evaluation tooling: ``pepperq.evaluate.oracle``.
 """
 
 from __future__ import annotations
 
-__all__ = ["load_detector", "TorchDetector", "GroundTruthDetector", "DetectionNoise", "DEFAULT_MODEL_PATH"]
+__all__ = ["load_detector", "TorchDetector", "DEFAULT_MODEL_PATH"]
 
 
 def __getattr__(name: str):
@@ -14,8 +14,4 @@ def __getattr__(name: str):
         from pepperq.detect import inference
 
         return getattr(inference, name)
-    if name in ("GroundTruthDetector", "DetectionNoise"):
-        from pepperq.detect import oracle
-
-        return getattr(oracle, name)
     raise AttributeError(f"module 'pepperq.detect' has no attribute {name!r}")

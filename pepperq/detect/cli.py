@@ -224,7 +224,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from pepperq.detect.data import load_coco, parse_category_map
     from pepperq.detect.inference import load_detector
     from pepperq.detect.train import evaluate_model
-    from pepperq.evaluate.detection import write_plots, write_results
+    from pepperq.detect.metrics import write_plots, write_results
 
     det = load_detector(args.model, num_threads=args.threads)
     cmap = merge_category_maps(det.category_map, parse_category_map(args.category_map))

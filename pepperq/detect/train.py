@@ -34,7 +34,7 @@ from pepperq.detect.data import AugmentSettings, DetectionDataset, Sample, colla
 from pepperq.detect.inference import outputs_to_detections
 from pepperq.detect.models import BACKBONES, build_model
 from pepperq.detect.weights import load_weights, save_weights
-from pepperq.evaluate.detection import FrameTruth, evaluate_detections
+from pepperq.detect.metrics import FrameTruth, evaluate_detections
 from pepperq.types import QualityClasses
 
 __all__ = ["PARAMETER_GROUPS", "RUN_FILES", "TrainSettings", "TrainResult", "init_from_model", "new_run_dir",
@@ -228,7 +228,7 @@ def predict_samples(model: torch.nn.Module, config: DetectorConfig, samples: Seq
 
 
 def evaluate_model(model, config: DetectorConfig, samples: Sequence[Sample], **kwargs) -> dict:
-    """:func:`pepperq.evaluate.detection.evaluate_detections` of ``model`` on ``samples``."""
+    """:func:`pepperq.detect.metrics.evaluate_detections` of ``model`` on ``samples``."""
     preds = predict_samples(model, config, samples)
     truths = [FrameTruth(s.xyxy, s.quality, s.juvenile, s.ignore_xyxy) for s in samples]
     kwargs.setdefault("per_quality", config.variant == "multiclass")

@@ -4,7 +4,7 @@ by grid search on a train split; frame-rate sweeps and tracker comparisons.
 
 The library takes per-sub-region detection sequences from any source: the ground-truth oracle
 (:func:`gt_detections`), degraded ground truth as a detector stand-in (:func:`degrade_detections`, the
-noise model of :mod:`pepperq.detect.oracle`, re-exported here),
+noise model of :mod:`pepperq.evaluate.oracle`, re-exported here),
 or a real detector's saved detections — wrap each as a :class:`SubRegionSequence`.
 
 Which ground-truth count: the simulator's ``counts.json`` (``GroundTruth.counts``, the fruit in
@@ -29,10 +29,12 @@ import numpy as np
 from pepperq.capture.ground_truth import GroundTruth, iter_ground_truth
 from pepperq.capture.manifest import MANIFEST_NAME, CaptureError, Manifest, SubRegionRef
 from pepperq.config import TrackerConfig
-from pepperq.detect.oracle import DetectionNoise, degrade_detections, scene_shift_from_gt
-from pepperq.track.baselines import make_tracker
+from pepperq.evaluate.oracle import DetectionNoise, degrade_detections, scene_shift_from_gt
 from pepperq.track.boxes import centres_x
-from pepperq.track.paper import Track, count_by_quality
+from pepperq.track.count_rule import count_by_quality
+from pepperq.track.registry import make_tracker
+from pepperq.track.sequence import track_sequence
+from pepperq.track.tracks import Track
 from pepperq.capture.sources import batched, open_frames
 from pepperq.types import Detections, FrameDetector, QualityClasses
 
@@ -251,26 +253,37 @@ def load_sequences(
 def run_tracker(
     seq: SubRegionSequence, cfg: TrackerConfig, qualities: QualityClasses, tracker: str = "paper", frame_step: int = 1,
 ) -> list[Track]:
-    """Track one sub-region, optionally at a reduced frame rate.
+    """Track one sub-region, optionally at a reduced frame rate (the loop of the nightly run:
+    :func:`pepperq.track.sequence.track_sequence`).
 
     Args:
         seq: the sequence.
         cfg: tracker configuration.
         qualities: the quality classes (K).
-        tracker: ``"paper"`` or a baseline name (``sort``, ``bytetrack``, ``ocsort``).
+        tracker: a registered tracker name (:func:`pepperq.track.registry.tracker_names`).
         frame_step: keep every ``frame_step``-th frame (1 = full rate, 4 = a quarter of it).
 
     Returns:
         the tracks; their frame indices count the *kept* frames (frame f is original f * step).
+
+    Raises:
+        ValueError: ``frame_step`` < 1 or an unknown tracker.
     """
     if frame_step < 1:
         raise ValueError(f"frame_step must be >= 1, got {frame_step}")
     t = make_tracker(tracker, cfg, seq.manifest.frame_size, seq.manifest.direction, len(qualities),
                      frame_rate_hz=seq.manifest.frame_rate_hz / frame_step)
-    use_images = tracker == "paper" and cfg.motion_compensation and seq.images is not None
+    use_images = cfg.motion_compensation and seq.images is not None
+    kept = range(0, len(seq.detections), frame_step)
+    return track_sequence(_kept_frames(seq, kept, use_images), t, len(qualities), use_images=use_images,
+                          num_frames=len(kept))
+
+
+def _kept_frames(seq: SubRegionSequence, kept: range, use_images: bool) -> Iterator[tuple[int, Detections, Any]]:
+    """``(kept frame number, detections, image or None)`` of the kept frames ``kept`` of ``seq``."""
     it = iter(seq.images()) if use_images else None
     pending: tuple[int, np.ndarray] | None = None
-    for f in range(0, len(seq.detections), frame_step):
+    for n, f in enumerate(kept):
         image = None
         if it is not None:
             # Advance the image stream to frame f (frames may have been skipped as corrupt).
@@ -278,8 +291,7 @@ def run_tracker(
                 pending = next(it, (10**12, None))
             if pending[0] == f:
                 image = pending[1]
-        t.update(seq.detections[f], image)
-    return t.finish()
+        yield n, seq.detections[f], image
 
 
 def percent_error(estimated: int, gt: int) -> float | None:
@@ -419,7 +431,7 @@ def evaluate_counts(
         sequences: the sub-regions (any detection source).
         cfg: tracker configuration.
         qualities: the quality classes.
-        tracker: ``"paper"`` or a baseline name.
+        tracker: a registered tracker name (:func:`pepperq.track.registry.tracker_names`).
         frame_step: evaluate at 1/frame_step of the frame rate.
         with_mot: also compute HOTA / MOTA / IDF1 per sub-region and combined, on the counting
             region (box centres outside Z_start and Z_stop, for ground truth and tracks alike).

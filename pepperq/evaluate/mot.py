@@ -23,7 +23,7 @@ import numpy as np
 
 from pepperq.capture.ground_truth import GroundTruth
 from pepperq.track.boxes import iou_matrix
-from pepperq.track.paper import Track
+from pepperq.track.tracks import Track
 
 __all__ = [
     "MOT_METRIC_KEYS",

@@ -14,7 +14,7 @@ centre line during the run (so contiguous sub-regions of a row never count a fru
 also the simulator's ground-truth rule); ``"all_tracks"`` is the paper's count of every track.
 Modules: :mod:`~pepperq.track.paper` (the tracker), :mod:`~pepperq.track.motion` (image shift),
 :mod:`~pepperq.track.relink` (offline gap closing), :mod:`~pepperq.track.baselines` (SORT,
-ByteTrack, OC-SORT adapters), :mod:`~pepperq.track.synthetic` (box sequences for tests),
+ByteTrack, OC-SORT adapters), :mod:`~pepperq.simulate.detections` (box sequences for tests),
 :mod:`~pepperq.track.cli` (the commands).
 """
 

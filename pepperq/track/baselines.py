@@ -5,6 +5,7 @@
 baselines are used as shipped (their own Kalman filters, thresholds and births); they have no start
 / stop zones, which are the paper's own device. Their tracks are counted with the same rule as the
 paper tracker's (``TrackerConfig.count_rule``), so the comparison is of tracking, not of counting.
+They are made by name through :mod:`pepperq.track.registry`.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pepperq.track.count_rule import mark_centre_line_crossings
 from pepperq.track.tracks import Track
 from pepperq.types import Detections
 
-__all__ = ["BASELINES", "BaselineTracker", "make_tracker"]
+__all__ = ["BASELINES", "BaselineTracker"]
 
 
 def _sort(frame_rate: float):
@@ -116,28 +117,3 @@ class BaselineTracker:
             if self.count_line_x is not None:
                 self._finished = mark_centre_line_crossings(self._finished, self._frame, self.count_line_x)
         return self._finished
-
-
-def make_tracker(name: str, cfg, frame_size: tuple[int, int], direction: str, num_qualities: int,
-                 frame_rate_hz: float = 15.0):
-    """A tracker by name: ``"paper"`` (:class:`PaperTracker` with ``cfg``) or a baseline.
-
-    Args:
-        name: ``"paper"`` or one of :data:`BASELINES`.
-        cfg: :class:`pepperq.config.TrackerConfig` (the baselines use only its quality fusion and
-            counting rule).
-        frame_size: (width, height) px.
-        direction: the manifest's direction.
-        num_qualities: K.
-        frame_rate_hz: the (effective) frame rate.
-
-    Raises:
-        ValueError: unknown name.
-    """
-    if name == "paper":
-        from pepperq.track.paper import PaperTracker
-
-        return PaperTracker(cfg, frame_size=frame_size, direction=direction, num_qualities=num_qualities)
-    line = frame_size[0] * cfg.count_line_frac if cfg.count_rule == "centre_line" else None
-    return BaselineTracker(name, frame_rate_hz=frame_rate_hz, num_qualities=num_qualities,
-                           quality_fusion=cfg.quality_fusion, count_line_x=line)

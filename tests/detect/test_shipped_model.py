@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pepperq.detect.inference import DEFAULT_MODEL_PATH, load_detector
-from pepperq.evaluate.detection import FrameTruth, evaluate_detections
+from pepperq.detect.metrics import FrameTruth, evaluate_detections
 from pepperq.types import FrameDetector
 
 pytestmark = pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="no shipped model yet")

@@ -22,7 +22,7 @@ from pepperq.evaluate.counting import (
     tune_mean_score_per_quality,
     tune_tracker,
 )
-from pepperq.track.synthetic import synthetic_sequence, write_synthetic_capture
+from pepperq.simulate.detections import synthetic_sequence, write_synthetic_capture
 from pepperq.types import Detections, QualityClasses
 
 Q = QualityClasses()

@@ -11,7 +11,7 @@ from pepperq.capture.ground_truth import GroundTruth
 from pepperq.config import TrackerConfig
 from pepperq.evaluate.mot import gt_to_mot, mot_metrics, mot_metrics_official, read_mot_txt, tracks_to_mot, write_mot_txt
 from pepperq.track import PaperTracker
-from pepperq.track.synthetic import synthetic_sequence
+from pepperq.simulate.detections import synthetic_sequence
 
 motmetrics = pytest.importorskip("motmetrics")
 DATA = os.path.join(os.path.dirname(motmetrics.__file__), "data")

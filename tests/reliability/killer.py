@@ -66,7 +66,7 @@ def arm(point: str, after: int, ready: Path | None = None, go: Path | None = Non
 
     t = Trigger(after, pause if point == "pause" else die)
     if point == "detect":
-        from pepperq.detect.oracle import GroundTruthDetector
+        from pepperq.evaluate.oracle import GroundTruthDetector
 
         real_detect = GroundTruthDetector.detect_batch
 

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from pepperq.cli import main
-from pepperq.track.synthetic import synthetic_sequence, write_synthetic_capture
+from pepperq.simulate.detections import synthetic_sequence, write_synthetic_capture
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import pytest
 from pepperq.config import TrackerConfig
 from pepperq.track import PaperTracker
 from pepperq.track.motion import ImageShiftEstimator, estimate_shift
-from pepperq.track.synthetic import synthetic_sequence
+from pepperq.simulate.detections import synthetic_sequence
 
 
 def texture_strip(width: int, height: int = 480, seed: int = 0) -> np.ndarray:

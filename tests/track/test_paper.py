@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from pepperq.config import ConfigError, TrackerConfig
 from pepperq.track import PaperTracker, Track, count_by_quality, fuse_quality, greedy_match
-from pepperq.track.synthetic import synthetic_sequence
+from pepperq.simulate.detections import synthetic_sequence
 from pepperq.types import Detections, QualityClasses
 
 W, H = 640, 480

@@ -102,7 +102,7 @@ def test_joined_fragments_overlapping_in_time_keep_one_row_per_frame_the_detecte
 
 
 def test_backward_pass_joins_fragments_without_new_detections_or_mixing_fruit():
-    from pepperq.track.synthetic import synthetic_sequence
+    from pepperq.simulate.detections import synthetic_sequence
 
     # Jittered, often-missed fruit: some fragments of the forward pass are one backward track.
     seq = synthetic_sequence(num_frames=60, num_fruit=25, speed_px=10.0, box_size_px=(30, 50), miss_prob=0.3,

@@ -6,7 +6,7 @@ import io
 import numpy as np
 import pytest
 
-from pepperq.evaluate.detection import (
+from pepperq.detect.metrics import (
     FrameTruth,
     evaluate_detections,
     iou_matrix,
@@ -176,7 +176,7 @@ def test_cross_check_with_pycocotools():
 
 
 def test_ignore_regions_neither_reward_nor_penalise():
-    from pepperq.evaluate.detection import IGNORED
+    from pepperq.detect.metrics import IGNORED
 
     gt = np.array([[0, 0, 10, 10]], float)
     ignore = np.array([[50, 50, 60, 60]], float)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from pepperq.capture.ground_truth import GroundTruth
-from pepperq.detect.oracle import DetectionNoise, GroundTruthDetector, degrade_detections, scene_shift_from_gt
+from pepperq.evaluate.oracle import DetectionNoise, GroundTruthDetector, degrade_detections, scene_shift_from_gt
 from pepperq.types import FrameDetector, QualityClasses
 
 from tests.capture.helpers import make_manifest
