@@ -11,12 +11,12 @@ import importlib
 import logging
 import sys
 
-#: Stage modules that contribute sub-commands, in help order. A module that does not exist yet is skipped.
+#: Stage modules that contribute sub-commands, in help order. Count evaluation and tracker tuning span
+#: the stages (capture, detect, track), so their commands live in ``evaluate``, the layer above them.
 STAGE_MODULES = (
     "pepperq.simulate.cli",
-    "pepperq.capture.cli",
     "pepperq.detect.cli",
-    "pepperq.track.cli",
+    "pepperq.evaluate.cli",
     "pepperq.store.cli",
     "pepperq.report.cli",
 )
@@ -30,13 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in STAGE_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:
-                continue
-            raise
-        module.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 

@@ -27,8 +27,10 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 import numpy as np
 
 from pepperq.capture.ground_truth import GroundTruth, iter_ground_truth
-from pepperq.capture.manifest import MANIFEST_NAME, CaptureError, Manifest, SubRegionRef
+from pepperq.capture.manifest import (MANIFEST_NAME, CaptureError, Manifest, SubRegionRef, find_sub_regions, iter_dates,
+                                      load_manifest)
 from pepperq.config import TrackerConfig
+from pepperq.evaluate.grids import DEFAULT_GRID
 from pepperq.evaluate.oracle import DetectionNoise, degrade_detections, scene_shift_from_gt
 from pepperq.track.boxes import centres_x
 from pepperq.track.count_rule import count_by_quality
@@ -43,6 +45,7 @@ __all__ = [
     "CountTable",
     "DetectionNoise",
     "SubRegionSequence",
+    "capture_qualities",
     "count_error_objective",
     "degrade_detections",
     "evaluate_counts",
@@ -138,6 +141,29 @@ def load_sub_regions(captures: str | Path, dates: Sequence[str] | None = None) -
     if not out:
         raise CaptureError(f"{captures}: no sub-region with ground truth found")
     return out
+
+
+def capture_qualities(captures: Sequence[str | Path]) -> QualityClasses:
+    """The quality classes the captures' manifests name (their ``qualities``: the crop's classes).
+
+    Every manifest that names qualities must name the same ones; when none does, the default
+    (pepper) classes (:class:`~pepperq.types.QualityClasses`), as the oracle assumes.
+
+    Raises:
+        CaptureError: two manifests name different qualities (the message names both folders).
+    """
+    found: tuple[str, ...] | None = None
+    where = ""
+    for folder in captures:
+        for day in iter_dates(folder):
+            for ref in find_sub_regions(folder, day).found:
+                names = load_manifest(ref.path).qualities
+                if names is None:
+                    continue
+                if found is not None and tuple(names) != found:
+                    raise CaptureError(f"{ref.path}: qualities {list(names)} differ from {list(found)} of {where}")
+                found, where = tuple(names), str(ref.path)
+    return QualityClasses(found) if found else QualityClasses()
 
 
 def _image_factory(ref: SubRegionRef, manifest: Manifest) -> ImageFactory:
@@ -508,16 +534,6 @@ def count_error_objective(table: CountTable) -> tuple[float, float]:
     total = float(sum(abs(r.signed_error["total"]) for r in subs))
     per_q = float(sum(abs(r.signed_error[q]) for r in subs for q in table.qualities))
     return total, per_q
-
-
-#: The default tuning grid (the paper tuned gamma_dt, gamma_merge, gamma_bndry; zones were set empirically).
-DEFAULT_GRID: dict[str, tuple[float, ...]] = {
-    "min_match_iou": (0.1, 0.2, 0.3, 0.4, 0.5),
-    "merge_iou": (0.2, 0.3, 0.4, 0.5, 0.6),
-    "boundary_containment": (0.3, 0.5, 0.7, 0.9),
-    "start_zone_frac": (0.1, 0.2),
-    "stop_zone_frac": (0.1, 0.15),
-}
 
 
 _TUNE_STATE: tuple = ()

@@ -12,10 +12,13 @@ Public API::
 ``TrackerConfig.count_rule = "centre_line"`` only tracks whose centre crosses the image's vertical
 centre line during the run (so contiguous sub-regions of a row never count a fruit twice, which is
 also the simulator's ground-truth rule); ``"all_tracks"`` is the paper's count of every track.
-Modules: :mod:`~pepperq.track.paper` (the tracker), :mod:`~pepperq.track.motion` (image shift),
+Modules: :mod:`~pepperq.track.paper` (the tracker), :mod:`~pepperq.track.tracks` (a track and its
+quality fusion), :mod:`~pepperq.track.building` (tracks from a tracker's log),
+:mod:`~pepperq.track.count_rule` (what is counted), :mod:`~pepperq.track.motion` (image shift),
 :mod:`~pepperq.track.relink` (offline gap closing), :mod:`~pepperq.track.baselines` (SORT,
-ByteTrack, OC-SORT adapters), :mod:`~pepperq.simulate.detections` (box sequences for tests),
-:mod:`~pepperq.track.cli` (the commands).
+ByteTrack, OC-SORT adapters), :mod:`~pepperq.track.registry` (trackers by name),
+:mod:`~pepperq.track.sequence` (the one loop feeding a sequence to a tracker). The commands that
+evaluate and tune the tracker are in :mod:`pepperq.evaluate.cli`.
 """
 
 from pepperq.track.count_rule import count_by_quality

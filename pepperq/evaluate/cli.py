@@ -1,4 +1,4 @@
-"""Tracking and count-evaluation commands.
+"""Count-evaluation and tracker-tuning commands (they span capture, detect and track, so they live here).
 
 ``pepperq evaluate-counts``   the paper's table of tracking results (estimated vs GT per quality)
 ``pepperq tune-tracker``      grid search of the tracker thresholds on a train split
@@ -23,6 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from pepperq.config import ConfigError, TrackerConfig, from_mapping, load_farm_config
+from pepperq.evaluate.grids import TUNING_GRIDS
+from pepperq.track.registry import tracker_names
 from pepperq.types import QualityClasses
 
 
@@ -83,15 +85,29 @@ def _common(p: argparse.ArgumentParser, split_flag: str = "--split") -> None:
     p.add_argument("--json", type=Path, help="write the result as JSON here")
 
 
-def _sequences(args: argparse.Namespace, qualities: QualityClasses, with_images: bool = False):
+def _detector(args: argparse.Namespace):
+    """The model of ``--detections model`` (``None`` for the ground-truth sources)."""
+    if args.detections != "model":
+        return None
+    from pepperq.detect import load_detector
+
+    return load_detector(args.model, num_threads=args.threads)
+
+
+def _qualities(args: argparse.Namespace, detector) -> QualityClasses:
+    """The crop's quality classes: the model's, else those the captures' manifests name."""
+    from pepperq.evaluate.counting import capture_qualities
+
+    return detector.qualities if detector is not None else capture_qualities(args.captures)
+
+
+def _sequences(args: argparse.Namespace, with_images: bool = False):
+    """The selected sub-region sequences and their quality classes (see :func:`_qualities`)."""
     from pepperq.capture.manifest import CaptureError
     from pepperq.evaluate.counting import load_sequences, select_sequences
 
-    detector = None
-    if args.detections == "model":
-        from pepperq.detect import load_detector
-
-        detector = load_detector(args.model, num_threads=args.threads)
+    detector = _detector(args)
+    qualities = _qualities(args, detector)
     seqs, where = [], {}
     for folder in args.captures:
         for seq in load_sequences(folder, qualities, args.detections, seed=args.seed, with_images=with_images,
@@ -102,19 +118,14 @@ def _sequences(args: argparse.Namespace, qualities: QualityClasses, with_images:
                                    "captures folders evaluated together need distinct dates")
             where[seq.ref.key] = folder
             seqs.append(seq)
-    return select_sequences(seqs, args.split)
-
-
-def _qualities(args: argparse.Namespace) -> QualityClasses:
-    return QualityClasses()
+    return select_sequences(seqs, args.split), qualities
 
 
 def _evaluate_counts(args: argparse.Namespace) -> int:
     from pepperq.evaluate.counting import evaluate_counts
 
-    q = _qualities(args)
     cfg = _tracker_config(args)
-    seqs = _sequences(args, q, with_images=cfg.motion_compensation)
+    seqs, q = _sequences(args, with_images=cfg.motion_compensation)
     table = evaluate_counts(seqs, cfg, q, tracker=args.tracker, frame_step=args.frame_step, with_mot=args.mot,
                             settings={"detections": args.detections, "split": args.split, "seed": args.seed},
                             mot_min_visible_fraction=args.min_visible_fraction, mot_export_dir=args.mot_export)
@@ -129,68 +140,6 @@ def _evaluate_counts(args: argparse.Namespace) -> int:
     return 0
 
 
-_GRIDS = {
-    # A two-point grid for smoke tests.
-    "quick": {"min_match_iou": (0.3, 0.5)},
-    # The paper tuned gamma_dt, gamma_merge, gamma_bndry on its train split and set the zones empirically.
-    "paper": {
-        "min_match_iou": (0.2, 0.3, 0.4, 0.5),
-        "merge_iou": (0.3, 0.4, 0.5, 0.6),
-        "boundary_containment": (0.5, 0.7, 0.9),
-        "start_zone_frac": (0.1, 0.2),
-        "stop_zone_frac": (0.1, 0.15),
-    },
-    # Beyond the paper: the same with offline re-linking and its gap / IoU.
-    "extended": {
-        "min_match_iou": (0.2, 0.3, 0.4),
-        "merge_iou": (0.3, 0.4, 0.5),
-        "boundary_containment": (0.5, 0.9),
-        "start_zone_frac": (0.1, 0.2),
-        "stop_zone_frac": (0.1, 0.15),
-        "relink_max_gap_frames": (0, 60),
-        "relink_max_distance": (0.5, 1.0, 1.5),
-        "backward_min_shared": (0, 3),
-    },
-    # For a noisy detector: also the track-confirmation length that discards short spurious tracks.
-    "noisy": {
-        "min_match_iou": (0.2, 0.3),
-        "merge_iou": (0.3, 0.4),
-        "boundary_containment": (0.5, 0.9),
-        "start_zone_frac": (0.1, 0.2),
-        "stop_zone_frac": (0.15,),
-        "relink_max_gap_frames": (0, 60),
-        "relink_max_distance": (1.0,),
-        "min_track_detections": (1, 3, 6),
-        "min_track_mean_score": (0.0, 0.7),
-        "backward_min_shared": (0, 3),
-    },
-    # For a real detector's detections (--detections model): its score threshold matters too.
-    "detector": {
-        "min_match_iou": (0.2, 0.3),
-        "merge_iou": (0.3, 0.4),
-        "boundary_containment": (0.5, 0.9),
-        "start_zone_frac": (0.1, 0.2),
-        "stop_zone_frac": (0.15,),
-        "relink_max_gap_frames": (0, 60),
-        "relink_max_distance": (1.0,),
-        "min_track_detections": (3, 6, 10),
-        "min_track_mean_score": (0.0, 0.7, 0.8),
-        "min_score": (0.5, 0.7),
-        "backward_min_shared": (0, 3),
-        # A second box taking over a fruit overlapped the old track by 3-5 frames on farm 2.
-        "relink_max_overlap_frames": (0, 6),
-    },
-    # A second pass from a tuned config (--tracker-json): the offline re-linking's reach. The visible box of a
-    # half-hidden fruit is off its centre, so the predicted position misses by more than one box size.
-    "relink": {
-        "relink_max_gap_frames": (30, 60, 90),
-        "relink_max_distance": (1.0, 1.5, 2.0),
-        "relink_max_area_ratio": (2.0, 3.0),
-        "relink_max_overlap_frames": (0, 6, 12, 24),
-    },
-}
-
-
 def _pct(value: float | None) -> str:
     return "n/a (no such fruit)" if value is None else f"{value:.2f} %"
 
@@ -199,10 +148,9 @@ def _tune(args: argparse.Namespace) -> int:
     from pepperq.evaluate.counting import (DEFAULT_MEAN_SCORE_VALUES, evaluate_counts, tune_mean_score_per_quality,
                                            tune_tracker)
 
-    q = _qualities(args)
     base = _tracker_config(args)
-    train = _sequences(args, q)
-    best, results = tune_tracker(train, base, q, _GRIDS[args.grid], workers=args.workers)
+    train, q = _sequences(args)
+    best, results = tune_tracker(train, base, q, TUNING_GRIDS[args.grid], workers=args.workers)
     print(f"train split: {len(train)} sub-regions; {len(results)} grid points ({args.grid} grid)")
     print("best 5 (objective = sum |total error| over sub-regions, then sum |per-quality errors|):")
     for r in results[:5]:
@@ -224,7 +172,7 @@ def _tune(args: argparse.Namespace) -> int:
           + ", ".join(f"{k} {_pct(v)}" for k, v in summ["quality_error_pct"].items()))
     _write_json(args.json, {"train_split": args.split, "train_sub_regions": [s.ref.key for s in train],
                             "captures": [str(c) for c in args.captures],
-                            "grid": {k: list(v) for k, v in _GRIDS[args.grid].items()},
+                            "grid": {k: list(v) for k, v in TUNING_GRIDS[args.grid].items()},
                             "best_config": dataclasses.asdict(best), "train_table": table.to_json(),
                             "results": results, "per_quality_mean_score": per_quality})
     return 0
@@ -233,9 +181,8 @@ def _tune(args: argparse.Namespace) -> int:
 def _compare(args: argparse.Namespace) -> int:
     from pepperq.evaluate.counting import evaluate_counts
 
-    q = _qualities(args)
     cfg = _tracker_config(args)
-    seqs = _sequences(args, q)
+    seqs, q = _sequences(args)
     rows = []
     for name in args.trackers:
         table = evaluate_counts(seqs, cfg, q, tracker=name, with_mot=True,
@@ -275,13 +222,12 @@ def _per_rate(cfg: TrackerConfig, step: int) -> TrackerConfig:
 def _sweep(args: argparse.Namespace) -> int:
     from pepperq.evaluate.counting import evaluate_counts
 
-    q = _qualities(args)
     cfg = _tracker_config(args)
     variants = {
         "plain": dataclasses.replace(cfg, motion_compensation=False),
         "compensated": dataclasses.replace(cfg, motion_compensation=True),
     }
-    seqs = _sequences(args, q, with_images=not args.no_images)
+    seqs, q = _sequences(args, with_images=not args.no_images)
     out = []
     print(f"{len(seqs)} sub-regions, detections: {args.detections}, motion from "
           f"{'detections only' if args.no_images else 'images (phase correlation)'}; at 1/N of the rate "
@@ -311,7 +257,7 @@ def register(subparsers) -> None:
                               description="Track every sub-region and tabulate estimated vs ground-truth counts per "
                               "quality, per sub-region, per day and combined, with percent errors.")
     _common(p)
-    p.add_argument("--tracker", default="paper", choices=("paper", "sort", "bytetrack", "ocsort"))
+    p.add_argument("--tracker", default="paper", choices=tracker_names())
     p.add_argument("--frame-step", type=int, default=1, help="use every N-th frame (N=4: a quarter of the rate)")
     p.add_argument("--mot", action="store_true", help="also compute HOTA / MOTA / IDF1")
     p.add_argument("--mot-export", type=Path, metavar="DIR",
@@ -323,7 +269,7 @@ def register(subparsers) -> None:
                               description="Grid search of gamma_dt, gamma_merge, gamma_bndry and the zones on the "
                               "train split, minimising count error. Never pass the eval split here.")
     _common(p, "--train-split")
-    p.add_argument("--grid", choices=sorted(_GRIDS), default="paper")
+    p.add_argument("--grid", choices=sorted(TUNING_GRIDS), default="paper")
     p.add_argument("--per-quality-mean-score", type=float, nargs="*", default=None, metavar="V",
                    help="after the grid, choose the track mean-score limit per quality class from these values "
                    "(none given: 0, 0.5, 0.6, ..., 0.95)")
@@ -337,8 +283,7 @@ def register(subparsers) -> None:
                               description="Run the paper's tracker and the `trackers` package baselines on the same "
                               "detections; count error and HOTA / MOTA / IDF1 side by side.")
     _common(p)
-    p.add_argument("--trackers", nargs="+", default=["paper", "sort", "bytetrack", "ocsort"],
-                   choices=("paper", "sort", "bytetrack", "ocsort"))
+    p.add_argument("--trackers", nargs="+", default=list(tracker_names()), choices=tracker_names())
     p.set_defaults(func=_compare)
 
     p = subparsers.add_parser("frame-rate-sweep", help="plain vs motion-compensated tracker at reduced frame rates",
