@@ -123,8 +123,17 @@ def test_baselines_run_through_the_same_evaluation(captures, name):
     root, _ = captures
     table = evaluate_counts(load_sequences(root, Q, "gt", dates=["2026-12-01"]), TrackerConfig(), Q, tracker=name,
                             with_mot=True)
-    assert table.combined.estimated["total"] > 0
     assert table.settings["tracker"] == name
+    # Ground-truth boxes are easy: every baseline counts each sub-region within 2 fruit of the truth
+    # (a tracker that lost or duplicated tracks, or a counting rule not applied, is off by far more).
+    subs = [r for r in table.rows if r.level == "sub_region"]
+    assert len(subs) == 2 and all(abs(r.signed_error["total"]) <= 2 for r in subs), [r.signed_error for r in subs]
+    # The table is the baseline's own tracks counted by the shared rule, not the paper tracker's.
+    seq = load_sequences(root, Q, "gt", dates=["2026-12-01"])[0]
+    from pepperq.track import count_by_quality
+
+    assert subs[0].estimated == count_by_quality(run_tracker(seq, TrackerConfig(), Q, tracker=name), Q)
+    assert table.mot["COMBINED"]["HOTA"] > 50
 
 
 def test_tuning_uses_only_train_and_prefers_lower_error(captures):

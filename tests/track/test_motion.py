@@ -38,7 +38,9 @@ def test_estimator_needs_two_images_and_refuses_mismatched_shapes():
     est = ImageShiftEstimator()
     strip = texture_strip(800)
     assert est.update(strip[:, :640]) is None
-    assert est.update(strip[:, 8:648]) is not None
+    # The camera moved 8 px right: the scene moved 8 px left. Then 20 px more, measured from the last image.
+    np.testing.assert_allclose(est.update(strip[:, 8:648]), [-8.0, 0.0], atol=1.0)
+    np.testing.assert_allclose(est.update(strip[:, 28:668]), [-20.0, 0.0], atol=1.0)
     with pytest.raises(ValueError, match="same shape"):
         estimate_shift(strip[:, :640], strip[:100, :640])
     # A blank image gives no reliable peak: shift unknown, not a wrong number.
