@@ -215,3 +215,86 @@ def test_pipeline_imports_the_report_stage_but_never_prefect() -> None:
             "bad = sorted(m for m in sys.modules if m == 'prefect' or m.startswith('prefect.')); "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+# --------------------------------------------------------------------------------------------- one loop, any tracker
+@pytest.fixture(scope="module")
+def small_farm(tmp_path_factory) -> Path:
+    """A small simulated farm: 1 night, 2 rows of 2 sub-regions, 48 frames each (fruit cross the centre line)."""
+    from pepperq.simulate import FarmSpec
+    from pepperq.simulate.writer import simulate_farm
+
+    out = tmp_path_factory.mktemp("farm")
+    simulate_farm(out, FarmSpec(seed=5, start_date=dt.date.fromisoformat(DATE), days=1, rows=("row-01", "row-02"),
+                                sub_regions_per_row=2, frames_per_sub_region=48, frame_rate_hz=15.0, speed_m_s=0.2,
+                                foliage=("sparse",), frame_size=(160, 120), fruit_per_m=30.0))
+    return out
+
+
+def _nightly_tracks(captures: Path, store_root: Path, **kw) -> tuple[dict, dict]:
+    """Counts and (track id, first, last frame, counted) per sub-region key, through pipeline.run_sub_region."""
+    counts = {}
+    for sr in pipeline.plan_night(captures, DATE, store_root)["valid"]:
+        res = pipeline.run_sub_region(captures, DATE, sr["row"], sr["sub_region"], store_root, model="oracle", **kw)
+        counts[res["key"]] = res["counts"]
+    store = TrackStore(store_root)
+    store.refresh_views()
+    rows = store.query("SELECT row, sub_region, track_id, first_frame, last_frame, counted FROM tracks "
+                       "ORDER BY row, sub_region, track_id").to_pylist()
+    tracks: dict[str, list] = {}
+    for r in rows:
+        tracks.setdefault(f"{DATE}/{r['row']}/{r['sub_region']}", []).append(
+            (r["track_id"], r["first_frame"], r["last_frame"], r["counted"]))
+    return counts, tracks
+
+
+@pytest.mark.parametrize("tracker_name", ["paper", "bytetrack"], ids=["paper", "bytetrack"])
+def test_the_nightly_run_and_the_count_evaluation_share_one_tracking_loop(small_farm, tmp_path, tracker_name):
+    """The figures the README quotes (evaluate) are the farm's (nightly): same counts and tracks per sub-region."""
+    from pepperq.evaluate.counting import evaluate_counts, load_sequences, run_tracker
+
+    q = QualityClasses()
+    nightly_counts, nightly_tracks = _nightly_tracks(small_farm, tmp_path / "store", tracker_name=tracker_name)
+    cfg = pipeline.resolve_tracker_settings("oracle").config
+    seqs = load_sequences(small_farm, q, "gt", min_visible_fraction=pipeline.ORACLE_MIN_VISIBLE_FRACTION)
+    table = evaluate_counts(seqs, cfg, q, tracker=tracker_name)
+    evaluated = {r.key: r.estimated for r in table.rows if r.level == "sub_region"}
+    assert len(evaluated) == 4 and sum(c["total"] for c in evaluated.values()) > 4
+    assert evaluated == nightly_counts
+    for seq in seqs:
+        tracks = run_tracker(seq, cfg, q, tracker=tracker_name)
+        assert [(t.track_id, t.first_frame, t.last_frame, t.counted) for t in tracks] == nightly_tracks[seq.ref.key]
+
+
+def test_a_night_counted_with_another_tracker_records_it(small_farm, tmp_path):
+    import json
+
+    from pepperq.evaluate.counting import load_sequences, run_tracker
+
+    def recorded(store_root: Path) -> dict:
+        (run,) = TrackStore(store_root).query("SELECT tracker_params FROM runs").to_pylist()
+        return json.loads(run["tracker_params"])
+
+    res = pipeline.run_sub_region(small_farm, DATE, "row-01", "sub-01", tmp_path / "bt", model="oracle",
+                                  tracker_name="bytetrack", publish=True)
+    pipeline.run_sub_region(small_farm, DATE, "row-01", "sub-01", tmp_path / "paper", model="oracle")
+    params = recorded(tmp_path / "bt")
+    assert params["tracker_name"] == "bytetrack" and recorded(tmp_path / "paper")["tracker_name"] == "paper"
+    assert params["min_match_iou"] == pipeline.ORACLE_TRACKER["min_match_iou"]  # the settings stay recorded too
+    # ByteTrack really ran: its track count is its own, not the paper tracker's.
+    seq = next(s for s in load_sequences(small_farm, QualityClasses(), "gt", min_visible_fraction=0.3)
+               if s.ref.key.endswith("row-01/sub-01"))
+    cfg = pipeline.resolve_tracker_settings("oracle").config
+    assert res["num_tracks"] == len(run_tracker(seq, cfg, QualityClasses(), tracker="bytetrack"))
+    assert res["num_tracks"] != len(run_tracker(seq, cfg, QualityClasses(), tracker="paper"))
+
+
+def test_an_unknown_tracker_is_refused_naming_the_known_ones(small_farm, tmp_path):
+    with pytest.raises(ValueError, match=r"unknown tracker 'kalman'.*paper, sort, bytetrack, ocsort"):
+        pipeline.run_sub_region(small_farm, DATE, "row-01", "sub-01", tmp_path / "store", model="oracle",
+                                tracker_name="kalman")
+    with pytest.raises(ValueError, match="registered trackers: paper"):
+        pipeline.process_sub_region(SubRegionRef(small_farm, dt.date.fromisoformat(DATE), "row-01", "sub-01"),
+                                    pipeline.make_detector_factory("oracle"), TrackerConfig(),
+                                    TrackStore(tmp_path / "store"), tracker_name="kalman")
+    assert not (tmp_path / "store").exists() or not any((tmp_path / "store").rglob("*.parquet"))
