@@ -148,10 +148,12 @@ class TrackerSettings:
     tracker_name: str = DEFAULT_TRACKER
 
     def record(self) -> str:
-        """The run record's ``tracker_params``: the settings' values plus ``settings_source`` and
-        ``tracker_name``, as JSON."""
-        return json.dumps({"settings_source": self.source, "tracker_name": self.tracker_name,
-                           **dataclasses.asdict(self.config)}, sort_keys=True)
+        """The run record's ``tracker_params``: the settings' values plus ``settings_source``, as JSON,
+        and ``tracker_name`` when it is not the paper's tracker (the paper's records stay as they always
+        were, so the ``tracker_settings`` view groups a store's old and new nights together)."""
+        named = {} if self.tracker_name == DEFAULT_TRACKER else {"tracker_name": self.tracker_name}
+        return json.dumps({"settings_source": self.source, **named, **dataclasses.asdict(self.config)},
+                          sort_keys=True)
 
 
 def _model_card(model: str | None) -> Path:
@@ -428,7 +430,8 @@ def process_sub_region(
         tracker_source: where ``tracker_cfg`` came from, in plain words (recorded with its values in
             the run record's ``tracker_params``; see :class:`TrackerSettings`).
         tracker_name: the tracker to run, one of :func:`pepperq.track.registry.tracker_names`
-            (``"paper"``, ``"sort"``, ``"bytetrack"``, ...; recorded in ``tracker_params``).
+            (``"paper"``, ``"sort"``, ``"bytetrack"``, ...; any but ``"paper"`` is recorded in
+            ``tracker_params`` as ``tracker_name``).
 
     Returns:
         ``{"key", "run_id", "status": "ok", "frames_read", "frames_skipped", "frames_missing",

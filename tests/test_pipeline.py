@@ -279,7 +279,11 @@ def test_a_night_counted_with_another_tracker_records_it(small_farm, tmp_path):
                                   tracker_name="bytetrack", publish=True)
     pipeline.run_sub_region(small_farm, DATE, "row-01", "sub-01", tmp_path / "paper", model="oracle")
     params = recorded(tmp_path / "bt")
-    assert params["tracker_name"] == "bytetrack" and recorded(tmp_path / "paper")["tracker_name"] == "paper"
+    assert params["tracker_name"] == "bytetrack"
+    # The paper tracker's record is as it always was (TrackerConfig values and their source only).
+    paper_params = recorded(tmp_path / "paper")
+    assert "tracker_name" not in paper_params and paper_params.pop("settings_source")
+    assert TrackerConfig(**paper_params) == pipeline.resolve_tracker_settings("oracle").config
     assert params["min_match_iou"] == pipeline.ORACLE_TRACKER["min_match_iou"]  # the settings stay recorded too
     # ByteTrack really ran: its track count is its own, not the paper tracker's.
     seq = next(s for s in load_sequences(small_farm, QualityClasses(), "gt", min_visible_fraction=0.3)
