@@ -12,13 +12,18 @@ Public API::
 ``TrackerConfig.count_rule = "centre_line"`` only tracks whose centre crosses the image's vertical
 centre line during the run (so contiguous sub-regions of a row never count a fruit twice, which is
 also the simulator's ground-truth rule); ``"all_tracks"`` is the paper's count of every track.
-Modules: :mod:`~pepperq.track.paper` (the tracker), :mod:`~pepperq.track.motion` (image shift),
+Modules: :mod:`~pepperq.track.paper` (the tracker), :mod:`~pepperq.track.tracks` (a track and its
+quality fusion), :mod:`~pepperq.track.building` (tracks from a tracker's log),
+:mod:`~pepperq.track.count_rule` (what is counted), :mod:`~pepperq.track.motion` (image shift),
 :mod:`~pepperq.track.relink` (offline gap closing), :mod:`~pepperq.track.baselines` (SORT,
-ByteTrack, OC-SORT adapters), :mod:`~pepperq.track.synthetic` (box sequences for tests),
-:mod:`~pepperq.track.cli` (the commands).
+ByteTrack, OC-SORT adapters), :mod:`~pepperq.track.registry` (trackers by name),
+:mod:`~pepperq.track.sequence` (the one loop feeding a sequence to a tracker). The commands that
+evaluate and tune the tracker are in :mod:`pepperq.evaluate.cli`.
 """
 
-from pepperq.track.paper import PaperTracker, Track, count_by_quality, fuse_quality, greedy_match
+from pepperq.track.count_rule import count_by_quality
+from pepperq.track.paper import PaperTracker, greedy_match
+from pepperq.track.tracks import Track, fuse_quality
 from pepperq.track.relink import relink_tracks
 
 __all__ = ["PaperTracker", "Track", "count_by_quality", "fuse_quality", "greedy_match", "relink_tracks"]
