@@ -69,6 +69,27 @@ class BackboneSpec:
     #: Input normalisation (torchvision's transform): ImageNet statistics, or what the pretrained weights expect.
     image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
     image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    #: RPN proposals kept before / after NMS per image, in training and at test time (torchvision: 2000/2000
+    #: and 1000/1000; a few fruit per frame need far fewer, and fewer is faster on CPU).
+    rpn_pre_nms_top_n_train: int = 600
+    rpn_post_nms_top_n_train: int = 300
+    rpn_pre_nms_top_n_test: int = 300
+    rpn_post_nms_top_n_test: int = 150
+    #: Anchors sampled per image for the RPN loss.
+    rpn_batch_size_per_image: int = 256
+    #: RoIs sampled per image for the box (and quality) loss (torchvision: 512).
+    box_batch_size_per_image: int = 128
+    #: IoU with a ground-truth box at or above which a RoI is fruit, below which it is background.
+    box_fg_iou_thresh: float = 0.5
+    box_bg_iou_thresh: float = 0.5
+    #: Share of fruit RoIs in a sampled batch.
+    box_positive_fraction: float = 0.25
+    #: IoU above which the box head's NMS drops the lower-scored of two detections of one class.
+    box_nms_thresh: float = 0.5
+    #: RoIAlign output side (the box head sees ``fpn_channels * roi_output_size ** 2`` features) and its
+    #: sampling points per bin.
+    roi_output_size: int = 7
+    roi_sampling_ratio: int = 1
 
 
 #: Named backbones. Fruit at 320 px input (scale 0.5 of 640x480): 20-55 px, juvenile 8-18 px.
@@ -252,9 +273,10 @@ def build_model(config: DetectorConfig, pretrained_backbone: bool = False) -> Fa
         raise ValueError(f"backbone {config.backbone}: {levels} FPN levels but {len(spec.anchor_sizes)} anchor sizes")
     anchors = AnchorGenerator(tuple((s,) for s in spec.anchor_sizes), ((0.5, 1.0, 2.0),) * levels)
     featmap_names = [str(i) for i in range(len(spec.stages))]
-    roi_pool = MultiScaleRoIAlign(featmap_names=featmap_names, output_size=7, sampling_ratio=1)
+    roi_pool = MultiScaleRoIAlign(featmap_names=featmap_names, output_size=spec.roi_output_size,
+                                  sampling_ratio=spec.roi_sampling_ratio)
     rep = spec.representation_size
-    box_head = TwoMLPHead(spec.fpn_channels * 7 * 7, rep)
+    box_head = TwoMLPHead(spec.fpn_channels * spec.roi_output_size ** 2, rep)
     k = len(config.qualities)
     num_classes = 2 if config.variant == "parallel" else k + 1
     model = FasterRCNN(
@@ -265,32 +287,41 @@ def build_model(config: DetectorConfig, pretrained_backbone: bool = False) -> Fa
         image_mean=list(spec.image_mean),
         image_std=list(spec.image_std),
         rpn_anchor_generator=anchors,
-        rpn_pre_nms_top_n_train=600,
-        rpn_post_nms_top_n_train=300,
-        rpn_pre_nms_top_n_test=300,
-        rpn_post_nms_top_n_test=150,
-        rpn_batch_size_per_image=256,
+        rpn_pre_nms_top_n_train=spec.rpn_pre_nms_top_n_train,
+        rpn_post_nms_top_n_train=spec.rpn_post_nms_top_n_train,
+        rpn_pre_nms_top_n_test=spec.rpn_pre_nms_top_n_test,
+        rpn_post_nms_top_n_test=spec.rpn_post_nms_top_n_test,
+        rpn_batch_size_per_image=spec.rpn_batch_size_per_image,
         box_roi_pool=roi_pool,
         box_head=box_head,
         box_predictor=FastRCNNPredictor(rep, num_classes),
         box_score_thresh=config.score_threshold,
+        box_nms_thresh=spec.box_nms_thresh,
         box_detections_per_img=config.detections_per_img,
-        box_batch_size_per_image=128,
+        box_fg_iou_thresh=spec.box_fg_iou_thresh,
+        box_bg_iou_thresh=spec.box_bg_iou_thresh,
+        box_batch_size_per_image=spec.box_batch_size_per_image,
+        box_positive_fraction=spec.box_positive_fraction,
     )
     if config.variant == "parallel":
-        old = model.roi_heads
-        model.roi_heads = QualityRoIHeads(
-            old.box_roi_pool,
-            old.box_head,
-            old.box_predictor,
-            fg_iou_thresh=0.5,
-            bg_iou_thresh=0.5,
-            batch_size_per_image=128,
-            positive_fraction=0.25,
-            bbox_reg_weights=None,
-            score_thresh=config.score_threshold,
-            nms_thresh=0.5,
-            detections_per_img=config.detections_per_img,
-            quality_predictor=nn.Linear(rep, k),
-        )
+        model.roi_heads = _quality_roi_heads(model.roi_heads, spec, config, nn.Linear(rep, k))
     return model
+
+
+def _quality_roi_heads(stock: RoIHeads, spec: BackboneSpec, config: DetectorConfig,
+                       quality_predictor: nn.Module) -> QualityRoIHeads:
+    """The stock RoI heads' pool, box head and predictor, with the spec's sampling and NMS and a quality layer."""
+    return QualityRoIHeads(
+        stock.box_roi_pool,
+        stock.box_head,
+        stock.box_predictor,
+        fg_iou_thresh=spec.box_fg_iou_thresh,
+        bg_iou_thresh=spec.box_bg_iou_thresh,
+        batch_size_per_image=spec.box_batch_size_per_image,
+        positive_fraction=spec.box_positive_fraction,
+        bbox_reg_weights=None,
+        score_thresh=config.score_threshold,
+        nms_thresh=spec.box_nms_thresh,
+        detections_per_img=config.detections_per_img,
+        quality_predictor=quality_predictor,
+    )

@@ -107,3 +107,50 @@ def test_unknown_backbone():
     with pytest.raises(ValueError, match="unknown backbone"):
         build_model(DetectorConfig(backbone="resnet9000"))
     assert "convnet_fpn" in BACKBONES
+
+
+# The RPN / RoI numbers every saved model was trained with; BackboneSpec's defaults must keep them.
+SHIPPED_RPN_ROI = dict(rpn_pre_nms_top_n_train=600, rpn_post_nms_top_n_train=300, rpn_pre_nms_top_n_test=300,
+                       rpn_post_nms_top_n_test=150, rpn_batch_size_per_image=256, box_batch_size_per_image=128,
+                       box_fg_iou_thresh=0.5, box_bg_iou_thresh=0.5, box_positive_fraction=0.25, box_nms_thresh=0.5,
+                       roi_output_size=7, roi_sampling_ratio=1)
+
+
+def _rpn_roi_settings(model) -> dict:
+    rpn, roi = model.rpn, model.roi_heads
+    return dict(
+        rpn_pre_nms_top_n_train=rpn._pre_nms_top_n["training"], rpn_post_nms_top_n_train=rpn._post_nms_top_n["training"],
+        rpn_pre_nms_top_n_test=rpn._pre_nms_top_n["testing"], rpn_post_nms_top_n_test=rpn._post_nms_top_n["testing"],
+        rpn_batch_size_per_image=rpn.fg_bg_sampler.batch_size_per_image,
+        box_batch_size_per_image=roi.fg_bg_sampler.batch_size_per_image,
+        box_fg_iou_thresh=roi.proposal_matcher.high_threshold, box_bg_iou_thresh=roi.proposal_matcher.low_threshold,
+        box_positive_fraction=roi.fg_bg_sampler.positive_fraction, box_nms_thresh=roi.nms_thresh,
+        roi_output_size=roi.box_roi_pool.output_size[0], roi_sampling_ratio=roi.box_roi_pool.sampling_ratio,
+    )
+
+
+@pytest.mark.parametrize("variant", ["parallel", "multiclass"], ids=["parallel", "multiclass"])
+@pytest.mark.parametrize("backbone", sorted(BACKBONES), ids=sorted(BACKBONES))
+def test_rpn_and_roi_settings_come_from_the_spec_with_the_shipped_defaults(backbone, variant):
+    spec = BACKBONES[backbone]
+    assert {k: getattr(spec, k) for k in SHIPPED_RPN_ROI} == SHIPPED_RPN_ROI
+    if backbone != "tiny_fpn":
+        return  # building every backbone is slow; the wiring below is the same for all
+    model = build_model(DetectorConfig(**TINY, variant=variant))
+    assert _rpn_roi_settings(model) == SHIPPED_RPN_ROI
+    assert model.roi_heads.box_head.fc6.in_features == spec.fpn_channels * 7 * 7
+
+
+def test_a_spec_with_other_rpn_and_roi_settings_builds_them(monkeypatch):
+    import dataclasses
+
+    changed = dict(rpn_pre_nms_top_n_train=50, rpn_post_nms_top_n_train=40, rpn_pre_nms_top_n_test=30,
+                   rpn_post_nms_top_n_test=20, rpn_batch_size_per_image=64, box_batch_size_per_image=32,
+                   box_fg_iou_thresh=0.6, box_bg_iou_thresh=0.4, box_positive_fraction=0.5, box_nms_thresh=0.3,
+                   roi_output_size=5, roi_sampling_ratio=2)
+    monkeypatch.setitem(BACKBONES, "tiny_fpn", dataclasses.replace(BACKBONES["tiny_fpn"], **changed))
+    for variant in ("parallel", "multiclass"):
+        model = build_model(DetectorConfig(**TINY, variant=variant))
+        assert _rpn_roi_settings(model) == changed
+        out = model.eval()([torch.rand(3, 64, 80)])
+        assert out[0]["boxes"].shape[1] == 4
