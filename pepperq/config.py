@@ -11,10 +11,13 @@ import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, TypeVar
+from typing import Any, Literal, Mapping, TypeVar
 
 __all__ = [
     "ConfigError",
+    "CountRule",
+    "DetectorVariant",
+    "QualityFusion",
     "TrackerConfig",
     "DetectorConfig",
     "LabourConfig",
@@ -27,6 +30,13 @@ __all__ = [
 
 T = TypeVar("T")
 
+#: Which tracks count as fruit of a sub-region (see :attr:`TrackerConfig.count_rule`).
+CountRule = Literal["centre_line", "all_tracks"]
+#: How a track's per-frame qualities become its quality (see :attr:`TrackerConfig.quality_fusion`).
+QualityFusion = Literal["majority", "mean_probs"]
+#: The paper's two networks (see :attr:`DetectorConfig.variant`).
+DetectorVariant = Literal["parallel", "multiclass"]
+
 
 class ConfigError(ValueError):
     """A configuration value or file is invalid; the message names the source and the key."""
@@ -35,6 +45,13 @@ class ConfigError(ValueError):
 def _check_range(source: str, key: str, value: float, lo: float | None, hi: float | None) -> None:
     if (lo is not None and value < lo) or (hi is not None and value > hi):
         raise ConfigError(f"{source}: {key} = {value!r} is out of range [{lo}, {hi}]")
+
+
+def _check_choice(source: str, key: str, value: object, options: Any) -> None:
+    """Refuse ``value`` unless it is one of the ``Literal`` type ``options``' values (type hints are not enforced)."""
+    choices = typing.get_args(options)
+    if value not in choices:
+        raise ConfigError(f"{source}: {key} must be {' or '.join(repr(c) for c in choices)}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -61,7 +78,7 @@ class TrackerConfig:
     #: Predict track positions from the image shift between frames before association (beyond the paper).
     motion_compensation: bool = False
     #: Quality fusion over a track: "majority" (paper) or "mean_probs".
-    quality_fusion: str = "majority"
+    quality_fusion: QualityFusion = "majority"
     #: Tracks matched in fewer frames than this are dropped at the end of the run as spurious
     #: (beyond the paper, which keeps every track: 1).
     min_track_detections: int = 1
@@ -79,7 +96,7 @@ class TrackerConfig:
     #: velocity when the crossing itself was not seen), so contiguous sub-regions of a row never count a
     #: fruit twice (the simulator's ground-truth rule). "all_tracks": every track (the paper, whose
     #: runs were counted on their own).
-    count_rule: str = "centre_line"
+    count_rule: CountRule = "centre_line"
     #: Position of the counting line as a fraction of the image width.
     count_line_frac: float = 0.5
     #: Offline re-linking after the run (beyond the paper): join a track that ended to one that
@@ -133,10 +150,8 @@ class TrackerConfig:
         _check_range(src, "relink_max_overlap_frames", self.relink_max_overlap_frames, 0, 10000)
         _check_range(src, "backward_min_shared", self.backward_min_shared, 0, 10000)
         _check_range(src, "count_line_frac", self.count_line_frac, 0.0, 1.0)
-        if self.count_rule not in ("centre_line", "all_tracks"):
-            raise ConfigError(f"{src}: count_rule must be 'centre_line' or 'all_tracks', got {self.count_rule!r}")
-        if self.quality_fusion not in ("majority", "mean_probs"):
-            raise ConfigError(f"{src}: quality_fusion must be 'majority' or 'mean_probs', got {self.quality_fusion!r}")
+        _check_choice(src, "count_rule", self.count_rule, CountRule)
+        _check_choice(src, "quality_fusion", self.quality_fusion, QualityFusion)
 
 
 @dataclass(frozen=True)
@@ -144,7 +159,7 @@ class DetectorConfig:
     """How a detector is built and run; saved beside its weights."""
 
     #: "parallel" (fruit/background + a parallel quality layer) or "multiclass" (one class per quality).
-    variant: str = "parallel"
+    variant: DetectorVariant = "parallel"
     #: Ordered quality class names; the crop's own, e.g. ("ripe", "unripe") for tomato.
     qualities: tuple[str, ...] = ("green", "mixed", "red")
     #: Shorter image side fed to the network, px (the shipped model: 384, so a 640x480 frame runs at 512x384).
@@ -162,8 +177,7 @@ class DetectorConfig:
     def __post_init__(self) -> None:
         src = "DetectorConfig"
         object.__setattr__(self, "qualities", tuple(self.qualities))
-        if self.variant not in ("parallel", "multiclass"):
-            raise ConfigError(f"{src}: variant must be 'parallel' or 'multiclass', got {self.variant!r}")
+        _check_choice(src, "variant", self.variant, DetectorVariant)
         _check_range(src, "min_size", self.min_size, 32, 4096)
         _check_range(src, "max_size", self.max_size, self.min_size, 8192)
         _check_range(src, "score_threshold", self.score_threshold, 0.0, 1.0)
@@ -293,6 +307,9 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], source: str = "config") 
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ConfigError(f"{where}: expected a number, got {value!r}")
             kwargs[key] = float(value)
+        elif origin is Literal:
+            _check_choice(source, key, value, hint)
+            kwargs[key] = value
         elif hint is str:
             if not isinstance(value, str):
                 raise ConfigError(f"{where}: expected a string, got {value!r}")

@@ -1,6 +1,9 @@
 import pytest
 
-from pepperq.config import ConfigError, FarmConfig, TrackerConfig, load_farm_config
+import typing
+
+from pepperq.config import (ConfigError, CountRule, DetectorConfig, DetectorVariant, FarmConfig, QualityFusion,
+                            TrackerConfig, load_farm_config)
 
 
 def test_defaults_are_the_papers():
@@ -32,9 +35,13 @@ def test_load_farm_config(tmp_path):
         ("[tracker]\nmin_track_mean_score_per_quality = [0.5, 2]\n", "min_track_mean_score_per_quality = 2.0 is out"),
         ("[tracker]\nmin_track_mean_score_per_quality = [0.5, 0.6]\n",
          "has 2 values but detector.qualities names 3 (green, mixed, red)"),
+        ("[tracker]\ncount_rule = 'centre-line'\n",
+         "tracker: count_rule must be 'centre_line' or 'all_tracks', got 'centre-line'"),
+        ("[tracker]\nquality_fusion = 3\n", "tracker: quality_fusion must be 'majority' or 'mean_probs', got 3"),
+        ("[detector]\nvariant = 'multi'\n", "detector: variant must be 'parallel' or 'multiclass', got 'multi'"),
     ],
     ids=["typo-key", "range", "type", "labour-range", "top-unknown", "syntax", "per-quality-type", "per-quality-range",
-         "per-quality-count"],
+         "per-quality-count", "count-rule", "quality-fusion-type", "variant"],
 )
 def test_bad_config_names_file_and_key(tmp_path, text, message):
     p = tmp_path / "farm.toml"
@@ -47,3 +54,17 @@ def test_bad_config_names_file_and_key(tmp_path, text, message):
 def test_missing_config_file(tmp_path):
     with pytest.raises(ConfigError, match="config file not found"):
         load_farm_config(tmp_path / "nope.toml")
+
+
+@pytest.mark.parametrize(
+    "cls, key, options",
+    [(TrackerConfig, "count_rule", CountRule), (TrackerConfig, "quality_fusion", QualityFusion),
+     (DetectorConfig, "variant", DetectorVariant)],
+    ids=["count_rule", "quality_fusion", "variant"],
+)
+def test_string_options_are_literals_checked_at_construction(cls, key, options):
+    assert typing.get_type_hints(cls)[key] == options
+    for value in typing.get_args(options):
+        assert getattr(cls(**{key: value}), key) == value
+    with pytest.raises(ConfigError, match=f"{cls.__name__}: {key} must be"):
+        cls(**{key: "nope"})

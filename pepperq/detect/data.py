@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 import torch
 
+from pepperq.config import DetectorVariant
 from pepperq.detect.classes import resolve_category
 from pepperq.types import QualityClasses
 
@@ -552,7 +553,7 @@ class DetectionDataset(torch.utils.data.Dataset):
     def __init__(
         self,
         samples: Sequence[Sample],
-        variant: str,
+        variant: DetectorVariant,
         augment: AugmentSettings | None = None,
         seed: int = 0,
         crop_px: int | None = None,
