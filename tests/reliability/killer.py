@@ -55,6 +55,7 @@ def die() -> None:
 
 
 def arm(point: str, after: int, ready: Path | None = None, go: Path | None = None) -> None:
+    import pepperq.store.queries as store_queries  # where refresh_views opens the database
     import pepperq.store.track_store as ts
 
     def pause() -> None:
@@ -121,7 +122,7 @@ def arm(point: str, after: int, ready: Path | None = None, go: Path | None = Non
 
         ts.os.replace = replace
     elif point in ("views", "checkpoint"):
-        real_connect = ts._connect_with_retry
+        real_connect = store_queries._connect_with_retry
 
         class Connection:
             def __init__(self, con) -> None:
@@ -142,7 +143,7 @@ def arm(point: str, after: int, ready: Path | None = None, go: Path | None = Non
             con = real_connect(path, read_only, retries, delay_s)
             return con if read_only else Connection(con)
 
-        ts._connect_with_retry = connect
+        store_queries._connect_with_retry = connect
     elif point == "pause":
         from pepperq import pipeline
 
