@@ -14,8 +14,9 @@ import json
 import logging
 import math
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from pepperq.capture.manifest import CaptureError, find_sub_regions, load_manifest
 from pepperq.config import FarmConfig
@@ -208,72 +209,122 @@ def load_night_data(
         raise ValueError(f"date must be a datetime.date, got {date!r}")
     if not 1 <= history_days <= 3660:
         raise ValueError(f"history_days must be in 1..3660, got {history_days}")
-    start = date - dt.timedelta(days=history_days)
+    rows = _query_night(store, date, date - dt.timedelta(days=history_days), farm.labour.ripening_match_tolerance_m)
+    qualities = _qualities_from_runs(rows.runs, farm)
+    qi = _quality_index(qualities)
+    per_slice = _counts_per_slice(rows.counts, len(qualities), qi)
+    capture_info = _capture_info(Path(captures), date, qualities) if captures is not None else {}
+    subs = [_sub_region_night(r, per_slice.get((date, r["row"], r["sub_region"]), [0] * len(qualities)),
+                              rows.unusable.get((r["row"], r["sub_region"]), ""),
+                              capture_info.get((r["row"], r["sub_region"]), {}))
+            for r in rows.runs]
+    subs += _missing_sub_regions(capture_info, rows.expected, {(r["row"], r["sub_region"]) for r in rows.runs})
+    return NightReportData(
+        farm_name=farm.name,
+        date=date,
+        timezone=farm.timezone,
+        qualities=qualities,
+        harvest_ready=harvest_ready_index(qualities, farm.labour),
+        row_length_m=farm.row_length_m,
+        sub_regions=tuple(subs),
+        history=tuple(HistoryPoint(day, row, sr, tuple(c)) for (day, row, sr), c in sorted(per_slice.items())),
+        positions=tuple(
+            FruitPosition(row=p["row"], sub_region=p["sub_region"], position_m=float(p["position_m"]),
+                          quality=qi(p["quality_name"], "tracks"))
+            for p in rows.positions
+        ),
+        transitions=tuple(
+            Transition(row=t["row"], from_quality=qi(t["from_quality"], "tracks"),
+                       to_quality=qi(t["to_quality"], "tracks"), fruit=int(t["fruit"]),
+                       days=float((t["date"] - t["prev_date"]).days))
+            for t in rows.transitions
+        ),
+        models=_models_of(rows.runs, models_dir),
+        labour=farm.labour,
+        generated_at=now or dt.datetime.now(dt.timezone.utc),
+        history_days=history_days,
+        refused_folders=rows.refused,
+        tracker_settings=rows.tracker_sources,
+    )
+
+
+@dataclass(frozen=True)
+class _NightRows:
+    """What the report's queries return for one night (rows as dicts, see ``sql/report_*.sql``)."""
+
+    runs: list[dict[str, Any]]
+    counts: list[dict[str, Any]]
+    expected: list[dict[str, Any]]
+    positions: list[dict[str, Any]]
+    transitions: list[dict[str, Any]]
+    unusable: dict[tuple[str, str], str]
+    refused: tuple[RefusedFolder, ...]
+    tracker_sources: tuple[str, ...]
+
+
+def _query_night(store, date: dt.date, start: dt.date, tolerance_m: float) -> _NightRows:
+    """Run every report query on one snapshot of the store (the history window is ``start`` .. ``date``)."""
     # One snapshot for all of the report's queries: a night re-published while they run must not mix two runs.
     con = store.connect(snapshot=True)
     try:
         _define_macros(con, report_sql_dir())
-        runs = run_report_query(con, "report_sub_regions", [date])
-        counts_rows = run_report_query(con, "report_counts", [start, date])
-        expected = run_report_query(con, "report_expected", [start, date])
-        positions_rows = run_report_query(con, "report_positions", [date])
-        transition_rows = run_report_query(
-            con, "report_transitions", [start, date, float(farm.labour.ripening_match_tolerance_m)]
+        return _NightRows(
+            runs=run_report_query(con, "report_sub_regions", [date]),
+            counts=run_report_query(con, "report_counts", [start, date]),
+            expected=run_report_query(con, "report_expected", [start, date]),
+            positions=run_report_query(con, "report_positions", [date]),
+            transitions=run_report_query(con, "report_transitions", [start, date, float(tolerance_m)]),
+            unusable=_unusable_notes(run_report_query(con, "report_unusable", [date])),
+            refused=tuple(RefusedFolder(r["folder"], r["reason"])
+                          for r in run_report_query(con, "report_refused", [date])),
+            tracker_sources=tuple(r["source"] for r in run_report_query(con, "report_tracker", [date])),
         )
-        unusable = _unusable_notes(run_report_query(con, "report_unusable", [date]))
-        refused = tuple(RefusedFolder(r["folder"], r["reason"]) for r in run_report_query(con, "report_refused", [date]))
-        tracker_sources = tuple(r["source"] for r in run_report_query(con, "report_tracker", [date]))
     finally:
         con.close()
 
-    qualities = _qualities_from_runs(runs, farm)
+
+def _quality_index(qualities: QualityClasses) -> Callable[[str, str], int]:
+    """A function giving a stored quality name's index; it raises ``ValueError`` naming the table for a stranger."""
     q_index = {name: i for i, name in enumerate(qualities.names)}
-    k = len(qualities)
 
     def qi(name: str, where: str) -> int:
         if name not in q_index:
             raise ValueError(f"store {where}: quality {name!r} is not one of the crop's {list(qualities.names)}")
         return q_index[name]
 
+    return qi
+
+
+def _counts_per_slice(counts_rows: list[dict[str, Any]], k: int,
+                      qi: Callable[[str, str], int]) -> dict[tuple[dt.date, str, str], list[int]]:
+    """The ``k`` per-quality counts of every (date, row, sub-region) in the history window."""
     per_slice: dict[tuple[dt.date, str, str], list[int]] = defaultdict(lambda: [0] * k)
     for r in counts_rows:
         per_slice[(r["date"], r["row"], r["sub_region"])][qi(r["quality_name"], "counts")] += int(r["count"])
-    history = tuple(
-        HistoryPoint(day, row, sr, tuple(c)) for (day, row, sr), c in sorted(per_slice.items())
-    )
+    return per_slice
 
-    capture_info = _capture_info(Path(captures), date, qualities) if captures is not None else {}
+
+def _sub_region_night(r: dict[str, Any], counts: list[int], unusable_note: str, info: dict) -> SubRegionNight:
+    """One processed sub-region's line: its counts and notes when its published run is ok, else why it failed."""
+    common = dict(row=r["row"], sub_region=r["sub_region"], frames_processed=int(r["frames_read"] or 0),
+                  frames_skipped=int(r["frames_skipped"] or 0), frames_missing=int(r["frames_missing"] or 0),
+                  row_offset_m=info.get("row_offset_m"), length_m=info.get("length_m"), model=r["model_name"] or "",
+                  processed_at=_aware(r["finished_at"]))
+    if not (r["published"] and r["status"] == STATUS_OK):
+        reason = r["error"] or r["error_type"] or "no reason recorded"
+        return SubRegionNight(**common, status=STATUS_FAILED, message=f"processing failed: {reason}")
+    notes = [_skip_message(r), unusable_note, info.get("note", "")]
+    if r["latest_status"] == STATUS_FAILED:
+        notes.append(f"a later re-run failed ({r['latest_error'] or 'no reason given'}); these are the earlier counts")
+    return SubRegionNight(**common, status=STATUS_OK, counts=tuple(counts),
+                          message="; ".join(n for n in notes if n), true_counts=info.get("true_counts"))
+
+
+def _missing_sub_regions(capture_info: dict[tuple[str, str], dict], expected: list[dict[str, Any]],
+                         processed: set[tuple[str, str]]) -> list[SubRegionNight]:
+    """Sub-regions captured but not processed, then those seen on earlier nights but not captured tonight."""
+    seen = set(processed)
     subs: list[SubRegionNight] = []
-    seen: set[tuple[str, str]] = set()
-    model_keys: dict[tuple[str, str], int] = {}
-    for r in runs:
-        key = (r["row"], r["sub_region"])
-        seen.add(key)
-        info = capture_info.get(key, {})
-        frames_skipped = int(r["frames_skipped"] or 0)
-        frames_missing = int(r["frames_missing"] or 0)
-        if r["published"] and r["status"] == STATUS_OK:
-            c = per_slice.get((date, r["row"], r["sub_region"]), [0] * k)
-            notes = [_skip_message(r), unusable.get(key, ""), info.get("note", "")]
-            if r["latest_status"] == STATUS_FAILED:
-                notes.append(f"a later re-run failed ({r['latest_error'] or 'no reason given'}); these are the earlier counts")
-            model_keys[(r["model_name"] or "", r["model_version"] or "")] = 1
-            subs.append(SubRegionNight(
-                row=r["row"], sub_region=r["sub_region"], status=STATUS_OK, counts=tuple(c),
-                frames_processed=int(r["frames_read"] or 0), frames_skipped=frames_skipped,
-                frames_missing=frames_missing, row_offset_m=info.get("row_offset_m"), length_m=info.get("length_m"),
-                message="; ".join(n for n in notes if n), true_counts=info.get("true_counts"),
-                model=r["model_name"] or "", processed_at=_aware(r["finished_at"]),
-            ))
-        else:
-            reason = r["error"] or r["error_type"] or "no reason recorded"
-            subs.append(SubRegionNight(
-                row=r["row"], sub_region=r["sub_region"], status=STATUS_FAILED,
-                frames_processed=int(r["frames_read"] or 0), frames_skipped=frames_skipped,
-                frames_missing=frames_missing, row_offset_m=info.get("row_offset_m"), length_m=info.get("length_m"),
-                message=f"processing failed: {reason}", model=r["model_name"] or "",
-                processed_at=_aware(r["finished_at"]),
-            ))
     for (row, sr), info in sorted(capture_info.items()):
         if (row, sr) not in seen:
             seen.add((row, sr))
@@ -287,39 +338,16 @@ def load_night_data(
             subs.append(SubRegionNight(row=validate_name(e["row"], "row"), sub_region=e["sub_region"],
                                        status=STATUS_MISSING,
                                        message=f"no capture tonight (last seen {e['last_seen'].isoformat()})"))
+    return subs
 
-    positions = tuple(
-        FruitPosition(row=p["row"], sub_region=p["sub_region"], position_m=float(p["position_m"]),
-                      quality=qi(p["quality_name"], "tracks"))
-        for p in positions_rows
-    )
-    transitions = tuple(
-        Transition(row=t["row"], from_quality=qi(t["from_quality"], "tracks"), to_quality=qi(t["to_quality"], "tracks"),
-                   fruit=int(t["fruit"]), days=float((t["date"] - t["prev_date"]).days))
-        for t in transition_rows
-    )
+
+def _models_of(runs: list[dict[str, Any]], models_dir: str | Path | None) -> tuple:
+    """The model cards of the models behind the night's ok counts, one per model name."""
     # One entry per model name: the ground-truth oracle, for one, has a version per capture.
     versions: dict[str, set[str]] = defaultdict(set)
-    for name, version in model_keys:
-        versions[name].add(version)
-    models = tuple(
+    for r in runs:
+        if r["published"] and r["status"] == STATUS_OK:
+            versions[r["model_name"] or ""].add(r["model_version"] or "")
+    return tuple(
         model_info(name, next(iter(v)) if len(v) == 1 else "", models_dir) for name, v in sorted(versions.items())
-    )
-    return NightReportData(
-        farm_name=farm.name,
-        date=date,
-        timezone=farm.timezone,
-        qualities=qualities,
-        harvest_ready=harvest_ready_index(qualities, farm.labour),
-        row_length_m=farm.row_length_m,
-        sub_regions=tuple(subs),
-        history=history,
-        positions=positions,
-        transitions=transitions,
-        models=models,
-        labour=farm.labour,
-        generated_at=now or dt.datetime.now(dt.timezone.utc),
-        history_days=history_days,
-        refused_folders=refused,
-        tracker_settings=tracker_sources,
     )
