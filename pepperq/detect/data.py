@@ -275,6 +275,32 @@ def load_coco(
             image is usable.
     """
     json_path, images_dir = Path(json_path), Path(images_dir)
+    doc = _read_coco(json_path, images_dir)
+    cats = _categories(doc["categories"], json_path, qualities, dict(category_map or {}))
+    report = ImportReport(images_total=len(doc["images"]), annotations_total=len(doc["annotations"]),
+                          super_categories=cats.super_categories)
+    images: dict[int, dict] = {}
+    for entry in doc["images"]:
+        image = _image_entry(entry, json_path, images_dir, check_images, report, images)
+        if image is not None:
+            images[image["id"]] = image
+    counts = _add_annotations(doc, images, cats, qualities, json_path, report)
+    samples = [_sample(iid, im) for iid, im in images.items()]
+    _finish_report(report, samples, counts, cats, qualities)
+    if counts.ignored:
+        log.info("ignored annotations of categories that map to no quality: %s", dict(counts.ignored))
+    if not samples:
+        raise CocoImportError(f"{json_path}: no usable image ({len(report.skipped_images)} skipped)")
+    log.info("%s: %s", json_path, report.summary())
+    return samples, report
+
+
+def _read_coco(json_path: Path, images_dir: Path) -> dict:
+    """The COCO document, checked for its three list sections (and the image folder for existence).
+
+    Raises:
+        CocoImportError: the file is missing or not JSON, a section is missing, or the folder is.
+    """
     try:
         doc = json.loads(json_path.read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -288,14 +314,32 @@ def load_coco(
             raise CocoImportError(f"{json_path}: missing or non-list '{key}' section")
     if not images_dir.is_dir():
         raise CocoImportError(f"{images_dir}: image folder not found")
+    return doc
 
-    cmap = dict(category_map or {})
+
+@dataclass
+class _Categories:
+    """The COCO categories resolved: quality index (``None``: ignored) and name per id, and the real ones."""
+
+    quality: dict[int, int | None]
+    name: dict[int, str]
+    #: Category ids that label fruit or other things, i.e. all but a Roboflow super-category 0.
+    real: dict[int, str]
+    super_categories: list[str]
+
+
+def _categories(categories: list, json_path: Path, qualities: QualityClasses, cmap: dict[str, str]) -> _Categories:
+    """Map every category to a quality (``cmap`` first, then the quality names) and find a super-category 0.
+
+    Raises:
+        CocoImportError: the map names an unknown quality, or a category is malformed.
+    """
     bad = sorted({q for q in cmap.values() if q not in qualities.names})
     if bad:
         raise CocoImportError(f"category map names unknown quality {bad}; expected some of {list(qualities.names)}")
     cat_quality: dict[int, int | None] = {}
     cat_name: dict[int, str] = {}
-    for c in doc["categories"]:
+    for c in categories:
         try:
             cid, name = _integer(c["id"], "category id"), str(c["name"])
         except (KeyError, TypeError, ValueError) as exc:
@@ -304,64 +348,132 @@ def load_coco(
         q = resolve_category(name, cmap, qualities.names, str(json_path))
         cat_quality[cid] = None if q is None else qualities.index(q)
     # Roboflow adds a category 0 that is the super-category of the real ones; it labels no fruit.
-    parents = {str(c.get("supercategory")) for c in doc["categories"] if isinstance(c, dict) and c.get("supercategory")}
+    parents = {str(c.get("supercategory")) for c in categories if isinstance(c, dict) and c.get("supercategory")}
     super_categories = [cat_name[0]] if 0 in cat_name and cat_name[0] in parents and cat_name[0] not in cmap else []
     if super_categories:
         cat_quality[0] = None
         log.info("%s: category 0 %r is the super-category of the others; ignored", json_path, cat_name[0])
     real = {cid: n for cid, n in cat_name.items() if not (super_categories and cid == 0)}
+    return _Categories(cat_quality, cat_name, real, super_categories)
 
-    report = ImportReport(images_total=len(doc["images"]), annotations_total=len(doc["annotations"]),
-                          super_categories=super_categories)
-    images: dict[int, dict] = {}
-    for im in doc["images"]:
-        try:
-            iid, fname = _integer(im["id"], "id"), str(im["file_name"])
-            w, h = _integer(im.get("width", 0) or 0, "width"), _integer(im.get("height", 0) or 0, "height")
-        except _BadNumber as exc:
-            _skip(report.skipped_images, f"{json_path}: image {im.get('file_name', '?')}: {exc}")
-            continue
-        except (KeyError, TypeError, ValueError, AttributeError):
-            _skip(report.skipped_images, f"{json_path}: malformed image entry {im!r}")
-            continue
-        if iid in images:
-            _skip(report.skipped_images, f"{json_path}: duplicate image id {iid} ({fname})")
-            continue
-        path = images_dir / fname
-        if not path.is_file():
-            # Roboflow and Label Studio sometimes keep a folder prefix in file_name; try the bare name.
-            alt = images_dir / Path(fname).name
-            if alt.is_file():
-                path = alt
-            else:
-                _skip(report.skipped_images, f"{path}: image file missing (image id {iid})")
-                continue
-        real_wh = (w, h)
-        content = None
-        if check_images:
-            arr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if arr is None:
-                _skip(report.skipped_images, f"{path}: image unreadable (image id {iid})")
-                continue
-            real_wh = (arr.shape[1], arr.shape[0])
-            content = content_box(arr)
-            if content != (0, 0, *real_wh):
-                report.images_padded += 1
-                log.info("%s: black padding around the content %s; boxes are clipped to it", path, content)
-        if real_wh[0] <= 0 or real_wh[1] <= 0:
-            _skip(report.skipped_images, f"{path}: image size unknown (no width/height, image id {iid})")
-            continue
-        scale = (1.0, 1.0)
-        if w > 0 and h > 0 and (w, h) != real_wh:
-            report.images_resized += 1
-            log.warning("%s: json says %dx%d but the file is %dx%d; boxes are rescaled", path, w, h, *real_wh)
-            scale = (real_wh[0] / w, real_wh[1] / h)
-        images[iid] = {"path": path, "wh": real_wh, "scale": scale, "content": content or (0, 0, *real_wh), "boxes": [], "quality": [], "juvenile": [],
-                       "ignore": []}
 
-    ignored: Counter[str] = Counter()
-    per_quality: Counter[str] = Counter()
-    category_counts: Counter[str] = Counter({n: 0 for n in real.values()})
+def _image_path(images_dir: Path, fname: str) -> Path | None:
+    """The image file of a ``file_name``, or ``None`` when missing."""
+    path = images_dir / fname
+    if path.is_file():
+        return path
+    # Roboflow and Label Studio sometimes keep a folder prefix in file_name; try the bare name.
+    alt = images_dir / Path(fname).name
+    return alt if alt.is_file() else None
+
+
+def _image_entry(im: object, json_path: Path, images_dir: Path, check_images: bool, report: ImportReport,
+                 images: dict[int, dict]) -> dict | None:
+    """One COCO image entry as the import's working record, or ``None`` (skipped, with the reason in ``report``).
+
+    The record holds its file, real size, the json-to-file scale, the content box inside black padding,
+    and empty lists the annotations fill.
+    """
+    try:
+        iid, fname = _integer(im["id"], "id"), str(im["file_name"])
+        w, h = _integer(im.get("width", 0) or 0, "width"), _integer(im.get("height", 0) or 0, "height")
+    except _BadNumber as exc:
+        _skip(report.skipped_images, f"{json_path}: image {im.get('file_name', '?')}: {exc}")
+        return None
+    except (KeyError, TypeError, ValueError, AttributeError):
+        _skip(report.skipped_images, f"{json_path}: malformed image entry {im!r}")
+        return None
+    if iid in images:
+        _skip(report.skipped_images, f"{json_path}: duplicate image id {iid} ({fname})")
+        return None
+    path = _image_path(images_dir, fname)
+    if path is None:
+        _skip(report.skipped_images, f"{images_dir / fname}: image file missing (image id {iid})")
+        return None
+    real_wh = (w, h)
+    content = None
+    if check_images:
+        arr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if arr is None:
+            _skip(report.skipped_images, f"{path}: image unreadable (image id {iid})")
+            return None
+        real_wh = (arr.shape[1], arr.shape[0])
+        content = content_box(arr)
+        if content != (0, 0, *real_wh):
+            report.images_padded += 1
+            log.info("%s: black padding around the content %s; boxes are clipped to it", path, content)
+    if real_wh[0] <= 0 or real_wh[1] <= 0:
+        _skip(report.skipped_images, f"{path}: image size unknown (no width/height, image id {iid})")
+        return None
+    scale = (1.0, 1.0)
+    if w > 0 and h > 0 and (w, h) != real_wh:
+        report.images_resized += 1
+        log.warning("%s: json says %dx%d but the file is %dx%d; boxes are rescaled", path, w, h, *real_wh)
+        scale = (real_wh[0] / w, real_wh[1] / h)
+    return {"id": iid, "path": path, "wh": real_wh, "scale": scale, "content": content or (0, 0, *real_wh),
+            "boxes": [], "quality": [], "juvenile": [], "ignore": []}
+
+
+@dataclass
+class _AnnotationCounts:
+    """Per-name tallies of the annotations read: ignored categories, used boxes per quality, every category."""
+
+    ignored: Counter = field(default_factory=Counter)
+    per_quality: Counter = field(default_factory=Counter)
+    categories: Counter = field(default_factory=Counter)
+
+
+def _annotation_fields(ann: object, where: str, report: ImportReport):
+    """An annotation's ``(image id, category id, (x, y, w, h), crowd)``, or ``None`` (skipped, reason in ``report``)."""
+    try:
+        iid, cid = _integer(ann["image_id"], "image_id"), _integer(ann["category_id"], "category_id")
+        if not isinstance(ann["bbox"], (list, tuple)) or len(ann["bbox"]) != 4:
+            raise _BadNumber(f"bbox is {ann['bbox']!r}, expected [x, y, width, height]")
+        x, y, bw, bh = (_number(v, "bbox value") for v in ann["bbox"])
+        crowd = _flag(ann.get("iscrowd", 0), "iscrowd") or _flag(ann.get("ignore", False), "ignore")
+    except _BadNumber as exc:
+        _skip(report.skipped_annotations, f"{where}: {exc}; annotation not used")
+        return None
+    except (KeyError, TypeError, ValueError):
+        _skip(report.skipped_annotations, f"{where}: malformed (needs image_id, category_id, bbox [x,y,w,h])")
+        return None
+    return iid, cid, (x, y, bw, bh), crowd
+
+
+def _clip_box(xywh: tuple[float, float, float, float], im: dict, where: str,
+              report: ImportReport) -> tuple[float, float, float, float] | None:
+    """A COCO box scaled to the image file and clipped to the image and its content, as ``xyxy`` px.
+
+    Returns ``None`` (skipped, reason in ``report``) for a box of zero area, outside the image, or in
+    the black padding.
+    """
+    x, y, bw, bh = xywh
+    if not all(math.isfinite(v) for v in (x, y, bw, bh)) or bw <= 0 or bh <= 0:
+        _skip(report.skipped_annotations, f"{where} in {im['path'].name}: box {[x, y, bw, bh]} has zero area")
+        return None
+    sx, sy = im["scale"]
+    x1, y1, x2, y2 = x * sx, y * sy, (x + bw) * sx, (y + bh) * sy
+    w, h = im["wh"]
+    cx1, cy1, cx2, cy2 = max(x1, 0.0), max(y1, 0.0), min(x2, float(w)), min(y2, float(h))
+    if cx2 - cx1 < 1.0 or cy2 - cy1 < 1.0:
+        _skip(report.skipped_annotations, f"{where} in {im['path'].name}: box {[x, y, bw, bh]} is outside the {w}x{h} image")
+        return None
+    px1, py1, px2, py2 = im["content"]
+    if min(cx2, px2) - max(cx1, px1) < 1.0 or min(cy2, py2) - max(cy1, py1) < 1.0:
+        report.annotations_in_padding += 1
+        _skip(report.skipped_annotations, f"{where} in {im['path'].name}: box {[x, y, bw, bh]} lies in the black "
+              f"padding, outside the image content {list(im['content'])}")
+        return None
+    clipped = (max(cx1, px1), max(cy1, py1), min(cx2, px2), min(cy2, py2))
+    if clipped != (x1, y1, x2, y2):
+        report.annotations_clipped += 1
+    return clipped
+
+
+def _add_annotations(doc: dict, images: dict[int, dict], cats: _Categories, qualities: QualityClasses,
+                     json_path: Path, report: ImportReport) -> _AnnotationCounts:
+    """Add every usable annotation to its image's record (a box with its quality, or an ignore region)."""
+    counts = _AnnotationCounts(categories=Counter({n: 0 for n in cats.real.values()}))
     seen_ids: set[str] = set()
     for ann in doc["annotations"]:
         aid = ann.get("id", "?") if isinstance(ann, dict) else "?"
@@ -373,25 +485,17 @@ def load_coco(
                 _skip(report.skipped_annotations, f"{where}: duplicate annotation id {key}; the first one is used")
                 continue
             seen_ids.add(key)
-        try:
-            iid, cid = _integer(ann["image_id"], "image_id"), _integer(ann["category_id"], "category_id")
-            if not isinstance(ann["bbox"], (list, tuple)) or len(ann["bbox"]) != 4:
-                raise _BadNumber(f"bbox is {ann['bbox']!r}, expected [x, y, width, height]")
-            x, y, bw, bh = (_number(v, "bbox value") for v in ann["bbox"])
-            crowd = _flag(ann.get("iscrowd", 0), "iscrowd") or _flag(ann.get("ignore", False), "ignore")
-        except _BadNumber as exc:
-            _skip(report.skipped_annotations, f"{where}: {exc}; annotation not used")
+        fields = _annotation_fields(ann, where, report)
+        if fields is None:
             continue
-        except (KeyError, TypeError, ValueError):
-            _skip(report.skipped_annotations, f"{where}: malformed (needs image_id, category_id, bbox [x,y,w,h])")
-            continue
-        if cid not in cat_quality:
+        iid, cid, xywh, crowd = fields
+        if cid not in cats.quality:
             _skip(report.skipped_annotations, f"{where}: unknown category id {cid}")
             continue
-        if cid in real:
-            category_counts[real[cid]] += 1
-        if cat_quality[cid] is None:
-            ignored[cat_name[cid]] += 1
+        if cid in cats.real:
+            counts.categories[cats.real[cid]] += 1
+        if cats.quality[cid] is None:
+            counts.ignored[cats.name[cid]] += 1
             continue
         if iid not in images:
             known = any(str(im.get("id")).strip() == str(iid) for im in doc["images"] if isinstance(im, dict))
@@ -399,61 +503,45 @@ def load_coco(
             _skip(report.skipped_annotations, f"{where}: {reason}")
             continue
         im = images[iid]
-        if not all(math.isfinite(v) for v in (x, y, bw, bh)) or bw <= 0 or bh <= 0:
-            _skip(report.skipped_annotations, f"{where} in {im['path'].name}: box {[x, y, bw, bh]} has zero area")
+        box = _clip_box(xywh, im, where, report)
+        if box is None:
             continue
-        sx, sy = im["scale"]
-        x1, y1, x2, y2 = x * sx, y * sy, (x + bw) * sx, (y + bh) * sy
-        w, h = im["wh"]
-        cx1, cy1, cx2, cy2 = max(x1, 0.0), max(y1, 0.0), min(x2, float(w)), min(y2, float(h))
-        if cx2 - cx1 < 1.0 or cy2 - cy1 < 1.0:
-            _skip(report.skipped_annotations, f"{where} in {im['path'].name}: box {[x, y, bw, bh]} is outside the {w}x{h} image")
-            continue
-        px1, py1, px2, py2 = im["content"]
-        if min(cx2, px2) - max(cx1, px1) < 1.0 or min(cy2, py2) - max(cy1, py1) < 1.0:
-            report.annotations_in_padding += 1
-            _skip(report.skipped_annotations, f"{where} in {im['path'].name}: box {[x, y, bw, bh]} lies in the black "
-                  f"padding, outside the image content {list(im['content'])}")
-            continue
-        cx1, cy1, cx2, cy2 = max(cx1, px1), max(cy1, py1), min(cx2, px2), min(cy2, py2)
-        if (cx1, cy1, cx2, cy2) != (x1, y1, x2, y2):
-            report.annotations_clipped += 1
-        attrs = ann.get("attributes") if isinstance(ann.get("attributes"), dict) else {}
         if crowd:
-            im["ignore"].append((cx1, cy1, cx2, cy2))
+            im["ignore"].append(box)
             report.annotations_ignore_regions += 1
             continue
-        im["boxes"].append((cx1, cy1, cx2, cy2))
-        im["quality"].append(cat_quality[cid])
+        attrs = ann.get("attributes") if isinstance(ann.get("attributes"), dict) else {}
+        im["boxes"].append(box)
+        im["quality"].append(cats.quality[cid])
         im["juvenile"].append(bool(ann.get("juvenile", attrs.get("juvenile", False))))
-        per_quality[qualities.name(cat_quality[cid])] += 1
+        counts.per_quality[qualities.name(cats.quality[cid])] += 1
         report.annotations_used += 1
+    return counts
 
-    samples = [
-        Sample(
-            path=im["path"],
-            image_id=iid,
-            width=im["wh"][0],
-            height=im["wh"][1],
-            xyxy=np.asarray(im["boxes"], np.float32).reshape(-1, 4),
-            quality=np.asarray(im["quality"], np.int64),
-            juvenile=np.asarray(im["juvenile"], bool),
-            ignore_xyxy=np.asarray(im["ignore"], np.float32).reshape(-1, 4),
-        )
-        for iid, im in images.items()
-    ]
+
+def _sample(iid: int, im: dict) -> Sample:
+    """The :class:`Sample` of one image record."""
+    return Sample(
+        path=im["path"],
+        image_id=iid,
+        width=im["wh"][0],
+        height=im["wh"][1],
+        xyxy=np.asarray(im["boxes"], np.float32).reshape(-1, 4),
+        quality=np.asarray(im["quality"], np.int64),
+        juvenile=np.asarray(im["juvenile"], bool),
+        ignore_xyxy=np.asarray(im["ignore"], np.float32).reshape(-1, 4),
+    )
+
+
+def _finish_report(report: ImportReport, samples: list[Sample], counts: _AnnotationCounts, cats: _Categories,
+                   qualities: QualityClasses) -> None:
+    """Fill the report's totals: images used, ignored categories, boxes per quality, the category map used."""
     report.images_used = len(samples)
-    report.ignored_categories = dict(ignored)
-    report.boxes_per_quality = {q: per_quality.get(q, 0) for q in qualities.names}
-    report.categories = dict(category_counts)
-    report.category_map = {real[cid]: qualities.name(q) for cid, q in cat_quality.items()
-                           if q is not None and cid in real}
-    if ignored:
-        log.info("ignored annotations of categories that map to no quality: %s", dict(ignored))
-    if not samples:
-        raise CocoImportError(f"{json_path}: no usable image ({len(report.skipped_images)} skipped)")
-    log.info("%s: %s", json_path, report.summary())
-    return samples, report
+    report.ignored_categories = dict(counts.ignored)
+    report.boxes_per_quality = {q: counts.per_quality.get(q, 0) for q in qualities.names}
+    report.categories = dict(counts.categories)
+    report.category_map = {cats.real[cid]: qualities.name(q) for cid, q in cats.quality.items()
+                           if q is not None and cid in cats.real}
 
 
 def split_samples(samples: Sequence[Sample], val_fraction: float, seed: int) -> tuple[list[Sample], list[Sample]]:
