@@ -371,9 +371,43 @@ def train_detector(
     if settings.num_threads:
         torch.set_num_threads(settings.num_threads)
     _seed_everything(settings.seed)
-
     # A new model starts its backbone from ImageNet weights where the backbone has them (BackboneSpec.pretrained).
     pretrained = not resume and init is None and BACKBONES[config.backbone].pretrained is not None
+    model = _new_model(config, settings, pretrained)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = _optimizer(params, settings)
+    dataset = DetectionDataset(train_samples, config.variant, settings.augment, seed=settings.seed,
+                               crop_px=settings.crop_px, network_min_size=config.min_size,
+                               network_max_size=config.max_size)
+    meta = _run_meta(info, settings, config, pretrained)
+    progress = _Progress()
+    if resume:
+        progress = _resume(run_dir, model, optimizer, config)
+    elif init is not None:
+        meta["init"] = {"model": str(init), "groups": init_from_model(model, config, init)}
+    if replaced:
+        log.warning("%s: replacing the earlier run's %s", run_dir, ", ".join(p.name for p in replaced))
+        for p in replaced:
+            p.unlink()
+    run = _Run(model, optimizer, params, dataset, val_samples, config, settings, run_dir, meta, progress, on_step)
+    try:
+        epochs_done = run.fit()
+        final = save_weights(run_dir / "model.safetensors", model.state_dict(), config,
+                             {**meta, "step": progress.step}, half=True)
+    finally:
+        run.close()
+    wall = run.elapsed_s()
+    log.info("training finished: %d steps in %.1f min", progress.step, wall / 60)
+    return TrainResult(run_dir, final, run.best_path if run.best_path.is_file() else None, progress.step,
+                       epochs_done, wall, progress.best_f1, run.history)
+
+
+def _new_model(config: DetectorConfig, settings: TrainSettings, pretrained: bool) -> torch.nn.Module:
+    """The untrained model, with the settings' quality-loss class weights.
+
+    Raises:
+        ValueError: quality weights for the multi-class variant, or not one per quality.
+    """
     model = build_model(config, pretrained_backbone=pretrained)
     if settings.quality_weights is not None:
         if config.variant != "parallel":
@@ -382,169 +416,222 @@ def train_detector(
             raise ValueError(f"quality_weights has {len(settings.quality_weights)} values for "
                              f"{len(config.qualities)} qualities {list(config.qualities)}")
         model.roi_heads.quality_weight = torch.tensor(settings.quality_weights, dtype=torch.float32)
-    params = [p for p in model.parameters() if p.requires_grad]
+    return model
+
+
+def _optimizer(params: list[torch.nn.Parameter], settings: TrainSettings) -> torch.optim.Optimizer:
+    """AdamW, with weight decay on weight matrices and kernels only (not on biases and norm scales)."""
     decay = [p for p in params if p.ndim > 1]
     no_decay = [p for p in params if p.ndim <= 1]
-    optimizer = torch.optim.AdamW(
+    return torch.optim.AdamW(
         [{"params": decay, "weight_decay": settings.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
         lr=settings.lr,
     )
-    dataset = DetectionDataset(train_samples, config.variant, settings.augment, seed=settings.seed,
-                               crop_px=settings.crop_px, network_min_size=config.min_size,
-                               network_max_size=config.max_size)
-    steps_per_epoch = math.ceil(len(dataset) / settings.batch_size)
-    total_steps = steps_per_epoch * settings.epochs
-    step, start_epoch, start_batch = 0, 0, 0
-    stale_vals = 0  # validations since the best one (early stopping); saved in state.pt
-    elapsed_before = 0.0  # wall time of earlier sessions of a resumed run, s
-    best_f1: float | None = None
-    history: list[dict] = []
-    state_path = run_dir / "state.pt"
-    last_path = run_dir / "last.safetensors"
-    best_path = run_dir / "best.safetensors"
+
+
+def _run_meta(info: Mapping[str, Any] | None, settings: TrainSettings, config: DetectorConfig,
+              pretrained: bool) -> dict[str, Any]:
+    """The metadata saved with every model file of the run: ``info``, the train settings, the backbone's start."""
     meta = {"name": info.get("name") if info else None, **dict(info or {}),
             "train_settings": {k: (asdict(v) if hasattr(v, "__dataclass_fields__") else v)
                                for k, v in asdict(settings).items()}}
     if pretrained:
         meta["backbone_init"] = BACKBONES[config.backbone].pretrained
+    return meta
 
-    if resume:
-        if not (last_path.is_file() and state_path.is_file()):
-            raise ValueError(f"{run_dir}: nothing to resume (need last.safetensors and state.pt)")
-        state, saved_cfg, _ = load_weights(last_path)
-        if saved_cfg != config:
-            raise ValueError(f"{last_path}: saved config {saved_cfg} differs from the requested {config}")
-        model.load_state_dict(state)
-        st = torch.load(state_path, weights_only=True)
-        optimizer.load_state_dict(st["optimizer"])
-        elapsed_before = float(st["elapsed_s"])
-        step, start_epoch, start_batch = int(st["step"]), int(st["epoch"]), int(st["batch_in_epoch"])
-        best_f1 = None if float(st["best_f1"]) < 0 else float(st["best_f1"])
-        stale_vals = int(st.get("stale_vals", 0))  # runs saved before this key start again at 0
-        torch.set_rng_state(st["torch_rng"])
-        log.info("resumed %s at epoch %d batch %d (step %d)", run_dir, start_epoch, start_batch, step)
-    elif init is not None:
-        meta["init"] = {"model": str(init), "groups": init_from_model(model, config, init)}
 
-    if replaced:
-        log.warning("%s: replacing the earlier run's %s", run_dir, ", ".join(p.name for p in replaced))
-        for p in replaced:
-            p.unlink()
-    hist_fh = open(run_dir / "history.jsonl", "a", encoding="utf-8")
+@dataclass
+class _Progress:
+    """Where a run stands: what ``state.pt`` saves besides the optimiser (the position is where training resumes)."""
 
-    def _log(entry: dict) -> None:
-        history.append(entry)
-        hist_fh.write(json.dumps(entry) + "\n")
-        hist_fh.flush()
+    step: int = 0
+    epoch: int = 0
+    batch_in_epoch: int = 0
+    best_f1: float | None = None
+    #: Validations since the best one (early stopping).
+    stale_vals: int = 0
+    #: Wall time of earlier sessions of a resumed run, s.
+    elapsed_before_s: float = 0.0
 
-    last_position = [start_epoch, start_batch]
 
-    def _checkpoint(epoch: int, batch_in_epoch: int) -> None:
-        last_position[:] = [epoch, batch_in_epoch]
-        save_weights(last_path, model.state_dict(), config, meta)
-        tmp = state_path.with_suffix(".tmp")
+def _resume(run_dir: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
+            config: DetectorConfig) -> _Progress:
+    """Load the run's last weights and optimiser state; returns its progress.
+
+    Raises:
+        ValueError: nothing to resume, or the saved config differs from ``config``.
+    """
+    last_path, state_path = run_dir / "last.safetensors", run_dir / "state.pt"
+    if not (last_path.is_file() and state_path.is_file()):
+        raise ValueError(f"{run_dir}: nothing to resume (need last.safetensors and state.pt)")
+    state, saved_cfg, _ = load_weights(last_path)
+    if saved_cfg != config:
+        raise ValueError(f"{last_path}: saved config {saved_cfg} differs from the requested {config}")
+    model.load_state_dict(state)
+    st = torch.load(state_path, weights_only=True)
+    optimizer.load_state_dict(st["optimizer"])
+    progress = _Progress(
+        step=int(st["step"]), epoch=int(st["epoch"]), batch_in_epoch=int(st["batch_in_epoch"]),
+        best_f1=None if float(st["best_f1"]) < 0 else float(st["best_f1"]),
+        stale_vals=int(st.get("stale_vals", 0)),  # runs saved before this key start again at 0
+        elapsed_before_s=float(st["elapsed_s"]),
+    )
+    torch.set_rng_state(st["torch_rng"])
+    log.info("resumed %s at epoch %d batch %d (step %d)", run_dir, progress.epoch, progress.batch_in_epoch,
+             progress.step)
+    return progress
+
+
+class _Run:
+    """One session of a training run: steps, checkpoints, validation and the history file of ``run_dir``."""
+
+    def __init__(self, model, optimizer, params, dataset: DetectionDataset, val_samples: Sequence[Sample],
+                 config: DetectorConfig, settings: TrainSettings, run_dir: Path, meta: dict, progress: _Progress,
+                 on_step: Callable[[int, int, dict], None] | None) -> None:
+        self.model, self.optimizer, self.params, self.dataset = model, optimizer, params, dataset
+        self.val_samples, self.config, self.settings, self.meta = val_samples, config, settings, meta
+        self.progress, self.on_step = progress, on_step
+        self.state_path = run_dir / "state.pt"
+        self.last_path = run_dir / "last.safetensors"
+        self.best_path = run_dir / "best.safetensors"
+        self.history: list[dict] = []
+        self.steps_per_epoch = math.ceil(len(dataset) / settings.batch_size)
+        self.total_steps = self.steps_per_epoch * settings.epochs
+        self.budget_s = None if settings.max_minutes is None else 60.0 * settings.max_minutes
+        self.last_position = [progress.epoch, progress.batch_in_epoch]
+        self.backbone_params = list(model.backbone.body.parameters())
+        self.t0 = time.monotonic()
+        self._history_file = open(run_dir / "history.jsonl", "a", encoding="utf-8")
+
+    def close(self) -> None:
+        self._history_file.close()
+
+    def elapsed_s(self) -> float:
+        """Wall time of the whole run so far (earlier sessions included), s."""
+        return self.progress.elapsed_before_s + time.monotonic() - self.t0
+
+    def log(self, entry: dict) -> None:
+        """Append one entry to the history (in memory and ``history.jsonl``)."""
+        self.history.append(entry)
+        self._history_file.write(json.dumps(entry) + "\n")
+        self._history_file.flush()
+
+    def checkpoint(self, epoch: int, batch_in_epoch: int) -> None:
+        """Save ``last.safetensors`` and ``state.pt`` (written beside, then renamed) at this position."""
+        p = self.progress
+        self.last_position[:] = [epoch, batch_in_epoch]
+        save_weights(self.last_path, self.model.state_dict(), self.config, self.meta)
+        tmp = self.state_path.with_suffix(".tmp")
         torch.save(
             {
-                "optimizer": optimizer.state_dict(),
-                "elapsed_s": elapsed_before + time.monotonic() - t0,
-                "step": step,
+                "optimizer": self.optimizer.state_dict(),
+                "elapsed_s": self.elapsed_s(),
+                "step": p.step,
                 "epoch": epoch,
                 "batch_in_epoch": batch_in_epoch,
-                "best_f1": -1.0 if best_f1 is None else best_f1,
-                "stale_vals": stale_vals,
+                "best_f1": -1.0 if p.best_f1 is None else p.best_f1,
+                "stale_vals": p.stale_vals,
                 "torch_rng": torch.get_rng_state(),
             },
             tmp,
         )
-        tmp.replace(state_path)
+        tmp.replace(self.state_path)
 
-
-    def _validate(epoch: int) -> None:
-        nonlocal best_f1, stale_vals
-        if not val_samples:
+    def validate(self, epoch: int) -> None:
+        """Evaluate on (up to ``max_val_images``) validation images at full size; save ``best`` on a better F1."""
+        p, s = self.progress, self.settings
+        if not self.val_samples:
             return
-        sub = list(val_samples)[: settings.max_val_images]
-        _set_transform_size(model, None, config)
-        summary = _val_summary(evaluate_model(model, config, sub))
-        _set_transform_size(model, settings.crop_px, config)
-        model.train()
-        _log({"type": "val", "epoch": epoch, "step": step, **summary})
+        sub = list(self.val_samples)[: s.max_val_images]
+        _set_transform_size(self.model, None, self.config)
+        summary = _val_summary(evaluate_model(self.model, self.config, sub))
+        _set_transform_size(self.model, s.crop_px, self.config)
+        self.model.train()
+        self.log({"type": "val", "epoch": epoch, "step": p.step, **summary})
         log.info("epoch %d val: F1@0.4 %.3f, quality acc %s", epoch, summary["val_f1_04"], summary["val_quality_acc"])
-        stale_vals += 1
-        if best_f1 is None or summary["val_f1_04"] > best_f1:
-            stale_vals = 0
-            best_f1 = summary["val_f1_04"]
-            save_weights(best_path, model.state_dict(), config, {**meta, "val": summary, "step": step})
+        p.stale_vals += 1
+        if p.best_f1 is None or summary["val_f1_04"] > p.best_f1:
+            p.stale_vals = 0
+            p.best_f1 = summary["val_f1_04"]
+            save_weights(self.best_path, self.model.state_dict(), self.config,
+                         {**self.meta, "val": summary, "step": p.step})
 
-    _set_transform_size(model, settings.crop_px, config)
-    backbone_params = list(model.backbone.body.parameters())
-    if step < settings.freeze_backbone_iters:
-        for p in backbone_params:
-            p.requires_grad_(False)
-        log.info("backbone frozen for the first %d steps", settings.freeze_backbone_iters)
-    t0 = time.monotonic()
-    budget_s = None if settings.max_minutes is None else 60.0 * settings.max_minutes
-    model.train()
-    stopped = early_stopped = False
-    epoch = start_epoch
-    for epoch in range(start_epoch, settings.epochs):
-        dataset.epoch = epoch
-        order = np.random.default_rng([settings.seed, epoch]).permutation(len(dataset))
-        first = start_batch if epoch == start_epoch else 0
-        for b in range(first, steps_per_epoch):
-            idx = order[b * settings.batch_size : (b + 1) * settings.batch_size]
-            images, targets = collate([dataset[int(i)] for i in idx])
-            losses = model(images, targets)
-            loss = total_loss(losses, quality_loss_factor(step, settings.quality_ramp_iters))
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"loss is {loss.item()} at step {step}: {({k: v.item() for k, v in losses.items()})}")
-            elapsed = elapsed_before + time.monotonic() - t0
-            lr = settings.lr * _lr_factor(step, total_steps, settings.warmup_iters,
-                                          0.0 if budget_s is None else elapsed / budget_s)
-            for g in optimizer.param_groups:
-                g["lr"] = lr
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, settings.grad_clip)
-            optimizer.step()
-            step += 1
-            if step == settings.freeze_backbone_iters:
-                for p in backbone_params:
-                    p.requires_grad_(True)
-                log.info("backbone unfrozen at step %d", step)
-            vals = {k: float(v.detach()) for k, v in losses.items()}
-            vals["loss"] = float(loss.detach())
-            if on_step is not None:
-                on_step(step, total_steps, vals)
-            if step % 20 == 0:
-                _log({"type": "train", "epoch": epoch, "step": step, "lr": lr,
-                      "elapsed_s": round(time.monotonic() - t0, 1), **vals})
-            if step % settings.checkpoint_every_iters == 0:
-                _checkpoint(epoch, b + 1)
-            if budget_s is not None and elapsed_before + time.monotonic() - t0 > budget_s:
-                log.warning("time limit of %.1f min reached at step %d; stopping", settings.max_minutes, step)
-                _checkpoint(epoch, b + 1)
-                stopped = True
+    def fit(self) -> int:
+        """Train from the saved position to the last epoch, the time limit or an early stop; returns epochs done."""
+        p, s = self.progress, self.settings
+        _set_transform_size(self.model, s.crop_px, self.config)
+        if p.step < s.freeze_backbone_iters:
+            for param in self.backbone_params:
+                param.requires_grad_(False)
+            log.info("backbone frozen for the first %d steps", s.freeze_backbone_iters)
+        self.t0 = time.monotonic()
+        self.model.train()
+        stopped = early_stopped = False
+        start_epoch, start_batch = p.epoch, p.batch_in_epoch
+        epoch = start_epoch
+        for epoch in range(start_epoch, s.epochs):
+            stopped = self._train_epoch(epoch, start_batch if epoch == start_epoch else 0)
+            if stopped:
                 break
-        if stopped:
-            break
-        validate = (epoch + 1) % settings.val_every_epochs == 0 and epoch + 1 < settings.epochs
-        if validate:
-            _validate(epoch + 1)
-        _checkpoint(epoch + 1, 0)  # after validation: best F1 and the patience count are saved with it
-        if validate:
-            if settings.patience_vals and stale_vals >= settings.patience_vals:
+            validate = (epoch + 1) % s.val_every_epochs == 0 and epoch + 1 < s.epochs
+            if validate:
+                self.validate(epoch + 1)
+            self.checkpoint(epoch + 1, 0)  # after validation: best F1 and the patience count are saved with it
+            if validate and s.patience_vals and p.stale_vals >= s.patience_vals:
                 log.info("early stop after epoch %d: %d validations without a better F1@0.4 than %.3f",
-                         epoch + 1, stale_vals, best_f1)
+                         epoch + 1, p.stale_vals, p.best_f1)
                 early_stopped = True
                 break
-    if not early_stopped:
-        _validate(epoch + (0 if stopped else 1))
-        _checkpoint(*last_position)  # the same position, with this validation's best F1 and patience count
-    _set_transform_size(model, None, config)
-    final = save_weights(run_dir / "model.safetensors", model.state_dict(), config, {**meta, "step": step}, half=True)
-    hist_fh.close()
-    wall = elapsed_before + time.monotonic() - t0
-    log.info("training finished: %d steps in %.1f min", step, wall / 60)
-    return TrainResult(run_dir, final, best_path if best_path.is_file() else None, step,
-                       epoch + (0 if stopped else 1), wall, best_f1, history)
+        if not early_stopped:
+            self.validate(epoch + (0 if stopped else 1))
+            self.checkpoint(*self.last_position)  # the same position, with this validation's best F1 and patience
+        _set_transform_size(self.model, None, self.config)
+        return epoch + (0 if stopped else 1)
+
+    def _train_epoch(self, epoch: int, first_batch: int) -> bool:
+        """One epoch's batches from ``first_batch``, checkpointing on the way; returns whether the time ran out."""
+        p, s = self.progress, self.settings
+        self.dataset.epoch = epoch
+        order = np.random.default_rng([s.seed, epoch]).permutation(len(self.dataset))
+        for b in range(first_batch, self.steps_per_epoch):
+            idx = order[b * s.batch_size : (b + 1) * s.batch_size]
+            self._step(*collate([self.dataset[int(i)] for i in idx]), epoch)
+            if p.step % s.checkpoint_every_iters == 0:
+                self.checkpoint(epoch, b + 1)
+            if self.budget_s is not None and self.elapsed_s() > self.budget_s:
+                log.warning("time limit of %.1f min reached at step %d; stopping", s.max_minutes, p.step)
+                self.checkpoint(epoch, b + 1)
+                return True
+        return False
+
+    def _step(self, images, targets, epoch: int) -> None:
+        """One optimiser step on a batch (learning-rate schedule, clipped gradients, backbone unfreezing, logging).
+
+        Raises:
+            FloatingPointError: the loss is not finite.
+        """
+        p, s = self.progress, self.settings
+        losses = self.model(images, targets)
+        loss = total_loss(losses, quality_loss_factor(p.step, s.quality_ramp_iters))
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"loss is {loss.item()} at step {p.step}: {({k: v.item() for k, v in losses.items()})}")
+        lr = s.lr * _lr_factor(p.step, self.total_steps, s.warmup_iters,
+                               0.0 if self.budget_s is None else self.elapsed_s() / self.budget_s)
+        for g in self.optimizer.param_groups:
+            g["lr"] = lr
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.params, s.grad_clip)
+        self.optimizer.step()
+        p.step += 1
+        if p.step == s.freeze_backbone_iters:
+            for param in self.backbone_params:
+                param.requires_grad_(True)
+            log.info("backbone unfrozen at step %d", p.step)
+        vals = {k: float(v.detach()) for k, v in losses.items()}
+        vals["loss"] = float(loss.detach())
+        if self.on_step is not None:
+            self.on_step(p.step, self.total_steps, vals)
+        if p.step % 20 == 0:
+            self.log({"type": "train", "epoch": epoch, "step": p.step, "lr": lr,
+                      "elapsed_s": round(time.monotonic() - self.t0, 1), **vals})
