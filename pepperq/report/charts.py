@@ -3,10 +3,11 @@
 Every function returns one ``<svg>`` element as a string; all text is XML-escaped. Colours per quality
 come from :func:`quality_colours` so every chart and table of a report agrees.
 
-Why not matplotlib's SVG backend (a dependency already): these charts carry what a farm manager reads
-on the page, which matplotlib does not emit: a ``<title>`` tooltip on every bar segment, point and
-line ("row-03: red 12", tested in ``tests/report/test_render.py``), text kept as text (searchable,
-read by screen readers, printed crisply) and the page's own font. They are also small and fast: a
+Why not matplotlib's SVG backend (a dependency already): each chart carries what a farm manager reads
+on the page, and matplotlib emits none of it: a ``<title>`` tooltip on every bar segment, trend point
+and strip bin ("row-03: red 12", tested in ``tests/report/test_render.py``) and an accessible title
+(``role='img'``). Text stays text in the page's font (matplotlib draws it as paths unless
+``svg.fonttype = "none"``). They are also small and fast: a
 20-row stacked bar chart is 9.0 KB built in 0.2 ms, its matplotlib equivalent (``svg.fonttype =
 "none"``) 30.6 KB in 0.57 s after a 1.4 s import (``benchmarks/bench_charts.py`` on the shared 2-core
 machine under load), and a report draws two charts per row.
