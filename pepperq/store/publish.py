@@ -26,6 +26,7 @@ from pepperq.store.layout import (
 from pepperq.store.manifest import empty_file_problems, manifest_problems, write_manifest
 from pepperq.store.schema import PUBLISHED, RUNS, SLICE_TABLES, TABLES
 
+#: The store's one logger: its warnings (a night changed behind its back, ...) are filtered by this name.
 log = logging.getLogger("pepperq.store.track_store")
 
 

@@ -25,6 +25,7 @@ from pepperq.store.sandbox import lock_down, read_only_statement, run_limited
 from pepperq.store.schema import PUBLISHED, TABLES
 from pepperq.types import validate_name
 
+#: The store's one logger: its warnings (a night changed behind its back, ...) are filtered by this name.
 log = logging.getLogger("pepperq.store.track_store")
 
 
