@@ -87,12 +87,12 @@ def direct_night(captures: Path, store: Path, items: list) -> dict:
 
 
 def flow_night(captures: Path, store: Path, max_parallel: int) -> dict:
-    from flows.nightly import nightly
+    from flows.nightly import NightParameters, nightly
 
     shutil.rmtree(store, ignore_errors=True)
     t0 = time.perf_counter()
-    state = nightly(DATE.isoformat(), str(captures), str(store), "oracle", max_parallel=max_parallel,
-                    return_state=True)
+    params = NightParameters(captures=str(captures), store=str(store), model="oracle", max_parallel=max_parallel)
+    state = nightly(date=DATE.isoformat(), params=params, return_state=True)
     wall = time.perf_counter() - t0
     summary = state.result(raise_on_failure=False)
     return {"wall_s": wall, "frames": summary["frames_read"], "fps": summary["frames_read"] / wall,
@@ -128,10 +128,11 @@ def main(argv: list[str] | None = None) -> int:
     captures = work / "night"
     items = simulate(captures, args.rows, args.sub_regions, args.frames, (640, 480))
     n = len(items)
-    from flows.nightly import nightly
+    from flows.nightly import NightParameters, nightly
 
     t0 = time.perf_counter()
-    nightly(DATE.isoformat(), str(captures), str(work / "warmup-store"), "oracle", return_state=True)
+    nightly(date=DATE.isoformat(), params=NightParameters(captures=str(captures), store=str(work / "warmup-store"),
+                                                          model="oracle"), return_state=True)
     doc["flow_warmup_s"] = time.perf_counter() - t0  # ephemeral server start + first-run imports
     direct = direct_night(captures, work / "store-direct", items)
     flow1 = flow_night(captures, work / "store-flow1", 1)

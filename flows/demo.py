@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     from pepperq.simulate import FarmSpec, simulate_farm
     from pepperq.store import TrackStore
 
-    from flows.nightly import nightly, tracker_settings_of
+    from flows.nightly import NightParameters, nightly, tracker_settings_of
 
     out = Path(args.out).absolute()
     captures, store = out / "captures", out / "store"
@@ -75,14 +75,15 @@ def main(argv: list[str] | None = None) -> int:
     refs = simulate_farm(captures, spec)
     print(f"  {len(refs)} sub-region captures in {time.perf_counter() - t0:.1f} s", flush=True)
     model = pick_model(args.model)
-    settings = tracker_settings_of({"model": model, "farm_config": args.farm_config or None})
+    params = NightParameters(captures=str(captures), store=str(store), model=model, max_parallel=args.max_parallel,
+                             reports_dir=str(reports), farm_config=args.farm_config or None)
+    settings = tracker_settings_of(params)
     print(f"detector: {'the shipped model (pepperq/models/)' if model is None else model}; tracker settings: "
           f"{settings.source}; labour settings: {args.farm_config or 'built-in defaults'}", flush=True)
     statuses = {}
     for day in spec.dates:
         t1 = time.perf_counter()
-        state = nightly(day.isoformat(), str(captures), str(store), model, max_parallel=args.max_parallel,
-                        reports_dir=str(reports), farm_config=args.farm_config or None, return_state=True)
+        state = nightly(date=day.isoformat(), params=params, return_state=True)
         summary = state.result(raise_on_failure=False)
         statuses[day.isoformat()] = summary.get("status", state.name) if isinstance(summary, dict) else state.name
         print(f"night {day}: {state.name} in {time.perf_counter() - t1:.1f} s", flush=True)

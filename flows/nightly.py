@@ -12,7 +12,11 @@ Run one night without a server (Prefect's ephemeral mode)::
 
     python -m flows.nightly --date 2026-12-01 --captures captures --store store --model oracle
 
-A sub-region that fails (after ``io_retries`` retries for I/O errors) fails alone: the others
+Parameters: ``nightly(date=..., params=NightParameters(...))`` and ``backfill(start=..., end=...,
+params=...)`` take the same :class:`~flows.parameters.NightParameters`, and the command-line flags are
+built from its fields, so the flows, the deployment and both CLIs cannot drift apart.
+
+A sub-region that fails (after two retries for I/O errors) fails alone: the others
 finish, its failed attempt is recorded in the store (``attempts`` / ``failures`` views) and in the
 night's summary, and the flow ends in a ``Failed`` state named ``Partial``. So does a night with
 capture folders refused at planning (a name that is not allowed, a link leaving the captures).
@@ -33,7 +37,7 @@ import logging
 import os
 import sys
 import zoneinfo
-from pathlib import Path
+from collections.abc import Mapping
 from typing import Any
 
 from prefect import flow, get_run_logger, task
@@ -41,12 +45,13 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.states import Completed, Failed
 from prefect.task_runners import ThreadPoolTaskRunner
 
+from flows.parameters import DEFAULT_TRACKER_NAME, NightParameters, SubRegionJob, add_arguments, from_arguments
 from pepperq import pipeline
 from pepperq.config import load_farm_config
 from pepperq.store.track_store import new_run_id
 
 __all__ = ["nightly", "backfill", "process_sub_regions", "make_task_runner", "default_night", "tracker_settings_of",
-           "main"]
+           "detector_threads_here", "NightParameters", "build_parser", "main"]
 
 #: The farm's timezone when none is given (the paper's farm is in Queensland).
 DEFAULT_TIMEZONE = "Australia/Brisbane"
@@ -59,15 +64,19 @@ def default_night(timezone: str = DEFAULT_TIMEZONE, now: dt.datetime | None = No
     return (local - dt.timedelta(hours=12)).date().isoformat()
 
 
-def tracker_settings_of(parameters: dict[str, Any]) -> pipeline.TrackerSettings:
-    """The tracker settings a :func:`nightly` run with these parameters uses (a deployment's, say).
+def tracker_settings_of(params: NightParameters | Mapping[str, Any]) -> pipeline.TrackerSettings:
+    """The tracker settings a :func:`nightly` run with these parameters uses.
+
+    Args:
+        params: the night's parameters, or a deployment's stored parameters (``{"params": {...}}``).
 
     Raises:
         ConfigError: bad settings, or a model without tuned settings and none given.
     """
-    return pipeline.resolve_tracker_settings(
-        parameters.get("model"), parameters.get("farm_config"), parameters.get("tracker"),
-        parameters.get("tracker_settings") or "auto", require_tuned=True)
+    if not isinstance(params, NightParameters):
+        params = NightParameters.model_validate(params.get("params", {}))
+    return pipeline.resolve_tracker_settings(params.model, params.farm_config, params.tracker,
+                                             params.tracker_settings, require_tuned=True)
 
 
 def _is_io_error(task, task_run, state) -> bool:
@@ -79,182 +88,192 @@ def _is_io_error(task, task_run, state) -> bool:
     return isinstance(exc, OSError) and not isinstance(exc, (FileNotFoundError, NotADirectoryError))
 
 
+def detector_threads_here(max_parallel: int) -> int:
+    """Torch threads for one sub-region task, decided where the task runs.
+
+    On a Dask worker: this machine's cores shared by the task slots of every Dask worker on it (so
+    ``dask worker --nworkers 4 --nthreads 1`` on 8 cores gives 2 each); elsewhere: the cores shared by
+    the ``max_parallel`` tasks of the local thread pool.
+    """
+    cores = os.cpu_count() or 1
+    return max(1, cores // max(1, _dask_slots_on_this_host() or max_parallel))
+
+
+def _dask_slots_on_this_host() -> int | None:
+    """Task slots (threads) of all Dask workers on this worker's host; ``None`` outside a Dask worker."""
+    try:
+        from distributed import get_worker
+        worker = get_worker()
+    except (ImportError, ValueError):
+        return None
+    try:
+        workers = worker.client.scheduler_info(n_workers=-1)["workers"].values()
+        return sum(w["nthreads"] for w in workers if w["host"] == worker.ip) or worker.state.nthreads
+    except Exception:  # noqa: BLE001 - the scheduler's view is a refinement; this worker's own count will do
+        return worker.state.nthreads
+
+
 @task(name="plan-night", retries=2, retry_delay_seconds=2, retry_condition_fn=_is_io_error)
-def plan_task(captures: str, date: str, store: str, rows: list[str] | None, night_run_id: str) -> dict:
+def plan_task(*, captures: str, date: str, store: str, rows: list[str] | None, night_run_id: str) -> dict:
     return pipeline.plan_night(captures, date, store, rows, night_run_id)
 
 
-@task(name="process-sub-region", task_run_name="{row}/{sub_region}", retries=2, retry_delay_seconds=[2, 10],
-      retry_condition_fn=_is_io_error)
-def process_task(captures: str, date: str, row: str, sub_region: str, store: str, model: str | None,
-                 tracker: dict | None, batch_size: int, night_run_id: str, detector_threads: int | None,
-                 tracker_source: str | None = None, capture: dict | None = None) -> dict:
+def _progress_logger(row: str, sub_region: str):
+    """A ``progress(done, total)`` callback logging 25/50/75 % once each."""
     logger = get_run_logger()
     marks = {25, 50, 75}
 
     def progress(done: int, total: int | None) -> None:
         if total:
-            pct = 100 * done // total
-            hit = [m for m in sorted(marks) if pct >= m]
+            hit = [m for m in sorted(marks) if 100 * done // total >= m]
             if hit:
                 marks.difference_update(hit)
                 logger.info("%s/%s: %d/%d frames (%d%%)", row, sub_region, done, total, hit[-1])
 
-    result = pipeline.run_sub_region(captures, date, row, sub_region, store, model=model, tracker=tracker,
-                                     batch_size=batch_size, night_run_id=night_run_id, progress=progress,
-                                     detector_threads=detector_threads, publish=False,
-                                     tracker_source=tracker_source, capture=capture)
+    return progress
+
+
+@task(name="process-sub-region", task_run_name="{job.row}/{job.sub_region}", retries=2,
+      retry_delay_seconds=[2, 10], retry_condition_fn=_is_io_error)
+def process_task(*, job: SubRegionJob) -> dict:
+    # Only a tracker other than the default is named, so this runs on a pipeline without tracker_name too.
+    named = {"tracker_name": job.tracker_name} if job.tracker_name != DEFAULT_TRACKER_NAME else {}
+    result = pipeline.run_sub_region(
+        captures=job.captures, date=job.date, row=job.row, sub_region=job.sub_region, store_root=job.store,
+        model=job.model, tracker=job.tracker, batch_size=job.batch_size, night_run_id=job.night_run_id,
+        progress=_progress_logger(job.row, job.sub_region), detector_threads=detector_threads_here(job.max_parallel),
+        publish=False, tracker_source=job.tracker_source, capture=job.capture, **named)
     c = result["counts"]
-    logger.info("%s/%s done: %d frames (%d skipped), %d tracks, %d fruit (%s) in %.2f s", row, sub_region,
-                result["frames_read"], result["frames_skipped"], result["num_tracks"], c["total"],
-                ", ".join(f"{k} {v}" for k, v in c.items() if k != "total"), result["durations_s"]["total_s"])
+    get_run_logger().info(
+        "%s/%s done: %d frames (%d skipped), %d tracks, %d fruit (%s) in %.2f s", job.row, job.sub_region,
+        result["frames_read"], result["frames_skipped"], result["num_tracks"], c["total"],
+        ", ".join(f"{k} {v}" for k, v in c.items() if k != "total"), result["durations_s"]["total_s"])
     return result
 
 
 @task(name="prune-removed")
-def prune_task(store: str, captures: str, date: str, rows: list[str]) -> list[str]:
+def prune_task(*, store: str, captures: str, date: str, rows: list[str]) -> list[str]:
     return pipeline.prune_removed(store, captures, date, rows)
 
 
 @task(name="refresh-views", retries=2, retry_delay_seconds=2, retry_condition_fn=_is_io_error)
-def refresh_task(store: str) -> list[str]:
+def refresh_task(*, store: str) -> list[str]:
     return pipeline.refresh_store(store)
 
 
 @task(name="night-report")
-def report_task(store: str, date: str, night_run_id: str, results: list[dict], failures: list[dict],
-                reports_dir: str | None, captures: str, farm_config: str | None = None) -> dict:
-    return pipeline.summarise_night(store, date, night_run_id, results, failures, reports_dir, captures, farm_config)
+def report_task(*, params: NightParameters, date: str, night_run_id: str, results: list[dict],
+                failures: list[dict]) -> dict:
+    return pipeline.summarise_night(params.store, date, night_run_id, results, failures, params.reports_dir,
+                                    params.captures, params.farm_config)
 
 
-def make_task_runner(max_parallel: int = 2, dask_address: str | None = None, dask_workers: int | None = None):
+def make_task_runner(params: NightParameters):
     """The task runner for the sub-region tasks.
 
-    Args:
-        max_parallel: threads when running locally without Dask (>= 1).
-        dask_address: address of a running Dask scheduler (``tcp://host:8786``): tasks run on its workers.
-        dask_workers: start a local ``dask.distributed`` cluster of this many single-threaded worker processes.
+    ``params.dask_address``: tasks run on that Dask scheduler's workers (their environment must hold
+    ``PREFECT_API_URL`` of a real server: flows/README, "Scale-out on Dask"). ``params.dask_workers``:
+    a local ``dask.distributed`` cluster of that many single-threaded worker processes, told this
+    flow's API address, so a worker does not start its own temporary Prefect server (~20 s each).
+    Otherwise a thread pool of ``params.max_parallel``.
     """
-    if dask_address or dask_workers:
+    if params.dask_address or params.dask_workers:
         from prefect_dask import DaskTaskRunner
 
-        if dask_address:
-            return DaskTaskRunner(address=dask_address)
-        return DaskTaskRunner(cluster_kwargs={"n_workers": int(dask_workers), "threads_per_worker": 1,
-                                              "processes": True, "dashboard_address": None})
-    if max_parallel < 1:
-        raise ValueError(f"max_parallel must be >= 1, got {max_parallel}")
-    return ThreadPoolTaskRunner(max_workers=max_parallel)
+        if params.dask_address:
+            return DaskTaskRunner(address=params.dask_address)
+        env = {"PREFECT_API_URL": api} if (api := _flow_api_url()) else {}
+        return DaskTaskRunner(cluster_kwargs={"n_workers": params.dask_workers, "threads_per_worker": 1,
+                                              "processes": True, "dashboard_address": None, "env": env})
+    return ThreadPoolTaskRunner(max_workers=params.max_parallel)
+
+
+def _flow_api_url() -> str | None:
+    """The Prefect API this flow run reports to (a temporary server's too), or ``None`` outside a run."""
+    from prefect.context import FlowRunContext
+
+    ctx = FlowRunContext.get()
+    client = getattr(ctx, "client", None)
+    return str(client.api_url).rstrip("/") if client is not None else None
 
 
 @flow(name="process-sub-regions")
-def process_sub_regions(captures: str, date: str, items: list[dict], store: str, model: str | None,
-                        tracker: dict | None, batch_size: int, night_run_id: str,
-                        detector_threads: int | None = None, tracker_source: str | None = None,
-                        capture: dict | None = None) -> list[dict]:
-    """Run every sub-region task on this flow's task runner; a failure is returned, not raised.
-
-    ``capture``: CaptureConfig values (the farm config's ``[capture]`` table: frame-size limit, symlinks).
-    """
-    futures = [
-        process_task.submit(captures, date, it["row"], it["sub_region"], store, model, tracker, batch_size,
-                            night_run_id, detector_threads, tracker_source, capture=capture)
-        for it in items
-    ]
+def process_sub_regions(*, jobs: list[SubRegionJob]) -> list[dict]:
+    """Run every sub-region task on this flow's task runner; a failure is returned, not raised."""
+    futures = [process_task.submit(job=job) for job in jobs]
     outcomes = []
-    for it, fut in zip(items, futures):
+    for job, fut in zip(jobs, futures):
         fut.wait()
         value = fut.result(raise_on_failure=False)
         if fut.state.is_completed():
             outcomes.append({"ok": True, "result": value})
         else:
             error = f"{type(value).__name__}: {value}" if isinstance(value, BaseException) else str(fut.state.message)
-            outcomes.append({"ok": False, "row": it["row"], "sub_region": it["sub_region"], "error": error})
+            outcomes.append({"ok": False, "row": job.row, "sub_region": job.sub_region, "error": error})
     return outcomes
 
 
+def _jobs(params: NightParameters, date: str, items: list[dict], night_run_id: str,
+          settings: pipeline.TrackerSettings, capture: dict[str, Any]) -> list[SubRegionJob]:
+    """One :class:`SubRegionJob` per planned sub-region."""
+    return [SubRegionJob(captures=params.captures, date=date, row=it["row"], sub_region=it["sub_region"],
+                         store=params.store, model=params.model, tracker=dataclasses.asdict(settings.config),
+                         tracker_source=settings.source, tracker_name=params.tracker_name,
+                         batch_size=params.batch_size, night_run_id=night_run_id, capture=capture,
+                         max_parallel=params.max_parallel)
+            for it in items]
+
+
 @flow(name="nightly")
-def nightly(
-    date: str | None = None,
-    captures: str = "captures",
-    store: str = "store",
-    model: str | None = None,
-    rows: list[str] | None = None,
-    max_parallel: int = 2,
-    batch_size: int = 8,
-    tracker: dict[str, Any] | None = None,
-    dask_address: str | None = None,
-    dask_workers: int | None = None,
-    reports_dir: str | None = None,
-    timezone: str | None = None,
-    farm_config: str | None = None,
-    lock_wait_s: float = 0.0,
-    tracker_settings: str = "auto",
-):
+def nightly(*, date: str | None = None, params: NightParameters = NightParameters()):
     """Process one capture night: plan -> detect/track/write per sub-region -> views -> reports.
 
     Args:
-        date: ``YYYY-MM-DD`` capture night (default: :func:`default_night` in ``timezone``).
-        captures: capture root (``<captures>/<date>/<row>/<sub_region>/manifest.json``).
-        store: track store folder (shared by all workers).
-        model: ``"oracle"``, a weights file, or ``None`` for the shipped model.
-        rows: only these rows (default: all); their slices are replaced, others untouched.
-        max_parallel: sub-regions processed at once on the local thread pool.
-        batch_size: frames per detector call.
-        tracker: TrackerConfig values (keys not given: the paper's defaults); overrides everything else.
-        dask_address / dask_workers: run the sub-region tasks on Dask (see :func:`make_task_runner`).
-        reports_dir: reports root (default ``<store>/reports``); the night's go to ``<reports_dir>/<date>``.
-        timezone: the farm's timezone, for the default date (default: the farm config's, else Brisbane).
-        farm_config: the farm TOML file: its ``[tracker]`` table is used when ``tracker`` is not given, its
-            timezone and labour parameters by the reports. Without one (or without a ``[tracker]``
-            table), the tracker runs the settings tuned for the model.
-        lock_wait_s: how long to wait when another run holds the same night (0: refuse at once).
-            One run per night at a time (:func:`pepperq.pipeline.night_lock`): a second is
-            refused, never mixed in.
-        tracker_settings: ``"auto"`` (the precedence above) or ``"paper"``: the paper's defaults.
+        date: ``YYYY-MM-DD`` capture night (default: :func:`default_night` in the farm's timezone:
+            ``params.timezone``, else the farm config's, else Brisbane).
+        params: how to process it (:class:`~flows.parameters.NightParameters`): captures, store, model,
+            tracker settings (``tracker`` > the farm config's ``[tracker]`` > the settings tuned for the
+            model; the paper's with ``tracker_settings="paper"``), parallelism, reports folder, lock wait.
+            One run per night at a time (:func:`pepperq.pipeline.night_lock`): a second waits up to
+            ``lock_wait_s``, then is refused, never mixed in.
 
     Returns:
         The night's summary dict (:func:`pepperq.pipeline.summarise_night`) in a ``Completed`` state,
         or a ``Failed`` state named ``Partial`` (some sub-regions failed) carrying the same summary.
     """
     logger = get_run_logger()
-    farm = load_farm_config(farm_config)
-    settings = tracker_settings_of({"model": model, "farm_config": farm_config, "tracker": tracker,
-                                    "tracker_settings": tracker_settings})
-    tracker = dataclasses.asdict(settings.config)
-    date = date or default_night(timezone or farm.timezone)
+    params = params.absolute()
+    farm = load_farm_config(params.farm_config)
+    settings = tracker_settings_of(params)
+    date = date or default_night(params.timezone or farm.timezone)
     from prefect.runtime import flow_run
 
     night_run_id = str(flow_run.id or new_run_id())
-    captures, store = str(Path(captures).absolute()), str(Path(store).absolute())
-    with pipeline.night_lock(store, date, wait_s=lock_wait_s):
-        plan = plan_task(captures, date, store, rows, night_run_id)
+    with pipeline.night_lock(params.store, date, wait_s=params.lock_wait_s):
+        plan = plan_task(captures=params.captures, date=date, store=params.store, rows=params.rows,
+                         night_run_id=night_run_id)
         logger.info("night %s: %d sub-region(s) to process, %d invalid manifest(s), %d folder(s) refused; "
                     "tracker settings: %s", date, len(plan["valid"]), len(plan["invalid"]), len(plan["refused"]),
                     settings.source)
         for r in plan["refused"]:
             logger.warning("night %s: folder %s refused, not counted: %s", date, r["folder"], r["reason"])
-        parallel = max_parallel if not (dask_address or dask_workers) else (dask_workers or max_parallel)
-        detector_threads = max(1, (os.cpu_count() or 1) // max(1, parallel))
         outcomes = []
         if plan["valid"]:
-            runner = make_task_runner(max_parallel, dask_address, dask_workers)
-            outcomes = process_sub_regions.with_options(task_runner=runner)(
-                captures, date, plan["valid"], store, model, tracker, batch_size, night_run_id, detector_threads,
-                settings.source, capture=dataclasses.asdict(farm.capture))
+            jobs = _jobs(params, date, plan["valid"], night_run_id, settings, dataclasses.asdict(farm.capture))
+            outcomes = process_sub_regions.with_options(task_runner=make_task_runner(params))(jobs=jobs)
         results = [o["result"] for o in outcomes if o["ok"]]
-        failures = [{k: v for k, v in i.items()} for i in plan["invalid"]] + [
+        failures = [dict(i) for i in plan["invalid"]] + [
             {"row": o["row"], "sub_region": o["sub_region"], "error": o["error"]} for o in outcomes if not o["ok"]]
         processed_rows = sorted({i["row"] for i in plan["valid"]} | {i["row"] for i in plan["invalid"]})
-        removed = prune_task(store, captures, date, processed_rows)
+        removed = prune_task(store=params.store, captures=params.captures, date=date, rows=processed_rows)
         if removed:
             logger.info("removed %d slice(s) whose captures are gone: %s", len(removed), ", ".join(removed))
-        refresh_task(store)
-        summary = report_task(store, date, night_run_id, results, failures, reports_dir, captures,
-                              str(Path(farm_config).absolute()) if farm_config else None)
+        refresh_task(store=params.store)
+        summary = report_task(params=params, date=date, night_run_id=night_run_id, results=results,
+                              failures=failures)
         _publish(summary)
-        logger.info("night %s %s; store %s; reports %s\n%s", date, summary["status"], store, summary["report_dir"],
-                    summary["summary_markdown"])
+        logger.info("night %s %s; store %s; reports %s\n%s", date, summary["status"], params.store,
+                    summary["report_dir"], summary["summary_markdown"])
         if summary.get("report_error"):
             logger.warning("night %s: reports failed (%s); wrote the summary table instead", date,
                            summary["report_error"])
@@ -288,22 +307,8 @@ def _publish(summary: dict) -> None:
 
 
 @flow(name="backfill")
-def backfill(
-    start: str,
-    end: str,
-    captures: str = "captures",
-    store: str = "store",
-    model: str | None = None,
-    rows: list[str] | None = None,
-    max_parallel: int = 2,
-    batch_size: int = 8,
-    tracker: dict[str, Any] | None = None,
-    dask_address: str | None = None,
-    dask_workers: int | None = None,
-    farm_config: str | None = None,
-    tracker_settings: str = "auto",
-) -> dict[str, str]:
-    """Run :func:`nightly` for every capture night from ``start`` to ``end`` (inclusive).
+def backfill(*, start: str, end: str, params: NightParameters = NightParameters()) -> dict[str, str]:
+    """Run :func:`nightly` with the same ``params`` for every capture night from ``start`` to ``end`` (inclusive).
 
     Nights without a capture folder are skipped. A folder in the range that looks like a date but is
     not one (``2026-02-30``, ``2026-2-28``, ``20260228``, ``2026-02-28.bak``) is not run: it is logged
@@ -315,7 +320,7 @@ def backfill(
         when any night is not complete or any folder was refused.
     """
     logger = get_run_logger()
-    found = pipeline.find_nights(captures, start, end)
+    found = pipeline.find_nights(params.captures, start, end)
     logger.info("backfill %s..%s: %d capture night(s), %d date folder(s) refused", start, end, len(found["nights"]),
                 len(found["refused"]))
     statuses: dict[str, str] = {}
@@ -323,9 +328,7 @@ def backfill(
         logger.warning("backfill: folder %s skipped, not a capture night: %s", r["folder"], r["reason"])
         statuses[r["folder"]] = f"refused: {r['reason']}"
     for d in found["nights"]:
-        state = nightly(d.isoformat(), captures, store, model, rows, max_parallel, batch_size, tracker,
-                        dask_address, dask_workers, farm_config=farm_config, tracker_settings=tracker_settings,
-                        return_state=True)
+        state = nightly(date=d.isoformat(), params=params, return_state=True)
         try:
             statuses[d.isoformat()] = state.result(raise_on_failure=False)["status"]
         except Exception:  # noqa: BLE001 - the night failed before producing a summary
@@ -337,39 +340,26 @@ def backfill(
     return statuses
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m flows.nightly``: run one night, or a range with ``--end``."""
+def build_parser() -> argparse.ArgumentParser:
+    """``python -m flows.nightly``'s parser: ``--date``, ``--end`` and one flag per night parameter."""
     p = argparse.ArgumentParser(prog="python -m flows.nightly", description=__doc__.split("\n\n")[0])
     p.add_argument("--date", help="capture night YYYY-MM-DD (default: last night in --timezone)")
     p.add_argument("--end", help="with --date: backfill every night from --date to --end")
-    p.add_argument("--captures", default="captures")
-    p.add_argument("--store", default="store")
-    p.add_argument("--model", default=None, help="'oracle', a .safetensors file, or omitted for the shipped model")
-    p.add_argument("--rows", nargs="*", default=None, help="only these rows")
-    p.add_argument("--max-parallel", type=int, default=2)
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--dask-address", default=None, help="Dask scheduler address, e.g. tcp://10.0.0.5:8786")
-    p.add_argument("--dask-workers", type=int, default=None, help="start a local Dask cluster of N workers")
-    p.add_argument("--timezone", default=None, help=f"farm timezone (default: the farm config's, else {DEFAULT_TIMEZONE})")
-    p.add_argument("--farm-config", default=None, help="farm TOML file ([tracker], timezone, [labour]); without "
-                   "a [tracker] table the tracker runs the settings tuned for the model")
-    p.add_argument("--tracker-settings", choices=pipeline.TRACKER_SETTINGS, default="auto",
-                   help="auto: the farm config's [tracker] table, else the settings tuned for the model (default); "
-                        "paper: the paper's defaults")
-    p.add_argument("--lock-wait-s", type=float, default=0.0,
-                   help="wait this long for another run of the same night to finish (default: refuse at once)")
+    add_arguments(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m flows.nightly``: run one night, or a range with ``--end``."""
+    p = build_parser()
     args = p.parse_args(argv)
+    params = from_arguments(args)
     if args.end:
         if not args.date:
             p.error("--end needs --date")
-        state = backfill(args.date, args.end, args.captures, args.store, args.model, args.rows, args.max_parallel,
-                         args.batch_size, None, args.dask_address, args.dask_workers, farm_config=args.farm_config,
-                         tracker_settings=args.tracker_settings, return_state=True)
+        state = backfill(start=args.date, end=args.end, params=params, return_state=True)
     else:
-        state = nightly(args.date, args.captures, args.store, args.model, args.rows, args.max_parallel,
-                        args.batch_size, None, args.dask_address, args.dask_workers, None, args.timezone,
-                        farm_config=args.farm_config, lock_wait_s=args.lock_wait_s,
-                        tracker_settings=args.tracker_settings, return_state=True)
+        state = nightly(date=args.date, params=params, return_state=True)
     value = state.result(raise_on_failure=False)
     if isinstance(value, dict):
         print(json.dumps({k: v for k, v in value.items() if k != "summary_markdown"}, indent=2, default=str))

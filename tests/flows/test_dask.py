@@ -15,13 +15,13 @@ DATE = "2026-12-01"
 @pytest.mark.slow
 def test_nightly_on_a_local_dask_cluster(prefect_harness, tmp_path: Path) -> None:
     distributed = pytest.importorskip("distributed")
-    from flows.nightly import nightly
+    from flows.nightly import NightParameters, nightly
 
     captures, store = tmp_path / "captures", tmp_path / "store"
     expected = make_night(captures, DATE, num_frames=40)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        state = nightly(DATE, str(captures), str(store), "oracle", dask_address=cluster.scheduler_address,
-                        return_state=True)
+        state = nightly(date=DATE, params=NightParameters(captures=str(captures), store=str(store), model="oracle",
+                                                 dask_address=cluster.scheduler_address), return_state=True)
         assert state.is_completed(), state.message
         with distributed.Client(cluster) as client:
             # The tasks ran in the workers' processes, each writing its own slice to the shared store.

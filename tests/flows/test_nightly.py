@@ -25,6 +25,13 @@ def per_row(store: Path) -> dict[str, dict[str, int]]:
     return out
 
 
+def oracle(captures: Path, store: Path, **more):
+    """The night parameters of these tests: the ground-truth oracle as the detector."""
+    from flows.parameters import NightParameters
+
+    return NightParameters(captures=str(captures), store=str(store), model="oracle", **more)
+
+
 def row_counts(store: Path) -> dict[str, int]:
     s = TrackStore(store)
     return {t: s.query(f"SELECT count(*) AS n FROM {t}").column("n").to_pylist()[0]
@@ -61,7 +68,7 @@ def test_nightly_end_to_end(prefect_harness, tmp_path: Path) -> None:
     break_manifest(broken)
 
     # 1. One broken manifest: it fails alone, the night is partial.
-    state = nightly(DATE, str(captures), str(store), "oracle", return_state=True)
+    state = nightly(date=DATE, params=oracle(captures, store), return_state=True)
     assert state.is_failed() and state.name == "Partial"
     assert "r01/s02" in state.message
     summary = state.result(raise_on_failure=False)
@@ -87,15 +94,15 @@ def test_nightly_end_to_end(prefect_harness, tmp_path: Path) -> None:
 
     # 2. Fixed and re-run: complete, and the counts are the capture's truth.
     (broken / "manifest.json").write_text(good_manifest)
-    state = nightly(DATE, str(captures), str(store), "oracle", return_state=True)
+    state = nightly(date=DATE, params=oracle(captures, store), return_state=True)
     assert state.is_completed(), state.message
     assert per_row(store) == expected
     before = row_counts(store)
     assert before["runs"] == 3 and before["counts"] == 3 * len(QUALITIES)
 
     # 3. Re-running the night (and one row) replaces its data, never duplicates it.
-    assert nightly(DATE, str(captures), str(store), "oracle", return_state=True).is_completed()
-    assert nightly(DATE, str(captures), str(store), "oracle", rows=["r02"], return_state=True).is_completed()
+    assert nightly(date=DATE, params=oracle(captures, store), return_state=True).is_completed()
+    assert nightly(date=DATE, params=oracle(captures, store, rows=["r02"]), return_state=True).is_completed()
     assert row_counts(store) == before and per_row(store) == expected
 
     # 4. A process killed while re-writing a sub-region loses nothing; a re-run completes it.
@@ -104,7 +111,7 @@ def test_nightly_end_to_end(prefect_harness, tmp_path: Path) -> None:
                           capture_output=True, text=True)
     assert proc.returncode == -signal.SIGKILL, proc.stderr
     assert row_counts(store) == before and per_row(store) == expected
-    assert nightly(DATE, str(captures), str(store), "oracle", return_state=True).is_completed()
+    assert nightly(date=DATE, params=oracle(captures, store), return_state=True).is_completed()
     assert row_counts(store) == before and per_row(store) == expected
 
 
@@ -116,7 +123,7 @@ def test_backfill_runs_each_capture_night(prefect_harness, tmp_path: Path) -> No
     night = {"r01": {"s01": ["red", "green"]}}
     for d in ("2026-12-01", "2026-12-02", "2026-12-04"):
         make_night(captures, d, night, num_frames=40)
-    statuses = backfill("2026-12-02", "2026-12-04", str(captures), str(store), "oracle")
+    statuses = backfill(start="2026-12-02", end="2026-12-04", params=oracle(captures, store))
     assert statuses == {"2026-12-02": "complete", "2026-12-04": "complete"}
     dates = TrackStore(store).query("SELECT DISTINCT date FROM counts ORDER BY date").column("date").to_pylist()
     assert dates == [dt.date(2026, 12, 2), dt.date(2026, 12, 4)]
@@ -166,8 +173,8 @@ def test_nightly_reads_capture_limits_from_the_farm_config(prefect_harness, tmp_
     farm = tmp_path / "farm.toml"
     farm.write_text("[capture]\nfollow_symlinks = true\n")
 
-    refused = nightly(DATE, str(captures), str(store), "oracle", return_state=True)
+    refused = nightly(date=DATE, params=oracle(captures, store), return_state=True)
     assert refused.is_failed() and "r01/s01" in refused.message
-    followed = nightly(DATE, str(captures), str(store), "oracle", farm_config=str(farm), return_state=True)
+    followed = nightly(date=DATE, params=oracle(captures, store, farm_config=str(farm)), return_state=True)
     assert followed.is_completed(), followed.message
     assert per_row(store) == expected

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 
+from flows.parameters import NightParameters
 from pepperq import pipeline
 from pepperq.config import ConfigError, TrackerConfig, from_mapping
 from pepperq.store import TrackStore
@@ -42,7 +43,7 @@ def test_the_deployment_without_a_farm_config_runs_the_models_tuned_settings() -
     from flows.deploy import build_deployment
     from flows.nightly import tracker_settings_of
 
-    d = build_deployment("/data/captures", "/data/store")
+    d = build_deployment(params=NightParameters(captures="/data/captures", store="/data/store"))
     settings = tracker_settings_of(d.parameters)
     assert settings.config == _tuned() and settings.config != TrackerConfig()
     assert "tuned for model parallel_frcnn_pepper" in settings.source
@@ -54,8 +55,8 @@ def test_the_deployment_stores_the_farm_config_and_runs_its_tracker_table(tmp_pa
 
     farm = tmp_path / "farm.toml"
     farm.write_text('timezone = "Europe/Amsterdam"\n[tracker]\nmin_score = 0.6\nmin_track_detections = 4\n')
-    d = build_deployment("/data/captures", "/data/store", farm_config=str(farm))
-    assert d.parameters["farm_config"] == str(farm.absolute())
+    d = build_deployment(params=NightParameters(captures="/data/captures", store="/data/store", farm_config=str(farm)))
+    assert d.parameters["params"]["farm_config"] == str(farm.absolute())
     (sched,) = d.schedules
     assert sched.schedule.timezone == "Europe/Amsterdam"  # the farm's, when --timezone is not given
     settings = tracker_settings_of(d.parameters)
@@ -71,14 +72,14 @@ def test_the_deployment_stores_the_farm_config_and_runs_its_tracker_table(tmp_pa
         assert main(["--captures", "/c", "--store", "/s", "--farm-config", str(farm)]) == 0
     finally:
         deploy.serve = orig
-    assert built[0].parameters["farm_config"] == str(farm.absolute())
+    assert built[0].parameters["params"]["farm_config"] == str(farm.absolute())
 
 
 def test_the_paper_settings_run_only_when_asked_for() -> None:
     from flows.deploy import build_deployment
     from flows.nightly import tracker_settings_of
 
-    d = build_deployment("/data/captures", "/data/store", tracker_settings="paper")
+    d = build_deployment(params=NightParameters(captures="/data/captures", store="/data/store", tracker_settings="paper"))
     settings = tracker_settings_of(d.parameters)
     assert settings.config == TrackerConfig() and "paper" in settings.source and "asked for" in settings.source
 
@@ -89,11 +90,11 @@ def test_a_deployment_of_a_model_without_tuned_settings_is_refused(tmp_path: Pat
     model = tmp_path / "mine.safetensors"
     model.write_bytes(b"not read: the settings are looked up first")
     with pytest.raises(ConfigError, match="mine.json") as info:
-        build_deployment("/data/captures", "/data/store", model=str(model))
+        build_deployment(params=NightParameters(captures="/data/captures", store="/data/store", model=str(model)))
     assert "--farm-config" in str(info.value) and "--tracker-settings paper" in str(info.value)
     # Settings recorded beside the weights are used.
     (tmp_path / "mine.json").write_text(json.dumps({"name": "mine", "tracker": {"min_score": 0.7}}))
-    d = build_deployment("/data/captures", "/data/store", model=str(model))
+    d = build_deployment(params=NightParameters(captures="/data/captures", store="/data/store", model=str(model)))
     from flows.nightly import tracker_settings_of
 
     assert tracker_settings_of(d.parameters).config == TrackerConfig(min_score=0.7)

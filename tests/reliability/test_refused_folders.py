@@ -137,7 +137,7 @@ def test_a_backfill_over_a_folder_that_is_not_a_date_warns_and_records_it(tmp_pa
         def result(self, raise_on_failure=False):
             return {"status": "complete"}
 
-    def fake_nightly(date, *args, **kwargs):
+    def fake_nightly(*, date, params, **kwargs):
         ran.append(date)
         return State()
 
@@ -145,8 +145,8 @@ def test_a_backfill_over_a_folder_that_is_not_a_date_warns_and_records_it(tmp_pa
         original = flow_module.nightly
         flow_module.nightly = fake_nightly
         try:
-            state = flow_module.backfill.fn("2026-02-01", "2026-12-01", str(captures), str(tmp_path / "store"),
-                                            "oracle")
+            params = flow_module.NightParameters(captures=str(captures), store=str(tmp_path / "store"), model="oracle")
+            state = flow_module.backfill.fn(start="2026-02-01", end="2026-12-01", params=params)
         finally:
             flow_module.nightly = original
     assert ran == ["2026-11-30"]
