@@ -91,26 +91,24 @@ def _is_io_error(task, task_run, state) -> bool:
 def detector_threads_here(max_parallel: int) -> int:
     """Torch threads for one sub-region task, decided where the task runs.
 
-    On a Dask worker: this machine's cores shared by the task slots of every Dask worker on it (so
-    ``dask worker --nworkers 4 --nthreads 1`` on 8 cores gives 2 each); elsewhere: the cores shared by
-    the ``max_parallel`` tasks of the local thread pool.
+    On a Dask worker: one per task (Dask's convention, as its nanny sets ``OMP_NUM_THREADS=1``: the
+    cores are used by worker processes, ``dask worker --nworkers <cores> --nthreads 1``; more torch
+    threads per task only oversubscribe them). Elsewhere: this machine's cores shared by the
+    ``max_parallel`` tasks of the local thread pool.
     """
-    cores = os.cpu_count() or 1
-    return max(1, cores // max(1, _dask_slots_on_this_host() or max_parallel))
+    if _in_dask_worker():
+        return 1
+    return max(1, (os.cpu_count() or 1) // max_parallel)
 
 
-def _dask_slots_on_this_host() -> int | None:
-    """Task slots (threads) of all Dask workers on this worker's host; ``None`` outside a Dask worker."""
+def _in_dask_worker() -> bool:
     try:
         from distributed import get_worker
-        worker = get_worker()
+
+        get_worker()
     except (ImportError, ValueError):
-        return None
-    try:
-        workers = worker.client.scheduler_info(n_workers=-1)["workers"].values()
-        return sum(w["nthreads"] for w in workers if w["host"] == worker.ip) or worker.state.nthreads
-    except Exception:  # noqa: BLE001 - the scheduler's view is a refinement; this worker's own count will do
-        return worker.state.nthreads
+        return False
+    return True
 
 
 @task(name="plan-night", retries=2, retry_delay_seconds=2, retry_condition_fn=_is_io_error)

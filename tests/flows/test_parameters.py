@@ -85,10 +85,12 @@ def test_paths_are_made_absolute(tmp_path: Path, monkeypatch) -> None:
 
 
 def test_detector_threads_are_decided_from_this_machine_and_the_parallelism(monkeypatch) -> None:
-    from flows.nightly import detector_threads_here
+    from flows import nightly
 
     monkeypatch.setattr(os, "cpu_count", lambda: 8)
-    assert [detector_threads_here(n) for n in (1, 2, 3, 8, 16)] == [8, 4, 2, 1, 1]
+    assert [nightly.detector_threads_here(n) for n in (1, 2, 3, 8, 16)] == [8, 4, 2, 1, 1]
+    monkeypatch.setattr(nightly, "_in_dask_worker", lambda: True)
+    assert nightly.detector_threads_here(1) == 1  # a single-threaded Dask worker: one torch thread
 
 
 @pytest.fixture
