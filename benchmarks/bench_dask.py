@@ -24,6 +24,7 @@ import datetime as dt
 import json
 import os
 import platform
+import resource
 import shutil
 import sys
 import time
@@ -52,6 +53,12 @@ def simulate(captures: Path, rows: int, sub_regions: int, frames: int) -> None:
         marker.touch()
 
 
+def _cpu_s() -> dict[str, float]:
+    """CPU seconds of this process and of its finished children (a local cluster's worker processes)."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return {"flow_process": own.ru_utime + own.ru_stime, "worker_processes": children.ru_utime + children.ru_stime}
+
+
 def _seconds(a: dt.datetime, b: dt.datetime) -> float:
     return (b - a).total_seconds()
 
@@ -62,11 +69,13 @@ def run_night(captures: Path, store: Path, label: str, **params) -> dict:
     from pepperq.store import TrackStore
 
     shutil.rmtree(store, ignore_errors=True)
+    cpu0 = _cpu_s()
     t_start = dt.datetime.now(dt.timezone.utc)
     t0 = time.perf_counter()
     state = nightly(date=DATE.isoformat(), params=NightParameters(captures=str(captures), store=str(store),
                                                                  **params), return_state=True)
     wall = time.perf_counter() - t0
+    cpu = {k: round(v - cpu0[k], 2) for k, v in _cpu_s().items()}
     summary = state.result(raise_on_failure=False)
     ts = TrackStore(store)
     runs = ts.query("SELECT row, sub_region, host, started_at, finished_at, total_s, read_s, detect_s, track_s, "
@@ -81,11 +90,12 @@ def run_night(captures: Path, store: Path, label: str, **params) -> dict:
            "startup_s": round(_seconds(t_start, first), 2), "processing_span_s": round(_seconds(first, last), 2),
            "after_last_task_s": round(wall - _seconds(t_start, last), 2),
            "frames": summary["frames_read"], "fps": round(summary["frames_read"] / wall, 2),
-           "worker_pids": sorted({r["host"] for r in runs}), "tasks": tasks,
+           "worker_pids": sorted({r["host"] for r in runs}), "tasks": tasks, "cpu_s": cpu,
+           "load_average_after": os.getloadavg(),
            "counts": {f"{c['row']}/{c['quality_name']}": c["n"] for c in counts.to_pylist()},
            "fruit": sum(c["n"] for c in counts.to_pylist())}
     print(f"  {label}: {wall:.1f} s wall ({out['fps']:.1f} frames/s), start-up {out['startup_s']:.1f} s, "
-          f"{len(out['worker_pids'])} process(es), {out['fruit']} fruit; detect per task "
+          f"{len(out['worker_pids'])} process(es), {out['fruit']} fruit, CPU {cpu}; detect per task "
           f"{[t['detect_s'] for t in tasks]} s, model load {[t['model_load_s'] for t in tasks]} s", flush=True)
     return out
 
