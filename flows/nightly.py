@@ -68,13 +68,14 @@ def tracker_settings_of(params: NightParameters | Mapping[str, Any]) -> pipeline
     """The tracker settings a :func:`nightly` run with these parameters uses.
 
     Args:
-        params: the night's parameters, or a deployment's stored parameters (``{"params": {...}}``).
+        params: the night's parameters, their mapping, or a deployment's stored parameters
+            (``{"params": {...}}``).
 
     Raises:
         ConfigError: bad settings, or a model without tuned settings and none given.
     """
     if not isinstance(params, NightParameters):
-        params = NightParameters.model_validate(params.get("params", {}))
+        params = NightParameters.model_validate(params["params"] if "params" in params else params)
     return pipeline.resolve_tracker_settings(params.model, params.farm_config, params.tracker,
                                              params.tracker_settings, require_tuned=True)
 
@@ -351,7 +352,10 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m flows.nightly``: run one night, or a range with ``--end``."""
     p = build_parser()
     args = p.parse_args(argv)
-    params = from_arguments(args)
+    try:
+        params = from_arguments(args)
+    except ValueError as exc:  # pydantic's ValidationError: a value out of range, named by its field
+        p.error(str(exc))
     if args.end:
         if not args.date:
             p.error("--end needs --date")
