@@ -100,6 +100,17 @@ def run_night(captures: Path, store: Path, label: str, **params) -> dict:
     return out
 
 
+def _summarise(doc: dict) -> None:
+    """The speed-up of 2 workers over 1 and whether every run counted the same, once both have run."""
+    runs = doc["runs"]
+    if "dask_1" in runs and "dask_2" in runs:
+        doc["speedup_2_over_1_dask_workers"] = round(runs["dask_1"]["wall_s"] / runs["dask_2"]["wall_s"], 3)
+        doc["speedup_target"] = 1.7
+        doc["two_worker_processes"] = len(runs["dask_2"]["worker_pids"]) == 2
+    doc["same_counts"] = len({json.dumps(r["counts"], sort_keys=True) for r in runs.values()}) == 1
+    doc["load_average_after"] = os.getloadavg()
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--work", default="/tmp/pepperq-bench-dask")
@@ -126,34 +137,30 @@ def main(argv: list[str] | None = None) -> int:
     with get_client(sync_client=True) as client:  # the flow process's temporary server, started once
         client.hello()
     doc["flow_server_start_s"] = round(time.perf_counter() - t0, 2)
-    runs = {}
+    runs: dict = {}
+    doc["runs"] = runs
+
+    def record(key: str, label: str, **params) -> None:  # each run's result is written as soon as it is measured
+        runs[key] = run_night(captures, work / f"store-{key}", label, model=args.model, **params)
+        _summarise(doc)
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(doc, indent=2, default=str))
+
     if not args.skip_thread_pool:
-        runs["thread_pool_1"] = run_night(captures, work / "store-tp1", "thread pool, max_parallel=1",
-                                          model=args.model, max_parallel=1)
-    runs["dask_1"] = run_night(captures, work / "store-dask1", "1 Dask worker x 1 thread", model=args.model,
-                               dask_workers=1)
-    runs["dask_2"] = run_night(captures, work / "store-dask2", "2 Dask workers x 1 thread", model=args.model,
-                               dask_workers=2)
+        record("thread_pool_1", "thread pool, max_parallel=1", max_parallel=1)
+    record("dask_1", "1 Dask worker x 1 thread", dask_workers=1)
+    record("dask_2", "2 Dask workers x 1 thread", dask_workers=2)
+    print(f"  2 workers / 1 worker: {doc['speedup_2_over_1_dask_workers']:.2f}x (target >= 1.7); same counts: "
+          f"{doc['same_counts']}; load average before {doc['load_average_before']}, after {doc['load_average_after']}")
     if args.unfixed:
         import flows.nightly
 
         fixed = flows.nightly._flow_api_url
         flows.nightly._flow_api_url = lambda: None
         try:
-            runs["dask_2_unfixed"] = run_night(captures, work / "store-dask2u", "2 Dask workers, own Prefect servers",
-                                               model=args.model, dask_workers=2)
+            record("dask_2_unfixed", "2 Dask workers, own Prefect servers", dask_workers=2)
         finally:
             flows.nightly._flow_api_url = fixed
-    doc["runs"] = runs
-    doc["speedup_2_over_1_dask_workers"] = round(runs["dask_1"]["wall_s"] / runs["dask_2"]["wall_s"], 3)
-    doc["speedup_target"] = 1.7
-    doc["same_counts"] = len({json.dumps(r["counts"], sort_keys=True) for r in runs.values()}) == 1
-    doc["two_worker_processes"] = len(runs["dask_2"]["worker_pids"]) == 2
-    doc["load_average_after"] = os.getloadavg()
-    print(f"  2 workers / 1 worker: {doc['speedup_2_over_1_dask_workers']:.2f}x (target >= 1.7); same counts: "
-          f"{doc['same_counts']}; load average before {doc['load_average_before']}, after {doc['load_average_after']}")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(doc, indent=2, default=str))
     print(f"results in {args.out}")
     return 0
 
