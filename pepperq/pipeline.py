@@ -62,7 +62,7 @@ ORACLE_MODEL = "oracle"
 ORACLE_MIN_VISIBLE_FRACTION = 0.3
 #: The tracker settings of the oracle (its own "model config": it has no file): tuned on the ground truth of
 #: farms 2, 6 and 7 (``pepperq tune-tracker --detections gt --grid extended``, then ``--grid relink``;
-#: benchmarks/results/tracker_tuning/session4/tune_gt_relink_farms267.json, README: 0.30 % pooled on five
+#: benchmarks/results/tracker_tuning/gt_relink_farms267.json, README: 0.30 % pooled on five
 #: unseen farms). The paper's defaults over-count ground-truth boxes too (fragments of half-hidden fruit):
 #: on ``pepperq simulate --seed 32 --days 2 --rows 2 --sub-regions 4 --start-date 2026-12-07`` (138 fruit)
 #: ``pepperq evaluate-counts --detections gt`` gave +22.5 % with them, -10.9 % with the shipped detector's

@@ -148,10 +148,6 @@ class Manifest:
             d["qualities"] = list(self.qualities)
         return d
 
-    @property
-    def frame_period_s(self) -> float:
-        return 1.0 / self.frame_rate_hz
-
 
 def _get(d: dict, key: str, types, where: str, required: bool = True, default=None):
     if key not in d:

@@ -9,7 +9,8 @@ from pepperq.detect.inference import DEFAULT_MODEL_PATH, load_detector
 from pepperq.evaluate.detection import FrameTruth, evaluate_detections
 from pepperq.types import FrameDetector
 
-pytestmark = pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="no shipped model yet")
+pytestmark = pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(),
+                                reason=f"the shipped model {DEFAULT_MODEL_PATH} is missing from this checkout or install")
 
 
 def test_default_model_loads_and_is_small():
