@@ -17,6 +17,9 @@ and ``pepperq sql`` itself (in-process). Target: each < 1 s. Writes ``benchmarks
     nice -n 5 .venv/bin/python benchmarks/bench_season.py                   # 100 nights x 20 rows x 4
     nice -n 5 .venv/bin/python benchmarks/bench_season.py --reuse                           # re-time the queries
     nice -n 5 .venv/bin/python benchmarks/bench_season.py --nights 10 --rows 4 --out /tmp/s.json  # a quick look
+    # a farm of 100 row-sides over a season (>= 20 M detections; results/season_farm.json): build once, then --reuse
+    nice -n 10 .venv/bin/python benchmarks/bench_season.py --store /work/season-store/store --nights 100 \
+        --rows 100 --sub-regions 2 --tracks 88 --out benchmarks/results/season_farm.json
 """
 
 from __future__ import annotations
