@@ -8,6 +8,7 @@ on the path (its ``.pth`` hook is not run for a folder added that way).
 from __future__ import annotations
 
 import os
+import shutil
 import site
 import subprocess
 import sys
@@ -30,9 +31,18 @@ def _run(python: Path, *args: str, cwd: Path, timeout: float = 600) -> str:
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
+    # Build from a copy of the tracked files: setuptools reuses a build/ folder, whose stale modules would ship.
+    src = tmp_path_factory.mktemp("src") / "pepperq"
+    tracked = subprocess.run(["git", "ls-files", "-z"], cwd=REPO, check=True, capture_output=True).stdout
+    for name in filter(None, tracked.decode().split("\0")):
+        (src / name).parent.mkdir(parents=True, exist_ok=True)
+        if (REPO / name).is_symlink():
+            (src / name).symlink_to(os.readlink(REPO / name))
+        elif (REPO / name).is_file():
+            shutil.copy2(REPO / name, src / name)
     out = tmp_path_factory.mktemp("wheel")
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out),
-                    str(REPO)], check=True, capture_output=True, timeout=300)
+                    str(src)], check=True, capture_output=True, timeout=300)
     (path,) = out.glob("pepperq-*.whl")
     return path
 
@@ -42,6 +52,9 @@ def test_wheel_carries_the_sql(wheel: Path) -> None:
     for f in sorted((REPO / "sql").rglob("*.sql")):
         assert f"pepperq/_sql/{f.relative_to(REPO / 'sql').as_posix()}" in names, f"{f.name} missing from {wheel.name}"
     assert "pepperq/models/parallel_frcnn_pepper.safetensors" in names
+    shipped = {n for n in names if n.endswith(".py")}
+    tracked = {p.relative_to(REPO).as_posix() for p in (REPO / "pepperq").rglob("*.py")}
+    assert shipped - {"flows/" + p.name for p in (REPO / "flows").glob("*.py")} == tracked
 
 
 @pytest.mark.slow
