@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
-import fcntl
 import html
 import logging
 import os
@@ -48,6 +47,7 @@ from pepperq.report.render import (
     render_markdown,
     render_pages,
 )
+from pepperq.store.locking import flock_within
 
 __all__ = ["NoNightData", "ReportResult", "build_night_reports", "has_night_data", "remove_stale_temp",
            "write_no_data_report", "write_reports"]
@@ -115,16 +115,9 @@ def _report_lock(root: Path) -> Iterator[None]:
     """
     fd = os.open(root / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
     try:
-        deadline = time.monotonic() + LOCK_WAIT_S
-        while True:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() >= deadline:
-                    raise TimeoutError(f"{root}: another process is writing a report in this folder "
-                                       f"(waited {LOCK_WAIT_S:g} s); try again later") from None
-                time.sleep(0.1)
+        if not flock_within(fd, LOCK_WAIT_S):
+            raise TimeoutError(f"{root}: another process is writing a report in this folder "
+                               f"(waited {LOCK_WAIT_S:g} s); try again later")
         yield
     finally:
         os.close(fd)

@@ -53,7 +53,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
-import fcntl
 import logging
 import os
 import shutil
@@ -72,6 +71,7 @@ from pepperq.store.layout import (
     STORE_META, SliceKey, _conform, _date_text, _file_metadata, _fsync_path, _remove_entry,
     default_sql_dir, host_name, new_run_id,
 )
+from pepperq.store.locking import flock_within
 from pepperq.store.queries import QueryResult, StoreQueries
 from pepperq.store.schema import RUNS, SLICE_TABLES, TABLES
 from pepperq.types import validate_name
@@ -339,17 +339,10 @@ class TrackStore(StoreQueries):
         path = folder / f"date={day}.lock"
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
-            deadline = time.monotonic() + max(0.0, wait_s)
-            while True:
-                try:
-                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                    break
-                except BlockingIOError:
-                    if time.monotonic() >= deadline:
-                        holder = os.pread(fd, 512, 0).decode("utf-8", "replace").strip() or "another process"
-                        raise StoreError(f"{path}: night {day} is being processed by {holder}; "
-                                         "wait for it to finish (or stop it) and run again") from None
-                    time.sleep(poll_s)
+            if not flock_within(fd, wait_s, poll_s):
+                holder = os.pread(fd, 512, 0).decode("utf-8", "replace").strip() or "another process"
+                raise StoreError(f"{path}: night {day} is being processed by {holder}; "
+                                 "wait for it to finish (or stop it) and run again")
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{host_name()} since {dt.datetime.now(dt.timezone.utc).isoformat()}\n".encode(), 0)
             removed = self.remove_dead_temp(day)
