@@ -265,7 +265,8 @@ class _NightRows:
 def _query_night(store, date: dt.date, start: dt.date, tolerance_m: float) -> _NightRows:
     """Run every report query on one snapshot of the store (the history window is ``start`` .. ``date``)."""
     # One snapshot for all of the report's queries: a night re-published while they run must not mix two runs.
-    con = store.connect(snapshot=True)
+    # Every query reads only the window's nights, so only those are pinned (a season's other files stay shut).
+    con = store.connect(snapshot=True, nights=(start, date))
     try:
         _define_macros(con, report_sql_dir())
         return _NightRows(

@@ -130,7 +130,8 @@ class StoreQueries(NightPublisher):
         return views
 
     def connect(
-        self, retries: int = 20, delay_s: float = 0.25, snapshot: bool = False, allow_files: bool = True
+        self, retries: int = 20, delay_s: float = 0.25, snapshot: bool = False, allow_files: bool = True,
+        nights: tuple[dt.date | str, dt.date | str] | None = None,
     ) -> duckdb.DuckDBPyConnection:
         """A read-only DuckDB connection with the views, paths resolved against the store root.
 
@@ -146,6 +147,9 @@ class StoreQueries(NightPublisher):
                 generation is kept until the next).
             allow_files: ``False`` returns :meth:`sandboxed`: pinned views, and DuckDB's sandbox limits
                 the connection to the store's published files (see :mod:`pepperq.store.sandbox`).
+            nights: with ``snapshot``, pin only the nights from ``nights[0]`` to ``nights[1]`` (inclusive):
+                a reader whose every query is limited to that window (a report's history) then opens
+                those nights' files only, not the season's.
         """
         if not allow_files:
             return self.sandboxed(allow_files=False)
@@ -154,7 +158,7 @@ class StoreQueries(NightPublisher):
             con.execute("SET file_search_path = ?", [str(self.root)])
         else:
             con = self._memory_views()
-            self._pin_published(con)
+            self._pin_published(con, nights if snapshot else None)
         con.execute("SET lock_configuration = true")
         return con
 
@@ -192,14 +196,20 @@ class StoreQueries(NightPublisher):
             con.execute(f.read_text(encoding="utf-8"))
         return con
 
-    def _pin_published(self, con: duckdb.DuckDBPyConnection) -> list[str]:
+    def _pin_published(self, con: duckdb.DuckDBPyConnection,
+                       nights: tuple[dt.date | str, dt.date | str] | None = None) -> list[str]:
         """Replace the table views of an in-memory connection with views over the night generations published now.
+
+        ``nights`` (first, last): only those nights, and the empty seed night that keeps the views bound.
 
         Returns:
             The absolute paths of the files the views read, and of their ``published/date=<date>/`` names.
         """
         pub = Path(os.path.abspath(self.root)) / PUBLISHED_DIR  # absolute, no "..": see sandboxed()
         links = sorted(pub.glob("date=*"))
+        if nights is not None:
+            first, last = (_date_text(d) for d in nights)
+            links = [p for p in links if p.name[5:] == SEED_DATE or first <= p.name[5:] <= last]
         folders = [pub / os.readlink(p) if p.is_symlink() else p for p in links]
         if not folders:
             return []  # nothing published (the plain views then fail as they would anyway)

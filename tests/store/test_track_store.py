@@ -258,3 +258,26 @@ def test_a_stale_concurrent_publish_is_repaired(store: TrackStore) -> None:
     assert store.query("SELECT sum(count)::INT AS n FROM counts").column("n").to_pylist() == [3]
     assert store.publish_night("2026-12-01")  # its sources differ from the slices: rebuilt
     assert store.query("SELECT sum(count)::INT AS n FROM counts").column("n").to_pylist() == [7]
+
+
+def test_a_snapshot_of_a_window_pins_only_its_nights(store: TrackStore) -> None:
+    for day, n in (("2026-12-01", 1), ("2026-12-02", 2), ("2026-12-03", 4)):
+        write(store, day, "r01", "s01", n)
+    store.refresh_views()
+    per_night = "SELECT date::VARCHAR AS d, sum(count)::INT AS n FROM counts GROUP BY d ORDER BY d"
+    con = store.connect(snapshot=True, nights=("2026-12-02", "2026-12-03"))
+    try:
+        assert con.execute(per_night).fetchall() == [("2026-12-02", 2), ("2026-12-03", 4)]
+        assert con.execute("SELECT count(*) FROM row_day_summary").fetchone() == (2,)  # the summaries follow
+    finally:
+        con.close()
+    empty = store.connect(snapshot=True, nights=("2027-01-01", "2027-01-31"))
+    try:  # no night in the window: the seed night keeps the views bound, with no rows
+        assert empty.execute(per_night).fetchall() == []
+    finally:
+        empty.close()
+    whole = store.connect(snapshot=True)
+    try:
+        assert [n for _, n in whole.execute(per_night).fetchall()] == [1, 2, 4]
+    finally:
+        whole.close()
