@@ -1,0 +1,115 @@
+"""Few-frame fine-tuning on real photographs: the Laboro Tomato learning curve, per backbone.
+
+Trains with ``pepperq train`` on the first N images of Laboro's train split (three ripeness stages mapped
+onto green / mixed / red) and scores ``pepperq evaluate`` on its whole test split (the paper's protocol:
+F1 where precision equals recall at IoU 0.4, ripeness accuracy of matched fruit). Each (backbone, N,
+seed) is one run; results go to ``benchmarks/results/laboro.json`` (figures only: the data's licence is
+non-commercial, so no image, label or weight trained on it leaves the temporary folder).
+
+The data is ``../shared/real/laboro-tomato`` beside the checkout (``--data`` to point elsewhere); without
+it the script says so and exits 0. Usage::
+
+    .venv/bin/python benchmarks/bench_laboro.py [--frames 10 25] [--backbones shipped efficientnet_lite0_fpn]
+        [--seeds 0] [--max-minutes 12]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "benchmarks" / "results" / "laboro.json"
+DATA = ROOT.parent / "shared" / "real" / "laboro-tomato"
+CATEGORY_MAP = ("b_green=green,l_green=green,b_half_ripened=mixed,l_half_ripened=mixed,"
+                "b_fully_ripened=red,l_fully_ripened=red")
+#: The README's fine-tuning recipe ("Train on your own images"), shared by every backbone.
+RECIPE = ["--lr", "2e-4", "--warmup-iters", "20", "--freeze-backbone-iters", "100", "--crop", "256",
+          "--batch-size", "4", "--epochs", "400", "--val-fraction", "0.17", "--threads", "1"]
+
+
+def subset(split: Path, n: int | None, out: Path) -> Path:
+    """A COCO file of the first ``n`` images of ``split`` (all when ``None``) and their annotations."""
+    doc = json.loads((split / "annotations.json").read_text())
+    images = sorted(doc["images"], key=lambda im: im["id"])[:n] if n else doc["images"]
+    ids = {im["id"] for im in images}
+    doc = {**doc, "images": images, "annotations": [a for a in doc["annotations"] if a["image_id"] in ids]}
+    out.write_text(json.dumps(doc))
+    return out
+
+
+def run(cmd: list[str]) -> None:
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd[:3])}... exit {proc.returncode}: {proc.stderr[-2000:]}")
+
+
+def one(backbone: str, n: int | None, seed: int, max_minutes: float, patience: int, data: Path, work: Path) -> dict:
+    pepperq = [sys.executable, "-m", "pepperq.cli"]
+    train_json = subset(data / "train", n, work / f"train_{n}.json")
+    run_dir = work / f"{backbone}_{n}_{seed}"
+    start = ["--init"] if backbone == "shipped" else ["--backbone", backbone]
+    t0 = time.perf_counter()
+    run(pepperq + ["train", "--coco", str(train_json), "--images", str(data / "train" / "images"),
+                   "--out", str(run_dir), "--qualities", "green,mixed,red", "--category-map", CATEGORY_MAP,
+                   "--seed", str(seed), "--max-minutes", str(max_minutes), "--patience", str(patience), *RECIPE,
+                   *start])
+    train_s = time.perf_counter() - t0
+    row = {"backbone": backbone, "frames": n or "all", "seed": seed, "patience": patience, "max_minutes": max_minutes,
+           "train_s": round(train_s, 1)}
+    for weights in ("best", "model"):
+        ev = work / f"eval_{run_dir.name}_{weights}"
+        run(pepperq + ["evaluate", "--model", str(run_dir / f"{weights}.safetensors"),
+                       "--coco", str(data / "test" / "annotations.json"), "--images", str(data / "test" / "images"),
+                       "--category-map", CATEGORY_MAP, "--out", str(ev)])
+        res = json.loads((ev / "results.json").read_text())
+        det, q = res["detection"]["0.4"], res["quality"]
+        cm = q["confusion_counts"]
+        row[weights] = {
+            "f1_equal_pr": round(100 * det["f1_equal_pr"]["f1"], 1), "best_f1": round(100 * det["best_f1"]["f1"], 1),
+            "precision_recall_at_best": [round(100 * det["best_f1"][k], 1) for k in ("precision", "recall")],
+            "ripeness_accuracy": round(100 * sum(cm[i][i] for i in range(len(cm))) / max(1, q["matched"]), 1),
+            "ripeness_mean_per_class": q["average_accuracy"] and round(q["average_accuracy"], 1),
+            "num_gt": res["num_gt"],
+        }
+    history = [json.loads(x) for x in (run_dir / "history.jsonl").read_text().splitlines()]
+    row["steps"] = max((h.get("step", 0) for h in history), default=0)
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", type=Path, default=DATA)
+    p.add_argument("--frames", type=int, nargs="+", default=[10], help="training images per run (0 = all 149)")
+    p.add_argument("--backbones", nargs="+", default=["shipped", "efficientnet_lite0_fpn"],
+                   help="'shipped' fine-tunes the shipped model (--init); any other name trains that backbone")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--max-minutes", type=float, default=12.0, help="per training run")
+    p.add_argument("--patience", type=int, default=20, help="validations without a better F1 before stopping; 0 = off")
+    p.add_argument("--out", type=Path, default=OUT)
+    args = p.parse_args(argv)
+    if not (args.data / "train" / "annotations.json").is_file():
+        print(f"skipped: no Laboro Tomato data at {args.data}")
+        return 0
+    rows = json.loads(args.out.read_text())["runs"] if args.out.is_file() else []
+    with tempfile.TemporaryDirectory(prefix="laboro-") as tmp:
+        for n in args.frames:
+            for backbone in args.backbones:
+                for seed in args.seeds:
+                    row = one(backbone, n or None, seed, args.max_minutes, args.patience, args.data, Path(tmp))
+                    print(json.dumps(row), flush=True)
+                    key = ("backbone", "frames", "seed", "patience", "max_minutes")
+                    rows = [r for r in rows if [r.get(k) for k in key] != [row[k] for k in key]] + [row]
+                    args.out.parent.mkdir(parents=True, exist_ok=True)
+                    args.out.write_text(json.dumps({"recipe": RECIPE, "category_map": CATEGORY_MAP, "runs": rows},
+                                                   indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
