@@ -32,6 +32,8 @@ MAX_CELL = 60
 DEFAULT_MAX_ROWS = {"table": 200, "csv": 1_000_000, "json": 1_000_000}
 #: Default --timeout, seconds.
 DEFAULT_TIMEOUT_S = 60.0
+#: Largest --timeout, seconds (a day).
+MAX_TIMEOUT_S = 86400.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -97,19 +99,23 @@ def _register_sql(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-rows", type=_non_negative(int), default=None,
                    help="rows fetched and printed, the rest cut with a note (default 200 in table format, "
                         "1000000 in csv/json; 0: no cap)")
-    p.add_argument("--timeout", type=_non_negative(float), default=DEFAULT_TIMEOUT_S, metavar="SECONDS",
-                   help=f"interrupt the query after this many seconds (default {DEFAULT_TIMEOUT_S:g}; 0: no limit)")
+    # At most a day: a timer beyond the platform's limit (1e308 s) makes its thread fail instead of waiting.
+    p.add_argument("--timeout", type=_non_negative(float, most=MAX_TIMEOUT_S), default=DEFAULT_TIMEOUT_S,
+                   metavar="SECONDS", help=f"interrupt the query after this many seconds (default "
+                                          f"{DEFAULT_TIMEOUT_S:g}, at most {MAX_TIMEOUT_S:g}; 0: no limit)")
     p.add_argument("--allow-files", action="store_true",
                    help="let the query read any local file (read_csv, read_parquet, glob, ...); "
                         "by default only the store's published files are readable. Nothing is ever written")
     p.set_defaults(func=_run)
 
 
-def _non_negative(kind: type) -> Any:
+def _non_negative(kind: type, most: float | None = None) -> Any:
     def parse(text: str) -> Any:
         value = kind(text)
         if not value >= 0:
             raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+        if most is not None and value > most:
+            raise argparse.ArgumentTypeError(f"must be at most {most:g}, got {text}")
         return value
     return parse
 

@@ -316,3 +316,11 @@ def test_a_huge_result_is_cut_at_max_rows_without_materialising_it(places: dict[
     else:
         assert json.loads(captured.out) == [{"x": i} for i in range(5)]
         assert "cut at --max-rows 5" in captured.err
+
+
+@pytest.mark.parametrize("value", ["-5", "nan", "1e308", "86401"])
+def test_a_timeout_that_is_negative_nan_or_beyond_a_day_is_refused(value: str, capsys) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        main(["sql", "SELECT 1", "--store", "store", "--timeout", value])
+    assert exit_.value.code == 2
+    assert "--timeout" in capsys.readouterr().err
