@@ -52,9 +52,9 @@ def test_wheel_carries_the_sql(wheel: Path) -> None:
     for f in sorted((REPO / "sql").rglob("*.sql")):
         assert f"pepperq/_sql/{f.relative_to(REPO / 'sql').as_posix()}" in names, f"{f.name} missing from {wheel.name}"
     assert "pepperq/models/parallel_frcnn_pepper.safetensors" in names
-    shipped = {n for n in names if n.endswith(".py")}
-    tracked = {p.relative_to(REPO).as_posix() for p in (REPO / "pepperq").rglob("*.py")}
-    assert shipped - {"flows/" + p.name for p in (REPO / "flows").glob("*.py")} == tracked
+    listed = subprocess.run(["git", "ls-files", "pepperq/*.py", "flows/*.py"], cwd=REPO, check=True,
+                            capture_output=True, text=True).stdout.split()
+    assert {n for n in names if n.endswith(".py")} == set(listed)  # every module, and no stale one
 
 
 @pytest.mark.slow
