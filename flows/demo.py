@@ -4,7 +4,9 @@ No Prefect server is needed (Prefect's ephemeral mode starts a temporary one for
 The detector is the shipped model when ``pepperq.detect.load_detector(None)`` loads, else the
 ground-truth oracle (``--model oracle`` / ``--model path/to/weights.safetensors`` to choose).
 
-    python -m flows.demo [--out build/demo] [--nights 3] [--rows 2] [--frames 120]
+    python -m flows.demo [--out build/demo] [--nights 3] [--rows 2] [--frames 120] [--reports-dir DIR]
+
+The reports go where the nightly flow puts them, ``<store>/reports/<date>/`` (``build/demo/store/reports/``).
 """
 
 from __future__ import annotations
@@ -53,7 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--farm-config", default="configs/farm.toml",
                    help="farm TOML (tracker, labour); '' = the model's tuned tracker settings, default labour")
-    p.add_argument("--reports", default="reports", help="reports root; each night's go to <reports>/<date>/")
+    p.add_argument("--reports-dir", default=None,
+                   help="reports root; a night's reports go to <reports-dir>/<date>/ (default: <out>/store/reports, "
+                        "as the nightly flow's <store>/reports)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
@@ -65,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
 
     out = Path(args.out).absolute()
     captures, store = out / "captures", out / "store"
-    reports = Path(args.reports).absolute()
+    reports = Path(args.reports_dir).absolute() if args.reports_dir else store / "reports"
     spec = FarmSpec(seed=args.seed, start_date=_first_night(args.nights), days=args.nights,
                     rows=tuple(f"row-{i + 1:02d}" for i in range(args.rows)),
                     sub_regions_per_row=args.sub_regions, frames_per_sub_region=args.frames)

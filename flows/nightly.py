@@ -31,12 +31,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime as dt
 import json
 import logging
 import os
 import sys
-import zoneinfo
 from collections.abc import Mapping
 from typing import Any
 
@@ -45,24 +43,16 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.states import Completed, Failed
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from flows.parameters import DEFAULT_TRACKER_NAME, NightParameters, SubRegionJob, add_arguments, from_arguments
+from flows.api import API_UNREACHABLE_EXIT, api_problem
+from flows.checks import ArgumentError, check_date, check_night_arguments, default_night
+from flows.parameters import (DEFAULT_TRACKER_NAME, NightParameters, SubRegionJob, add_arguments, from_arguments,
+                              validation_message)
 from pepperq import pipeline
 from pepperq.config import load_farm_config
 from pepperq.store.track_store import new_run_id
 
 __all__ = ["nightly", "backfill", "process_sub_regions", "make_task_runner", "default_night", "tracker_settings_of",
            "detector_threads_here", "NightParameters", "build_parser", "main"]
-
-#: The farm's timezone when none is given (the paper's farm is in Queensland).
-DEFAULT_TIMEZONE = "Australia/Brisbane"
-
-
-def default_night(timezone: str = DEFAULT_TIMEZONE, now: dt.datetime | None = None) -> str:
-    """The capture night to process: the farm-local date 12 hours ago (a 06:00 run picks last evening)."""
-    now = now or dt.datetime.now(dt.timezone.utc)
-    local = now.astimezone(zoneinfo.ZoneInfo(timezone))
-    return (local - dt.timedelta(hours=12)).date().isoformat()
-
 
 def tracker_settings_of(params: NightParameters | Mapping[str, Any]) -> pipeline.TrackerSettings:
     """The tracker settings a :func:`nightly` run with these parameters uses.
@@ -228,8 +218,8 @@ def nightly(*, date: str | None = None, params: NightParameters = NightParameter
     """Process one capture night: plan -> detect/track/write per sub-region -> views -> reports.
 
     Args:
-        date: ``YYYY-MM-DD`` capture night (default: :func:`default_night` in the farm's timezone:
-            ``params.timezone``, else the farm config's, else Brisbane).
+        date: ``YYYY-MM-DD`` capture night (default: :func:`default_night` in the farm config's
+            ``timezone``: last night on the farm).
         params: how to process it (:class:`~flows.parameters.NightParameters`): captures, store, model,
             tracker settings (``tracker`` > the farm config's ``[tracker]`` > the settings tuned for the
             model; the paper's with ``tracker_settings="paper"``), parallelism, reports folder, lock wait.
@@ -244,7 +234,8 @@ def nightly(*, date: str | None = None, params: NightParameters = NightParameter
     params = params.absolute()
     farm = load_farm_config(params.farm_config)
     settings = tracker_settings_of(params)
-    date = date or default_night(params.timezone or farm.timezone)
+    # A bad date fails here, before the night lock creates the store (a deployment's run is not checked by main()).
+    date = check_date(date, "date", farm.timezone).isoformat() if date else default_night(farm.timezone)
     from prefect.runtime import flow_run
 
     night_run_id = str(flow_run.id or new_run_id())
@@ -341,32 +332,60 @@ def backfill(*, start: str, end: str, params: NightParameters = NightParameters(
 
 def build_parser() -> argparse.ArgumentParser:
     """``python -m flows.nightly``'s parser: ``--date``, ``--end`` and one flag per night parameter."""
-    p = argparse.ArgumentParser(prog="python -m flows.nightly", description=__doc__.split("\n\n")[0])
-    p.add_argument("--date", help="capture night YYYY-MM-DD (default: last night in --timezone)")
+    p = argparse.ArgumentParser(prog="python -m flows.nightly", description=__doc__.split("\n\n")[0],
+                                epilog="Exit codes: 0 the night (every night) complete; 1 partial or failed; "
+                                       "2 bad arguments, nothing started or written; 3 the configured Prefect API "
+                                       "does not answer.")
+    p.add_argument("--date", help="capture night YYYY-MM-DD (default: last night in the farm config's timezone)")
     p.add_argument("--end", help="with --date: backfill every night from --date to --end")
     add_arguments(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m flows.nightly``: run one night, or a range with ``--end``."""
+    """``python -m flows.nightly``: run one night, or a range with ``--end``.
+
+    Every argument is checked first (:mod:`flows.checks`) and the configured Prefect API asked
+    (:func:`flows.api.api_problem`): a problem is one line on stderr, before Prefect starts or
+    anything is written.
+    """
     p = build_parser()
     args = p.parse_args(argv)
     try:
         params = from_arguments(args)
-    except ValueError as exc:  # pydantic's ValidationError: a value out of range, named by its field
-        p.error(str(exc))
-    if args.end:
-        if not args.date:
-            p.error("--end needs --date")
-        state = backfill(start=args.date, end=args.end, params=params, return_state=True)
-    else:
-        state = nightly(date=args.date, params=params, return_state=True)
+        dates = check_night_arguments(params, (args.date, args.end))
+    except ArgumentError as exc:
+        return _error(p, str(exc), 2)
+    except ValueError as exc:  # pydantic's ValidationError: a value out of range, named by its flag
+        return _error(p, validation_message(exc), 2)
+    problem = api_problem()
+    if problem is not None:
+        return _error(p, problem, API_UNREACHABLE_EXIT)
+    try:
+        if args.end:
+            state = backfill(start=dates[0], end=dates[1], params=params, return_state=True)
+        else:
+            state = nightly(date=dates[0], params=params, return_state=True)
+    except Exception as exc:  # the server went away after the check above: one line, not Prefect's traceback
+        if not _is_api_lost(exc):
+            raise
+        return _error(p, f"lost the Prefect API during the run: {type(exc).__name__}: {exc}", API_UNREACHABLE_EXIT)
     value = state.result(raise_on_failure=False)
     if isinstance(value, dict):
         print(json.dumps({k: v for k, v in value.items() if k != "summary_markdown"}, indent=2, default=str))
     print(f"final state: {state.name}: {state.message or ''}")
     return 0 if state.is_completed() else 1
+
+
+def _is_api_lost(exc: BaseException) -> bool:
+    import httpx
+
+    return isinstance(exc, httpx.TransportError) or "Failed to reach API" in str(exc)
+
+
+def _error(parser: argparse.ArgumentParser, message: str, code: int) -> int:
+    print(f"{parser.prog}: error: {message}", file=sys.stderr)
+    return code
 
 
 if __name__ == "__main__":

@@ -21,7 +21,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["NightParameters", "SubRegionJob", "add_arguments", "from_arguments", "DEFAULT_TRACKER_NAME"]
+__all__ = ["NightParameters", "SubRegionJob", "add_arguments", "from_arguments", "validation_message",
+           "DEFAULT_TRACKER_NAME"]
 
 #: The tracker ``pipeline.run_sub_region`` runs when none is named (the paper's tracking-via-detection).
 DEFAULT_TRACKER_NAME = "paper"
@@ -50,10 +51,8 @@ class NightParameters(BaseModel):
                             "paper: the paper's defaults")
     tracker_name: str = Field(DEFAULT_TRACKER_NAME, description="which tracker counts (e.g. bytetrack for a "
                                                                 "comparison night)")
-    timezone: str | None = Field(None, description="farm timezone, for the default date (default: the farm "
-                                                   "config's, else Australia/Brisbane)")
-    reports_dir: str | None = Field(None, description="reports root (default <store>/reports); a night's go to "
-                                                      "<reports_dir>/<date>")
+    reports_dir: str | None = Field(None, description="reports root; a night's reports go to <reports_dir>/<date>/ "
+                                                      "(default: <store>/reports)")
     lock_wait_s: float = Field(0.0, ge=0, description="wait this long for another run of the same night "
                                                       "(default: refuse at once)")
     batch_size: int = Field(8, ge=1, description="frames per detector call")
@@ -130,3 +129,13 @@ def from_arguments(args: argparse.Namespace) -> NightParameters:
     """The :class:`NightParameters` of parsed flags (flags not given keep the field's default)."""
     given = {k: getattr(args, k) for k in NightParameters.model_fields if getattr(args, k, None) is not None}
     return NightParameters(**given)
+
+
+def validation_message(exc: Exception) -> str:
+    """A pydantic ``ValidationError`` of :class:`NightParameters` as one line naming the flags, e.g.
+    ``--batch-size: Input should be greater than or equal to 1 (got 0)``."""
+    errors = getattr(exc, "errors", None)
+    if errors is None:
+        return str(exc)
+    return "; ".join(f"{_flag(str(e['loc'][0])) if e.get('loc') else 'parameters'}: {e['msg']} (got {e.get('input')!r})"
+                     for e in errors())

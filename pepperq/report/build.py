@@ -37,7 +37,7 @@ from pathlib import Path
 
 from pepperq.config import FarmConfig
 from pepperq.report.model import STATUS_MISSING, NightReportData
-from pepperq.report.pdf import html_to_pdf
+from pepperq.report.pdf import current_umask, html_to_pdf
 from pepperq.report.queries import CAPTURED_NOT_PROCESSED, load_night_data
 from pepperq.report.render import (
     build_context,
@@ -169,7 +169,7 @@ def _write_folder(root: Path, day: str, files: dict[str, str], document: str, pd
                 (tmp / name).parent.mkdir(parents=True, exist_ok=True)
                 (tmp / name).write_text(text, encoding="utf-8")
             engine = html_to_pdf(document, tmp / "report.pdf", engine=pdf_engine)
-            os.chmod(tmp, 0o755)
+            os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp made it 0700: a normal folder's mode
             old = None
             if final.exists():
                 old = root / f".{day}.old-{os.getpid()}-{dt.datetime.now().timestamp():.0f}"

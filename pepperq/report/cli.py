@@ -21,12 +21,17 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "report",
         help="write a night's farm, row and labour reports (HTML, PDF, CSV, Markdown)",
-        description="Write reports/<date>/: index.html (farm overview), labour.html, one page per row, "
-        "report.pdf, summary.md and csv/*.csv, from the track store.",
+        description="Write <reports-dir>/<date>/ (default <store>/reports/<date>/, where the nightly flow writes "
+        "them): index.html (farm overview), labour.html, one page per row, report.pdf, summary.md and csv/*.csv, "
+        "from the track store.",
     )
     p.add_argument("--date", required=True, type=_date, help="capture night, YYYY-MM-DD")
     p.add_argument("--store", default="store", help="track store folder (default: store)")
-    p.add_argument("--out", default="reports", help="reports root; pages go to <out>/<date>/ (default: reports)")
+    p.add_argument("--reports-dir", default=None,
+                   help="reports root; a night's reports go to <reports-dir>/<date>/ (default: <store>/reports, "
+                   "the nightly flow's)")
+    # The old name of --reports-dir, still accepted (hidden from --help).
+    p.add_argument("--out", dest="reports_dir", help=argparse.SUPPRESS)
     p.add_argument("--farm-config", default=None, help="farm TOML (timezone, row length, labour parameters)")
     p.add_argument("--captures", default=None,
                    help="captures root, optional: adds sub-region lengths, ground truth and unprocessed captures")
@@ -50,9 +55,10 @@ def _run(args: argparse.Namespace) -> int:
     if not Path(args.store).is_dir():
         raise FileNotFoundError(f"{args.store}: track store folder not found")
     farm = load_farm_config(args.farm_config)
+    reports_dir = args.reports_dir if args.reports_dir is not None else str(Path(args.store) / "reports")
     try:
         result = build_night_reports(
-            TrackStore(args.store), args.date, args.out, farm=farm, captures=args.captures,
+            TrackStore(args.store), args.date, reports_dir, farm=farm, captures=args.captures,
             models_dir=args.models_dir, history_days=args.history_days, pdf_engine=args.pdf,
             allow_empty=args.allow_empty,
         )

@@ -14,7 +14,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-__all__ = ["CHROMIUM_FLAGS", "chromium_binary", "html_to_pdf"]
+__all__ = ["CHROMIUM_FLAGS", "chromium_binary", "html_to_pdf", "current_umask"]
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +29,20 @@ CHROMIUM_FLAGS = (
     "--disable-component-update",
     "--disable-sync",
 )
+
+
+def current_umask() -> int:
+    """The process's umask, read without changing it (``os.umask`` alone would set it, racing other threads)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)  # no /proc (not Linux): the classic read-and-restore
+    os.umask(mask)
+    return mask
 
 
 def chromium_binary() -> str | None:
@@ -104,6 +118,8 @@ def html_to_pdf(html: str, target: str | Path, engine: str = "auto", timeout_s: 
                     _chromium(Path(html_tmp), tmp_path, timeout_s)
                 finally:
                     Path(html_tmp).unlink(missing_ok=True)
+            # mkstemp made it 0600: give the PDF a normal file's mode (0666 less the umask), like the HTML beside it.
+            os.chmod(tmp_path, 0o666 & ~current_umask())
             os.replace(tmp_path, target)
             return name
         except Exception as exc:  # noqa: BLE001 - an optional engine may fail in many ways; try the next

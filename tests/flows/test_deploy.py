@@ -9,9 +9,20 @@ from pathlib import Path
 import pytest
 
 from flows.parameters import NightParameters
-from pepperq.config import ConfigError, TrackerConfig, from_mapping
+from pepperq.config import ConfigError, FarmConfig, TrackerConfig, from_mapping
 
 DATE = "2026-12-01"
+
+
+@pytest.fixture
+def served(monkeypatch) -> list:
+    """``flows.deploy.main`` with a server that answers (none is started) and serving stubbed: what it would serve."""
+    import flows.deploy as deploy
+
+    out: list = []
+    monkeypatch.setattr(deploy, "serve", out.append)
+    monkeypatch.setattr(deploy, "schedule_problem", lambda: None)
+    return out
 
 
 def test_the_deployment_stores_what_was_asked_for(tmp_path: Path, monkeypatch) -> None:
@@ -20,12 +31,13 @@ def test_the_deployment_stores_what_was_asked_for(tmp_path: Path, monkeypatch) -
 
     monkeypatch.chdir(tmp_path)
     asked = NightParameters(captures="captures", store="/data/store", model="oracle", rows=["r02"], batch_size=4,
-                            tracker={"min_score": 0.6, "min_track_detections": 5}, timezone="Europe/Amsterdam",
+                            tracker={"min_score": 0.6, "min_track_detections": 5},
                             max_parallel=3, lock_wait_s=30, reports_dir="reports")
     d = build_deployment(params=asked, cron="30 5 * * *", name="farm-a")
     assert d.name == "farm-a"
     (sched,) = d.schedules
-    assert (sched.schedule.cron, sched.schedule.timezone) == ("30 5 * * *", "Europe/Amsterdam")
+    # No farm config: FarmConfig's default timezone, the one the runs pick last night in.
+    assert (sched.schedule.cron, sched.schedule.timezone) == ("30 5 * * *", FarmConfig().timezone)
     assert set(d.parameters) == {"params"}  # "date" unset: each run picks last night
     stored = NightParameters.model_validate(d.parameters["params"])  # what the server hands each run
     assert stored == asked.model_copy(update={"captures": str(tmp_path / "captures"),
@@ -44,37 +56,39 @@ def test_the_farm_config_gives_the_schedule_timezone_and_tracker_settings(tmp_pa
     farm.write_text('timezone = "America/Lima"\n[tracker]\nmin_score = 0.65\n')
     d = build_deployment(params=NightParameters(captures="/c", store="/s", model="oracle", farm_config=str(farm)))
     (sched,) = d.schedules
-    assert sched.schedule.timezone == "America/Lima" == d.parameters["params"]["timezone"]
+    assert sched.schedule.timezone == "America/Lima"
+    assert d.parameters["params"]["farm_config"] == str(farm)  # each run reads the same timezone from it
+    assert "timezone" not in d.parameters["params"]  # one source: the farm config
     assert tracker_settings_of(d.parameters).config == TrackerConfig(min_score=0.65)
-    # An explicit timezone wins over the farm's, for the schedule and the runs alike.
-    d = build_deployment(params=NightParameters(captures="/c", store="/s", model="oracle", farm_config=str(farm),
-                                                timezone="UTC"))
-    assert d.schedules[0].schedule.timezone == "UTC" == d.parameters["params"]["timezone"]
 
 
-def test_the_command_line_builds_the_same_deployment(tmp_path: Path, monkeypatch, capsys) -> None:
+def test_the_command_line_builds_the_same_deployment(tmp_path: Path, served: list, capsys) -> None:
     import flows.deploy as deploy
 
-    served = []
-    monkeypatch.setattr(deploy, "serve", served.append)
-    argv = ["--captures", "/c", "--store", "/s", "--model", "oracle", "--cron", "0 7 * * *", "--timezone", "UTC",
-            "--tracker", '{"min_score": 0.7}', "--tracker-name", "bytetrack", "--lock-wait-s", "12",
-            "--dask-address", "tcp://head:8786", "--rows", "r01", "r03"]
+    captures = tmp_path / "c"
+    captures.mkdir()
+    farm = tmp_path / "farm.toml"
+    farm.write_text('timezone = "UTC"\n')
+    argv = ["--captures", str(captures), "--store", "/s", "--model", "oracle", "--cron", "0 7 * * *",
+            "--farm-config", str(farm), "--tracker", '{"min_score": 0.7}', "--tracker-name", "bytetrack",
+            "--lock-wait-s", "12", "--dask-address", "tcp://head:8786", "--rows", "r01", "r03"]
     assert deploy.main(argv) == 0
     (d,) = served
     want = deploy.build_deployment(params=NightParameters(
-        captures="/c", store="/s", model="oracle", timezone="UTC", tracker={"min_score": 0.7},
+        captures=str(captures), store="/s", model="oracle", farm_config=str(farm), tracker={"min_score": 0.7},
         tracker_name="bytetrack", lock_wait_s=12, dask_address="tcp://head:8786", rows=["r01", "r03"]),
         cron="0 7 * * *")
     assert d.parameters == want.parameters and d.schedules[0].schedule.cron == "0 7 * * *"
+    assert d.schedules[0].schedule.timezone == "UTC"
     from flows.nightly import tracker_settings_of
 
-    assert f"tracker settings: {tracker_settings_of(want.parameters).source}" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert f"tracker settings: {tracker_settings_of(want.parameters).source}" in out and "in UTC" in out
     with pytest.raises(SystemExit):
         deploy.main(["--captures", "/c"])  # --store is required for a deployment
 
 
-def test_a_bad_tracker_table_is_refused_when_deploying(tmp_path: Path, capsys) -> None:
+def test_a_bad_tracker_table_is_refused_when_deploying(tmp_path: Path, served: list, capsys) -> None:
     import flows.deploy as deploy
 
     farm = tmp_path / "farm.toml"
@@ -82,8 +96,11 @@ def test_a_bad_tracker_table_is_refused_when_deploying(tmp_path: Path, capsys) -
     with pytest.raises(ConfigError, match="min_scor"):
         deploy.build_deployment(params=NightParameters(captures="/c", store="/s", model="oracle",
                                                        farm_config=str(farm)))
-    assert deploy.main(["--captures", "/c", "--store", "/s", "--model", "oracle", "--farm-config", str(farm)]) == 2
-    assert "min_scor" in capsys.readouterr().err
+    assert deploy.main(["--captures", str(tmp_path), "--store", "/s", "--model", "oracle",
+                        "--farm-config", str(farm)]) == 2
+    err = capsys.readouterr().err
+    assert "min_scor" in err and len(err.strip().splitlines()) == 1
+    assert served == []
 
 
 @pytest.mark.slow

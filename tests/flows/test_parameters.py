@@ -27,7 +27,7 @@ NON_DEFAULT = {
     "captures": (["/c"], "/c"), "store": (["/s"], "/s"), "model": (["oracle"], "oracle"),
     "rows": (["r01", "r02"], ["r01", "r02"]), "farm_config": (["/f.toml"], "/f.toml"),
     "tracker": (['{"min_score": 0.6}'], {"min_score": 0.6}), "tracker_settings": (["paper"], "paper"),
-    "tracker_name": (["bytetrack"], "bytetrack"), "timezone": (["UTC"], "UTC"), "reports_dir": (["/r"], "/r"),
+    "tracker_name": (["bytetrack"], "bytetrack"), "reports_dir": (["/r"], "/r"),
     "lock_wait_s": (["2.5"], 2.5), "batch_size": (["3"], 3), "max_parallel": (["4"], 4),
     "dask_address": (["tcp://h:8786"], "tcp://h:8786"), "dask_workers": (["5"], 5),
 }
@@ -48,7 +48,7 @@ def test_nightly_backfill_and_deploy_take_the_same_parameter_set() -> None:
     schema = nightly.nightly.parameters.model_dump()
     assert set(schema["definitions"]["NightParameters"]["properties"]) == FIELDS  # what the UI and server see
     assert _dests(nightly.build_parser()) == FIELDS | {"date", "end"}
-    assert _dests(deploy.build_parser()) == FIELDS | {"cron", "name"}
+    assert _dests(deploy.build_parser()) == FIELDS | {"cron", "name", "work_pool"}
     d = deploy.build_deployment(params=NightParameters(model="oracle"))
     assert set(d.parameters) == {"params"} and set(d.parameters["params"]) == FIELDS
     assert set(NON_DEFAULT) == FIELDS  # a new field gets a value in this test too

@@ -49,7 +49,7 @@ def test_the_deployment_without_a_farm_config_runs_the_models_tuned_settings() -
     assert "tuned for model parallel_frcnn_pepper" in settings.source
 
 
-def test_the_deployment_stores_the_farm_config_and_runs_its_tracker_table(tmp_path: Path) -> None:
+def test_the_deployment_stores_the_farm_config_and_runs_its_tracker_table(tmp_path: Path, monkeypatch) -> None:
     from flows.deploy import build_deployment, main
     from flows.nightly import tracker_settings_of
 
@@ -58,20 +58,18 @@ def test_the_deployment_stores_the_farm_config_and_runs_its_tracker_table(tmp_pa
     d = build_deployment(params=NightParameters(captures="/data/captures", store="/data/store", farm_config=str(farm)))
     assert d.parameters["params"]["farm_config"] == str(farm.absolute())
     (sched,) = d.schedules
-    assert sched.schedule.timezone == "Europe/Amsterdam"  # the farm's, when --timezone is not given
+    assert sched.schedule.timezone == "Europe/Amsterdam"  # the farm config's
     settings = tracker_settings_of(d.parameters)
     assert settings.config == TrackerConfig(min_score=0.6, min_track_detections=4)
     assert str(farm.absolute()) in settings.source
-    # The command line takes --farm-config too (serving is stubbed: only the deployment is built).
+    # The command line takes --farm-config too (serving is stubbed and the server check skipped: only the
+    # deployment is built).
     built = []
     import flows.deploy as deploy
 
-    orig = deploy.serve
-    deploy.serve = lambda dep: built.append(dep)
-    try:
-        assert main(["--captures", "/c", "--store", "/s", "--farm-config", str(farm)]) == 0
-    finally:
-        deploy.serve = orig
+    monkeypatch.setattr(deploy, "serve", built.append)
+    monkeypatch.setattr(deploy, "schedule_problem", lambda: None)
+    assert main(["--captures", str(tmp_path), "--store", "/s", "--farm-config", str(farm)]) == 0
     assert built[0].parameters["params"]["farm_config"] == str(farm.absolute())
 
 
