@@ -248,3 +248,44 @@ def test_cli_writes_reports(farm_store, tmp_path, capsys):
         pepperq_main(["report", "--date", "2026-13-01", "--store", str(store.root)])
     assert pepperq_main(["report", "--date", NIGHT2.isoformat(), "--store", str(tmp_path / "nope")]) == 2
     assert "track store folder not found" in capsys.readouterr().err
+
+
+def _modes(folder):
+    """``{relative path: permission bits}`` of every file and folder under ``folder`` (itself as ``.``)."""
+    import stat
+
+    out = {".": stat.S_IMODE(folder.stat().st_mode)}
+    out.update({str(p.relative_to(folder)): stat.S_IMODE(p.stat().st_mode) for p in folder.rglob("*")})
+    return out
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o027])
+def test_cli_reports_go_beside_the_store_or_to_reports_dir_with_one_mode(farm_store, tmp_path, umask):
+    """``pepperq report`` writes where the nightly flow does (``<store>/reports/<date>/``) unless ``--reports-dir``;
+    the PDF gets the same permissions as the HTML and CSV (0666 less the umask; folders 0777 less it)."""
+    import os
+    import shutil
+
+    from tests.report.test_pdf import weasyprint_works
+
+    engine = "weasyprint" if weasyprint_works() else ("chromium" if shutil.which("chromium") else None)
+    if engine is None:
+        pytest.skip("no PDF engine here (WeasyPrint / Chromium)")
+    store = TrackStore(tmp_path / "store")
+    shutil.copytree(farm_store[0].root, store.root)
+    day = NIGHT2.isoformat()
+    old = os.umask(umask)
+    try:
+        assert pepperq_main(["report", "--date", day, "--store", str(store.root), "--pdf", engine]) == 0
+        assert pepperq_main(["report", "--date", day, "--store", str(store.root), "--pdf", engine,
+                             "--reports-dir", str(tmp_path / "elsewhere")]) == 0
+    finally:
+        os.umask(old)
+    for folder in (store.root / "reports" / day, tmp_path / "elsewhere" / day):
+        modes = _modes(folder)
+        assert {"index.html", "report.pdf", "summary.md", "csv"} <= set(modes), modes
+        files = {p: m for p, m in modes.items() if (folder / p).is_file()}
+        dirs = {p: m for p, m in modes.items() if (folder / p).is_dir()}
+        assert set(files.values()) == {0o666 & ~umask}, {p: oct(m) for p, m in files.items()}
+        assert set(dirs.values()) == {0o777 & ~umask}, {p: oct(m) for p, m in dirs.items()}
+    assert not (tmp_path / "reports").exists() and not (tmp_path / "elsewhere" / "reports").exists()
