@@ -13,6 +13,7 @@ export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS ?= 120
 
 help:
 	@echo "make demo   - simulate a small farm for a few nights and run the nightly flow on it"
+	@echo "              (reports in build/demo/store/reports/; e.g. make demo DEMO_ARGS=\"--reports-dir reports\")"
 	@echo "make test   - run the test suite"
 	@echo "make bench  - run the benchmarks (results in benchmarks/results/)"
 
@@ -42,7 +43,7 @@ browser:
 demo: $(STAMP)
 	@# Prefect creates its home folder but not the parents: on a fresh clone work/ does not exist yet.
 	@mkdir -p "$${PREFECT_HOME:-$(CURDIR)/work/prefect-home}"
-	PREFECT_HOME=$${PREFECT_HOME:-$(CURDIR)/work/prefect-home} $(PY) -m flows.demo
+	PREFECT_HOME=$${PREFECT_HOME:-$(CURDIR)/work/prefect-home} $(PY) -m flows.demo $(DEMO_ARGS)
 
 test: $(STAMP) browser
 	PREFECT_HOME=$$(mktemp -d) $(PY) -m pytest -q --timeout=900

@@ -89,7 +89,7 @@ def deploy_to_work_pool(*, params: NightParameters, work_pool: str, cron: str = 
     flow = nightly.from_source(source=str(PROJECT_DIR), entrypoint=ENTRYPOINT)
     return flow.deploy(name=name, work_pool_name=work_pool, schedules=[schedule], parameters=parameters,
                        description=f"{DESCRIPTION} Tracker settings: {source}.", tags=["pepperq", "nightly"],
-                       print_next_steps=False)
+                       print_next_steps=False, ignore_warnings=True)
 
 
 def build_parser() -> argparse.ArgumentParser:
