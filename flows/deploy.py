@@ -121,7 +121,14 @@ def main(argv: list[str] | None = None) -> int:
     if problem is not None:
         return _error(p, problem, 2 if "needs a Prefect server" in problem else API_UNREACHABLE_EXIT)
     if args.work_pool:
-        deployment_id = deploy_to_work_pool(params=params, work_pool=args.work_pool, cron=args.cron, name=args.name)
+        try:
+            deployment_id = deploy_to_work_pool(params=params, work_pool=args.work_pool, cron=args.cron,
+                                                name=args.name)
+        except ValueError as exc:  # Prefect: "Could not find work pool 'x'. Please create it before deploying..."
+            if "Could not find work pool" not in str(exc):
+                raise
+            return _error(p, f"--work-pool {args.work_pool}: no such work pool on the Prefect server; create it once "
+                             f"with `prefect work-pool create {args.work_pool} --type process`", 2)
         print(f"deployment nightly/{args.name} ({deployment_id}) on work pool {args.work_pool!r}, schedule "
               f"{args.cron!r} in {farm_timezone(params)}; start its worker: prefect worker start --pool {args.work_pool}")
         return 0

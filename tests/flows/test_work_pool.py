@@ -105,3 +105,7 @@ def test_flows_deploy_registers_on_a_work_pool_in_the_farms_timezone(prefect_har
     assert stored == NightParameters(captures=str(captures), store=str(tmp_path / "store"), model="oracle",
                                      farm_config=str(farm), batch_size=4, reports_dir=str(tmp_path / "reports"))
     assert not (tmp_path / "store").exists()  # registering writes nothing of the farm's
+    # A work pool that does not exist: one line saying how to create it, nothing registered.
+    assert deploy.main([*argv[:1], "no-such-pool", *argv[2:3], "farm-b", *argv[4:]]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "prefect work-pool create no-such-pool --type process" in err, err
