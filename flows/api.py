@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["api_url", "api_source", "api_problem", "schedule_problem", "API_UNREACHABLE_EXIT"]
+__all__ = ["api_url", "api_source", "api_problem", "schedule_problem", "ephemeral_timeout_message",
+           "API_UNREACHABLE_EXIT"]
 
 #: Exit code of ``python -m flows.nightly`` / ``flows.deploy`` when the configured Prefect API does not answer.
 API_UNREACHABLE_EXIT = 3
@@ -35,11 +36,11 @@ def api_url() -> str | None:
 def api_source() -> str:
     """Where ``PREFECT_API_URL`` comes from, in words a user can act on."""
     if os.environ.get("PREFECT_API_URL"):
-        return "the environment variable PREFECT_API_URL"
+        return "from the environment variable PREFECT_API_URL"
     from prefect.context import get_settings_context
 
     profile = get_settings_context().profile.name
-    return f"PREFECT_API_URL of the Prefect profile {profile!r} (set by prefect config set; it stays until unset)"
+    return f"set by `prefect config set` in the Prefect profile {profile!r}, where it stays until unset"
 
 
 def api_problem(timeout_s: float = 10.0) -> str | None:
@@ -73,3 +74,13 @@ def schedule_problem() -> str | None:
                 "(`prefect config set PREFECT_API_URL=http://127.0.0.1:4200/api`), then run this again; "
                 "for a single night use `python -m flows.nightly`")
     return api_problem()
+
+
+def ephemeral_timeout_message() -> str:
+    """The one line for Prefect's temporary server not answering within its start-up limit (a busy machine)."""
+    from prefect.settings import get_current_settings
+
+    limit = get_current_settings().server.ephemeral.startup_timeout_seconds
+    return (f"Prefect's temporary server did not start within {limit} s (a busy machine?); nothing was written. "
+            "Allow it longer, e.g. `export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS=120`, or run a server "
+            "(`prefect server start` and `prefect config set PREFECT_API_URL=http://127.0.0.1:4200/api`)")

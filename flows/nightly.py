@@ -43,7 +43,7 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.states import Completed, Failed
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from flows.api import API_UNREACHABLE_EXIT, api_problem
+from flows.api import API_UNREACHABLE_EXIT, api_problem, ephemeral_timeout_message
 from flows.checks import ArgumentError, check_date, check_night_arguments, default_night
 from flows.parameters import (DEFAULT_TRACKER_NAME, NightParameters, SubRegionJob, add_arguments, from_arguments,
                               validation_message)
@@ -367,6 +367,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             state = nightly(date=dates[0], params=params, return_state=True)
     except Exception as exc:  # the server went away after the check above: one line, not Prefect's traceback
+        if _is_ephemeral_timeout(exc):
+            return _error(p, ephemeral_timeout_message(), API_UNREACHABLE_EXIT)
         if not _is_api_lost(exc):
             raise
         return _error(p, f"lost the Prefect API during the run: {type(exc).__name__}: {exc}", API_UNREACHABLE_EXIT)
@@ -375,6 +377,10 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({k: v for k, v in value.items() if k != "summary_markdown"}, indent=2, default=str))
     print(f"final state: {state.name}: {state.message or ''}")
     return 0 if state.is_completed() else 1
+
+
+def _is_ephemeral_timeout(exc: BaseException) -> bool:
+    return isinstance(exc, RuntimeError) and "connect to ephemeral Prefect API server" in str(exc)
 
 
 def _is_api_lost(exc: BaseException) -> bool:

@@ -162,3 +162,15 @@ def test_a_schedule_without_a_server_is_refused_saying_what_to_start(farm) -> No
     assert "a schedule needs a Prefect server" in line and "prefect server start" in line
     assert "PREFECT_API_URL" in line and "temporary server" not in proc.stdout
     assert not farm["store"].exists()
+
+
+def test_a_temporary_server_too_slow_to_start_is_one_line(farm) -> None:
+    """Prefect's ephemeral server gets PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS (default 20 s) to answer;
+    on a loaded machine it may not: one line saying how to allow longer, exit 3, no store (here: a 1 s limit)."""
+    env = _env(farm["root"] / "prefect", PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS="1")
+    proc = _run(["flows.nightly", *_argv(farm)], env, farm["root"])
+    assert proc.returncode == 3, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if "error:" in ln]
+    assert len(lines) == 1 and "did not start within 1 s" in lines[0], proc.stderr
+    assert "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS=120" in lines[0]
+    assert "Traceback" not in proc.stderr and not farm["store"].exists()
