@@ -9,5 +9,6 @@ import pytest
 def prefect_harness():
     from prefect.testing.utilities import prefect_test_harness
 
-    with prefect_test_harness(server_startup_timeout=60):
+    # 180 s: on this 2-core machine at a load average of 15-18 (niced) a temporary server missed 20 s and once 120 s.
+    with prefect_test_harness(server_startup_timeout=180):
         yield
