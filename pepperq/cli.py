@@ -11,6 +11,8 @@ import importlib
 import logging
 import sys
 
+from pepperq.argtypes import DefaultsHelpFormatter
+
 #: Stage modules that contribute sub-commands, in help order. Count evaluation and tracker tuning span
 #: the stages (capture, detect, track), so their commands live in ``evaluate``, the layer above them.
 STAGE_MODULES = (
@@ -22,23 +24,53 @@ STAGE_MODULES = (
 )
 
 
+def _pipeline_detectors(model: str | None, num_threads: int | None):
+    """The nightly flow's detector factory (``"oracle"`` reads each capture's ground truth): ``pepperq detect``
+    gets it from here because the pipeline sits above ``detect`` in the layering."""
+    from pepperq.pipeline import make_detector_factory
+
+    return make_detector_factory(model, num_threads)
+
+
+def _finish_subparsers(parser: argparse.ArgumentParser) -> None:
+    """Every sub-command (nested ones too) shows its defaults in --help and takes -v after its name."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                sub.formatter_class = DefaultsHelpFormatter
+                if not any("--verbose" in a.option_strings for a in sub._actions):
+                    sub.add_argument("-v", "--verbose", dest="sub_verbose", action="count",
+                                     default=argparse.SUPPRESS,
+                                     help="debug log output (default: info); also accepted before the command")
+                _finish_subparsers(sub)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pepperq",
         description="Count and grade sweet peppers from nightly greenhouse-row captures.",
+        formatter_class=DefaultsHelpFormatter,
     )
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="debug log output (default: info)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in STAGE_MODULES:
         importlib.import_module(name).register(sub)
+    if "detect" in sub.choices:
+        sub.choices["detect"].set_defaults(detector_factory=_pipeline_detectors)
+    _finish_subparsers(parser)
     return parser
+
+
+def log_level(args: argparse.Namespace) -> int:
+    """INFO, or DEBUG with ``-v`` given before or after the sub-command (counted together)."""
+    return logging.WARNING - 10 * min(args.verbose + getattr(args, "sub_verbose", 0) + 1, 2)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
-        level=logging.WARNING - 10 * min(args.verbose + 1, 2),
+        level=log_level(args),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         datefmt="%H:%M:%S",
     )

@@ -7,6 +7,7 @@ Frozen dataclasses validated at construction; no torch import. One box format ev
 
 from __future__ import annotations
 
+import colorsys
 import re
 from dataclasses import dataclass, field
 from typing import Iterable, Protocol, Sequence, runtime_checkable
@@ -14,6 +15,7 @@ from typing import Iterable, Protocol, Sequence, runtime_checkable
 import numpy as np
 
 __all__ = [
+    "quality_colours",
     "DEFAULT_QUALITIES",
     "NAME_PATTERN",
     "QualityClasses",
@@ -43,6 +45,25 @@ def validate_name(name: str, what: str = "name") -> str:
             "starting with a letter or digit, and no '..'"
         )
     return name
+
+
+def quality_colours(k: int) -> tuple[str, ...]:
+    """``k`` colours from green (least ripe) through amber to red (ripest), as ``#rrggbb``.
+
+    The one palette of pepperq: the reports' charts and tables and ``pepperq detect``'s drawn boxes use it,
+    so a class has the same colour everywhere. Quality classes are ordered least ripe first.
+    """
+    if k <= 0:
+        return ()
+    if k == 1:
+        return ("#c0392b",)
+    out = []
+    for i in range(k):
+        t = i / (k - 1)
+        hue = (120.0 * (1.0 - t) ** 1.5) / 360.0  # skew so the middle class reads amber, not yellow
+        r, g, b = colorsys.hls_to_rgb(hue, 0.40, 0.62)
+        out.append(f"#{round(r * 255):02x}{round(g * 255):02x}{round(b * 255):02x}")
+    return tuple(out)
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ ROOT = Path(pepperq.__file__).resolve().parent
 
 #: Layer of each part: a part may import only parts of a strictly lower layer (and itself).
 LAYERS = {
-    "types": 0, "config": 0, "resources": 0,
+    "types": 0, "config": 0, "resources": 0, "argtypes": 0,
     "capture": 1, "store": 1,
     "simulate": 2, "detect": 2, "track": 2,
     "evaluate": 3, "report": 3,

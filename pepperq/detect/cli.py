@@ -10,42 +10,76 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from pepperq.argtypes import (fraction_below_one, non_negative_int, positive_float, positive_int,
+                              probability)
+
 log = logging.getLogger(__name__)
 
-_IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
-_VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm"}
+
+#: Learning rate, warm-up and backbone freeze a new run gets: from scratch, and fine-tuning a model (--init). The
+#: fine-tuning values are the recipe of pepperq/models/MODEL_CARD.md, "Fine-tuning learning curve": the shipped
+#: model at lr 2e-4 with the backbone frozen for 100 steps kept every class on 10-100 new frames, while release 1
+#: fine-tuned at lr 1e-3 had forgotten the rare mixed class; from scratch, 2e-3 trained every release's first run.
+TRAIN_RECIPES = {
+    "scratch": {"lr": 2e-3, "warmup_iters": 150, "freeze_backbone_iters": 0},
+    "fine-tune": {"lr": 2e-4, "warmup_iters": 20, "freeze_backbone_iters": 100},
+}
+
+
+def _recipe_help(key: str, what: str) -> str:
+    s, f = TRAIN_RECIPES["scratch"][key], TRAIN_RECIPES["fine-tune"][key]
+    return f"{what} (default: {s:g} from scratch, {f:g} with --init, the model card's fine-tuning recipe)"
+
+
+def _add_out(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--out", required=True,
+                   help=f"{what}. If it holds earlier results, the new ones go to OUT2, OUT3, ... beside it "
+                        "(the folder used is printed)")
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("train", help="train a Parallel- or MultiClass-FRCNN on a COCO detection export")
+    p = subparsers.add_parser("train", help="train a Parallel- or MultiClass-FRCNN on a COCO detection export",
+                              description="Train a detector. The run folder gets results.csv (losses per step, "
+                              "validation F1 and quality accuracy in percent, written as training goes) and "
+                              "results.png (its plot, redrawn at every validation).")
     p.add_argument("--coco", required=True, action="append",
                    help="COCO detection json (CVAT, Roboflow, Label Studio export); repeat with --images to "
                         "train on several exports at once")
     p.add_argument("--images", required=True, action="append",
                    help="folder the json's file_names are relative to (one per --coco, in the same order)")
     p.add_argument("--out", required=True,
-                   help="run directory (checkpoints, history, model.safetensors). If it holds a run already, the "
-                        "new run goes to OUT2, OUT3, ... beside it (the folder used is printed)")
-    p.add_argument("--variant", choices=("parallel", "multiclass"), default="parallel")
-    p.add_argument("--qualities", default="green,mixed,red", help="ordered quality class names, comma-separated")
-    p.add_argument("--category-map", default="", help="category=quality pairs, e.g. ripe=red,unripe=green")
+                   help="run directory (checkpoints, history, results.csv, model.safetensors). If it holds a run "
+                        "already, the new run goes to OUT2, OUT3, ... beside it (the folder used is printed)")
+    p.add_argument("--variant", choices=("parallel", "multiclass"), default="parallel",
+                   help="parallel: fruit detector + parallel quality layer (the paper's Parallel-FRCNN); "
+                        "multiclass: one detector class per quality")
+    p.add_argument("--qualities", default="green,mixed,red",
+                   help="ordered quality class names, comma-separated, least ripe first (reports and drawn "
+                        "boxes colour them green ... red in this order)")
+    p.add_argument("--category-map", default="",
+                   help="category=quality pairs, e.g. ripe=red,unripe=green (default: none, categories named "
+                        "as the qualities)")
     p.add_argument("--backbone", default=None,
                    help="see pepperq.detect.models.BACKBONES (default: the --init model's, else convnet_fpn)")
-    p.add_argument("--min-size", type=int, default=None,
+    p.add_argument("--min-size", type=positive_int, default=None,
                    help="network input shorter side, px (default: the --init model's, else 384)")
-    p.add_argument("--max-size", type=int, default=None,
+    p.add_argument("--max-size", type=positive_int, default=None,
                    help="network input longer side cap, px (default: the --init model's, else 512)")
-    p.add_argument("--epochs", type=int, default=16)
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--warmup-iters", type=int, default=150)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--val-fraction", type=float, default=0.1, help="fraction of images held out for validation")
-    p.add_argument("--crop", type=int, default=256,
+    p.add_argument("--epochs", type=positive_int, default=16, help="passes over the training images")
+    p.add_argument("--batch-size", type=positive_int, default=8, help="images per step")
+    p.add_argument("--lr", type=positive_float, default=None, help=_recipe_help("lr", "peak learning rate"))
+    p.add_argument("--warmup-iters", type=non_negative_int, default=None,
+                   help=_recipe_help("warmup_iters", "linear warm-up steps"))
+    p.add_argument("--seed", type=int, default=0, help="seeds the split, the augmentation and the weights")
+    p.add_argument("--val-fraction", type=fraction_below_one, default=0.1,
+                   help="fraction of images held out for validation (0: no validation, no best.safetensors)")
+    p.add_argument("--crop", type=non_negative_int, default=256,
                    help="train on random CROP px squares at network scale (faster on CPU); 0 = whole frames")
-    p.add_argument("--max-minutes", type=float, default=None, help="stop and save after this wall time")
-    p.add_argument("--threads", type=int, default=None,
-                   help="torch threads (1 is fastest on a busy 2-core machine: oversubscribed OMP threads stall)")
+    p.add_argument("--max-minutes", type=positive_float, default=None,
+                   help="stop and save after this wall time (default: no limit)")
+    p.add_argument("--threads", type=positive_int, default=None,
+                   help="torch threads (default: torch's; 1 is fastest on a busy 2-core machine: oversubscribed "
+                        "OMP threads stall)")
     reuse = p.add_mutually_exclusive_group()
     reuse.add_argument("--resume", action="store_true", help="continue the run in --out")
     reuse.add_argument("--exist-ok", action="store_true",
@@ -53,45 +87,61 @@ def register(subparsers) -> None:
     p.add_argument("--init", nargs="?", const="shipped", default=None, metavar="MODEL",
                    help="fine-tune: start from a trained pepperq model file (bare --init: the shipped model). "
                         "With other quality classes the backbone, FPN, RPN and box head are kept and only the "
-                        "class-specific layers start fresh (logged)")
-    p.add_argument("--freeze-backbone-iters", type=int, default=0,
-                   help="fine-tuning: keep the backbone fixed for the first N steps")
-    p.add_argument("--patience", type=int, default=None,
+                        "class-specific layers start fresh (logged) (default: none, train from scratch)")
+    p.add_argument("--freeze-backbone-iters", type=non_negative_int, default=None,
+                   help=_recipe_help("freeze_backbone_iters", "keep the backbone fixed for the first N steps"))
+    p.add_argument("--patience", type=positive_int, default=None,
                    help="early stopping: stop after N validations without a better val F1@0.4 (best.safetensors "
-                        "keeps the best weights either way)")
+                        "keeps the best weights either way) (default: none, never stop early)")
     p.add_argument("--quality-weights", default="none",
                    help="Parallel only: class weights of the quality loss. 'none' (the paper's plain "
                         "cross-entropy), 'auto' (inverse square root of each quality's box count, mean 1: "
                         "helps a rare class such as mixed), or one number per quality, e.g. 1,2,1")
-    p.add_argument("--quality-ramp-iters", type=int, default=0, metavar="N",
+    p.add_argument("--quality-ramp-iters", type=non_negative_int, default=0, metavar="N",
                    help="Parallel only: raise the quality loss's weight linearly from 0 to 1 over the first N "
                         "steps, so detection is learnt first (default 0: full weight, the paper's loss)")
-    p.add_argument("--name", default=None, help="model name stored in the weights")
+    p.add_argument("--name", default=None, help="model name stored in the weights (default: <variant>_frcnn)")
     p.set_defaults(func=_train)
 
-    p = subparsers.add_parser("evaluate", help="the paper's detection + quality evaluation of a model on COCO data")
+    p = subparsers.add_parser("evaluate", help="the paper's detection + quality evaluation of a model on COCO data",
+                              description="F1 where precision = recall and the quality confusion at IoU 0.4 "
+                              "(the paper's measures), printed in percent with one decimal; results.json keeps "
+                              "fractions 0-1 for F1 / precision / recall and percent for accuracies (see its "
+                              "'units'). Plots: pr_curves.png, pr_curves_per_quality.png, quality_confusion.png.")
     p.add_argument("--model", default=None, help="model .safetensors (default: the shipped model)")
-    p.add_argument("--coco", required=True)
-    p.add_argument("--images", required=True)
-    p.add_argument("--out", required=True, help="folder for results.json and PNG plots")
+    p.add_argument("--coco", required=True, help="COCO detection json of the images to score against")
+    p.add_argument("--images", required=True, help="folder the json's file_names are relative to")
+    _add_out(p, "folder for results.json and PNG plots")
+    p.add_argument("--exist-ok", action="store_true", help="write into --out even if it holds results, replacing them")
     p.add_argument("--category-map", default="",
                    help="category=quality pairs; default: the map stored in the model at training")
-    p.add_argument("--min-score", type=float, default=0.5, help="min fruit score for the quality confusion matrix")
-    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--min-score", type=probability, default=0.5,
+                   help="min fruit score (0-1) for the quality confusion matrix")
+    p.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: torch's)")
     p.set_defaults(func=_evaluate)
 
-    p = subparsers.add_parser("detect", help="run a model on images or a video; writes COCO results + drawn images")
-    p.add_argument("inputs", nargs="+", help="image files, folders of images, or a video file")
-    p.add_argument("--model", default=None, help="model .safetensors (default: the shipped model)")
-    p.add_argument("--out", required=True)
-    p.add_argument("--min-score", type=float, default=0.5, help="draw/keep detections with score >= this")
+    p = subparsers.add_parser("detect", help="run a model on images, videos or capture folders; writes COCO "
+                              "results + drawn images",
+                              description="Detect fruit on image files, folders of images, videos, or capture "
+                              "folders (a sub-region, row or night folder of the nightly layout, read through its "
+                              "manifest.json). --model oracle reports a capture's ground-truth boxes, as the "
+                              "nightly flow's oracle does.")
+    p.add_argument("inputs", nargs="+",
+                   help="image files, folders of images, video files, or capture folders (with manifest.json)")
+    p.add_argument("--model", default=None,
+                   help="model .safetensors, or 'oracle' (the ground truth of capture folders) (default: the "
+                        "shipped model)")
+    _add_out(p, "folder for detections.json, results_coco.json and the drawn images")
+    p.add_argument("--exist-ok", action="store_true",
+                   help="write into --out even if it holds results, replacing them")
+    p.add_argument("--min-score", type=probability, default=0.5, help="draw/keep detections with score >= this (0-1)")
     p.add_argument("--no-draw", action="store_true", help="write the json only")
     p.add_argument("--coco", default=None,
                    help="a COCO file of these images: take its image ids (matched by file name) and category "
                         "ids (through the model's stored category map), so results_coco.json can be scored "
-                        "against it (pycocotools loadRes / COCOeval)")
-    p.add_argument("--batch-size", type=int, default=1)
-    p.add_argument("--threads", type=int, default=None)
+                        "against it (pycocotools loadRes / COCOeval) (default: none, ids from 1)")
+    p.add_argument("--batch-size", type=positive_int, default=1, help="frames per forward pass")
+    p.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: torch's)")
     p.set_defaults(func=_detect)
 
 
@@ -162,9 +212,6 @@ def _train(args: argparse.Namespace) -> int:
     if args.quality_ramp_iters and args.variant != "parallel":
         print("error: --quality-ramp-iters applies to the parallel variant only", file=sys.stderr)
         return 2
-    if args.quality_ramp_iters < 0:
-        print(f"error: --quality-ramp-iters must be >= 0, got {args.quality_ramp_iters}", file=sys.stderr)
-        return 2
     train, val = split_samples(samples, args.val_fraction, args.seed)
     out = _train_dir(args.out, args.resume, args.exist_ok)
     report_doc = reports[0].to_dict() if len(reports) == 1 else {c: r.to_dict() for c, r in zip(args.coco, reports)}
@@ -183,10 +230,11 @@ def _train(args: argparse.Namespace) -> int:
         max_size=args.max_size or (init_cfg.max_size if init_cfg else 512),
         backbone=args.backbone or (init_cfg.backbone if init_cfg else "convnet_fpn"),
     )
+    recipe = _recipe(args)
     settings = TrainSettings(
-        epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, warmup_iters=args.warmup_iters, seed=args.seed,
-        max_minutes=args.max_minutes, num_threads=args.threads, crop_px=args.crop or None,
-        freeze_backbone_iters=args.freeze_backbone_iters, patience_vals=args.patience,
+        epochs=args.epochs, batch_size=args.batch_size, lr=recipe["lr"], warmup_iters=recipe["warmup_iters"],
+        seed=args.seed, max_minutes=args.max_minutes, num_threads=args.threads, crop_px=args.crop or None,
+        freeze_backbone_iters=recipe["freeze_backbone_iters"], patience_vals=args.patience,
         quality_weights=quality_weights, quality_ramp_iters=args.quality_ramp_iters,
     )
     info = {
@@ -211,12 +259,43 @@ def _train(args: argparse.Namespace) -> int:
     result = train_detector(train, val, config, settings, out, resume=args.resume, init=args.init, info=info,
                             on_step=on_step, overwrite=args.exist_ok)
     bar.close()
+    best = "n/a (no validation images)" if result.best_val_f1 is None else f"{100 * result.best_val_f1:.1f}"
     print(
-        f"trained {result.iterations} steps in {(time.monotonic() - t0) / 60:.1f} min; best val F1@0.4 "
-        f"{result.best_val_f1}; model {result.final_model}",
+        f"trained {result.iterations} steps in {(time.monotonic() - t0) / 60:.1f} min; best val F1@0.4 {best}; "
+        f"model {result.final_model}; curves {out / 'results.csv'} and {out / 'results.png'}",
         file=sys.stderr,
     )
     return 0
+
+
+def _recipe(args: argparse.Namespace) -> dict:
+    """lr, warm-up and backbone freeze: the flags given, the rest from :data:`TRAIN_RECIPES` (printed)."""
+    kind = "fine-tune" if args.init is not None else "scratch"
+    recipe = {k: v if getattr(args, k) is None else getattr(args, k) for k, v in TRAIN_RECIPES[kind].items()}
+    print(f"{kind} recipe: lr {recipe['lr']:g}, warm-up {recipe['warmup_iters']} steps, backbone frozen for "
+          f"{recipe['freeze_backbone_iters']} steps", file=sys.stderr)
+    return recipe
+
+
+def _out_dir(out: str, exist_ok: bool) -> Path:
+    """``--out``, or with earlier results in it a new numbered one beside it (``--exist-ok``: ``--out`` itself)."""
+    from pepperq.detect.train import new_run_dir
+
+    asked = Path(out)
+    if asked.exists() and not asked.is_dir():
+        raise ValueError(f"{asked}: --out is a file, not a folder")
+    if exist_ok:
+        asked.mkdir(parents=True, exist_ok=True)
+        return asked
+    got = new_run_dir(asked)
+    if got != asked:
+        print(f"output folder {got} ({asked} holds earlier results: --exist-ok writes into it)", file=sys.stderr)
+    return got
+
+
+def _pct(fraction: float | None) -> str:
+    """A 0-1 fraction as percent with one decimal (how every command prints F1, precision and recall)."""
+    return "n/a" if fraction is None else f"{100 * fraction:.1f}"
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -234,61 +313,25 @@ def _evaluate(args: argparse.Namespace) -> int:
     print(f"import: {report.summary()}", file=sys.stderr)
     check_classes(det.qualities.names, [report], "the model's", every_class=False,
                   hint="Map the data's categories to the model's classes with --category-map CATEGORY=QUALITY")
-    result = evaluate_model(det.model, det.config, samples, min_score=args.min_score)
+    out = _out_dir(args.out, args.exist_ok)
+    result = evaluate_model(det.model, det.config, samples, min_score=args.min_score, per_quality=True)
     result["model"] = {"name": det.name, "version": det.version, "variant": det.config.variant,
                        "path": str(args.model or "default")}
     result["data"] = {"coco": str(args.coco), "images": str(args.images), "import": report.to_dict()}
-    path = write_results(result, args.out)
-    write_plots(result, args.out, title=det.config.variant)
-    d = result["detection"]["0.4"]["f1_equal_pr"]
+    path = write_results(result, out)
+    write_plots(result, out, title=det.config.variant)
+    d = result["detection"]["0.4"]
     q = result["quality"]
     acc = q["average_accuracy"]
-    print(
-        f"F1@0.4 (P=R) {100 * d['f1']:.1f}  best F1@0.4 {100 * result['detection']['0.4']['best_f1']['f1']:.1f}  "
-        f"quality avg acc {acc if acc is None else round(acc, 1)} % {q['accuracy_per_quality']}  -> {path}"
-    )
+    per_class = ", ".join(f"{k} {'n/a' if v is None else f'{v:.1f}'}" for k, v in q["accuracy_per_quality"].items())
+    print(f"F1@0.4 (P=R) {_pct(d['f1_equal_pr']['f1'])} %  best F1@0.4 {_pct(d['best_f1']['f1'])} %  "
+          f"quality avg acc {'n/a' if acc is None else f'{acc:.1f}'} % ({per_class})  -> {path}")
     for qname, per in result.get("per_quality", {}).items():
-        print(f"  {qname}: F1@0.4 {100 * per['0.4']['f1_equal_pr']['f1']:.1f}")
+        print(f"  {qname}: F1@0.4 {_pct(per['0.4']['f1_equal_pr']['f1'])} %")
     juv = result["juvenile"]
     if juv["num_juvenile"]:
-        print(f"  juvenile recall {juv['recall_juvenile']:.3f} ({juv['num_juvenile']} boxes)")
+        print(f"  juvenile recall {_pct(juv['recall_juvenile'])} % ({juv['num_juvenile']} boxes)")
     return 0
-
-
-def _iter_inputs(inputs: list[str]):
-    """Yield (name, BGR image) from image files, folders and videos."""
-    import cv2
-
-    for item in inputs:
-        p = Path(item)
-        if p.is_dir():
-            files = sorted(f for f in p.iterdir() if f.suffix.lower() in _IMAGE_SUFFIXES)
-            if not files:
-                raise ValueError(f"{p}: no images in folder")
-        elif p.is_file():
-            files = [p]
-        else:
-            raise FileNotFoundError(f"{p}: no such file or folder")
-        for f in files:
-            if f.suffix.lower() in _VIDEO_SUFFIXES:
-                cap = cv2.VideoCapture(str(f))
-                if not cap.isOpened():
-                    raise ValueError(f"{f}: cannot open video")
-                i = 0
-                while True:
-                    ok, frame = cap.read()
-                    if not ok:
-                        break
-                    yield f"{f.stem}_{i:06d}.jpg", frame
-                    i += 1
-                cap.release()
-                continue
-            img = cv2.imread(str(f), cv2.IMREAD_COLOR)
-            if img is None:
-                log.warning("%s: unreadable image, skipped", f)
-                print(f"skipped unreadable image {f}", file=sys.stderr)
-                continue
-            yield f.name, img
 
 
 def _coco_ids(path: str) -> tuple[dict[str, int], dict[int, str]]:
@@ -318,7 +361,7 @@ def _quality_category_ids(path: str, categories: dict[int, str], det) -> list[in
         return list(range(1, len(names) + 1))
     ids: dict[str, int] = {}
     for cid, name in sorted(categories.items()):
-        q = resolve_category(name, det.category_map, names, path)
+        q = resolve_category(name, getattr(det, "category_map", {}), names, path)
         if q is not None:
             ids.setdefault(q, cid)
     cats = ", ".join(f"{n} (id {i})" for i, n in sorted(categories.items()))
@@ -333,26 +376,59 @@ def _quality_category_ids(path: str, categories: dict[int, str], det) -> list[in
     return [ids[q] for q in names]
 
 
+def _detectors(args: argparse.Namespace, items):
+    """``(detector of an input item, the first detector)``: one model for all, or the oracle per capture.
+
+    ``--model oracle`` needs the nightly flow's detector factory, which ``pepperq.cli`` hands in as
+    ``args.detector_factory`` (the pipeline sits above ``detect`` in the layering).
+
+    Raises:
+        ValueError: ``--model oracle`` with an input that is not a capture folder.
+    """
+    from pepperq.detect.inference import load_detector
+
+    if args.model == "oracle":
+        factory = getattr(args, "detector_factory", None)
+        bad = [str(i.path) for i in items if i.kind != "capture"]
+        if bad or factory is None:
+            raise ValueError(f"--model oracle reads the ground truth of capture folders (with manifest.json); "
+                             f"{bad[0] if bad else 'this caller'} is not one")
+        made: dict = {}
+
+        def for_item(item):
+            if item.path not in made:
+                made[item.path] = factory("oracle", args.threads)(item.path, item.manifest)
+            return made[item.path]
+
+        return for_item, for_item(items[0])
+    det = load_detector(args.model, num_threads=args.threads)
+    return (lambda item: det), det
+
+
 def _detect(args: argparse.Namespace) -> int:
     import cv2
 
-    from pepperq.detect.inference import load_detector
+    from pepperq.detect.draw import draw_detections
+    from pepperq.detect.inputs import iter_frames, plan_inputs
     from pepperq.types import xyxy_to_xywh
 
-    det = load_detector(args.model, num_threads=args.threads)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    colours = [(0, 200, 0), (0, 200, 255), (0, 0, 255), (255, 0, 0), (255, 0, 255), (255, 255, 0)]
-    images_doc, results = [], []
-    batch: list[tuple[str, object]] = []
+    items = plan_inputs(args.inputs)
+    detector_of, det = _detectors(args, items)
+    asked_existed = Path(args.out).exists()
+    out = _out_dir(args.out, args.exist_ok)
+    made_out = out != Path(args.out) or not asked_existed  # a folder made here is removed if nothing is read
+    images_doc, results, skipped = [], [], []
+    batch: list = []
     known_ids, category_ids = None, list(range(1, len(det.qualities) + 1))
     if args.coco:
         known_ids, categories = _coco_ids(args.coco)
         category_ids = _quality_category_ids(args.coco, categories, det)
 
     def flush() -> None:
-        dets = det.detect_batch([b[1] for b in batch], list(range(len(batch))))
-        for (name, img), d in zip(batch, dets):
+        model = detector_of(batch[0].item)
+        dets = model.detect_batch([f.image for f in batch], [f.index for f in batch])
+        for frame, d in zip(batch, dets):
+            name, img = frame.name, frame.image
             image_id = len(images_doc) + 1
             if known_ids is not None:
                 if name not in known_ids:
@@ -366,21 +442,25 @@ def _detect(args: argparse.Namespace) -> int:
                                 "quality": det.qualities.name(int(q)),
                                 "quality_probs": [round(float(v), 4) for v in probs]})
             if not args.no_draw:
-                canvas = img.copy()
-                for box, s, q in zip(d.xyxy.astype(int), d.scores, d.quality):
-                    c = colours[int(q) % len(colours)]
-                    cv2.rectangle(canvas, tuple(box[:2]), tuple(box[2:]), c, 2)
-                    cv2.putText(canvas, f"{det.qualities.name(int(q))} {s:.2f}", (box[0], max(box[1] - 4, 10)),
-                                cv2.FONT_HERSHEY_SIMPLEX, 0.45, c, 1, cv2.LINE_AA)
-                cv2.imwrite(str(out / (Path(name).stem + "_det.jpg")), canvas)
+                cv2.imwrite(str(out / (Path(name).stem + "_det.jpg")), draw_detections(img, d, det.qualities.names))
         batch.clear()
 
-    for name, img in _iter_inputs(args.inputs):
-        batch.append((name, img))
-        if len(batch) >= max(1, args.batch_size):
+    for frame in iter_frames(items, skipped):
+        if batch and frame.item != batch[0].item:
+            flush()  # one batch never mixes inputs: the oracle is per capture, frame indices per sequence
+        batch.append(frame)
+        if len(batch) >= args.batch_size:
             flush()
     if batch:
         flush()
+    for line in skipped:
+        print(f"skipped {line}", file=sys.stderr)
+    if not images_doc:
+        if made_out and not any(out.iterdir()):
+            out.rmdir()
+        print(f"pepperq detect: error: no readable image in {', '.join(args.inputs)}; nothing written",
+              file=sys.stderr)
+        return 2
     # detections.json is itself a COCO dataset (ids, area, iscrowd), loadable with pycocotools COCO().
     annotations = [{**r, "id": i + 1, "area": round(r["bbox"][2] * r["bbox"][3], 2), "iscrowd": 0}
                    for i, r in enumerate(results)]

@@ -43,6 +43,7 @@ __all__ = [
     "pr_curve",
     "quality_confusion",
     "evaluate_detections",
+    "curve_groups",
     "write_plots",
     "write_results",
 ]
@@ -52,6 +53,11 @@ log = logging.getLogger(__name__)
 #: IoU thresholds of the paper's P-R figures (0.2 added to the paper's 0.3 ... 0.8).
 PAPER_IOU_THRESHOLDS: tuple[float, ...] = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 QUALITY_IOU = 0.4
+#: The units of the numbers in a result (``results.json``): the commands print all of them as percent.
+UNITS = {"f1": "fraction 0-1", "precision": "fraction 0-1", "recall": "fraction 0-1", "ap_coco": "fraction 0-1",
+         "recall_juvenile": "fraction 0-1", "recall_non_juvenile": "fraction 0-1",
+         "accuracy_per_quality": "percent", "average_accuracy": "percent", "confusion_row_percent": "percent",
+         "confusion_counts": "matched detections"}
 
 
 @dataclass(frozen=True)
@@ -312,7 +318,7 @@ def evaluate_detections(
     preds = [(d.xyxy, d.scores) for d in predictions]
     gts = [t.xyxy for t in truths]
     ignores = [t.ignore_xyxy for t in truths]
-    result: dict = {"num_images": len(truths), "num_gt": int(sum(len(t) for t in truths)),
+    result: dict = {"units": UNITS, "num_images": len(truths), "num_gt": int(sum(len(t) for t in truths)),
                     "num_ignore_regions": int(sum(len(t.ignore_xyxy) for t in truths)),
                     "qualities": list(qualities.names), "detection": {}, "curves": {}}
     matches_at_q = None
@@ -389,8 +395,72 @@ def write_results(result: dict, out_dir: str | Path) -> Path:
     return path
 
 
+#: Curves closer than this (precision, 0-1, at every recall both reach; and in their largest recall) are drawn
+#: as one line with one legend entry: on a 5-inch plot they would lie under each other's line width.
+OVERLAP_TOLERANCE = 0.01
+_LINE_STYLES = ("-", "--", "-.", ":")
+
+
+def _curve_distance(a: dict, b: dict) -> float:
+    """Largest gap between two P-R curves: in precision at a common recall, or in the largest recall."""
+    ra, pa = np.asarray(a["recall"], float), np.asarray(a["precision"], float)
+    rb, pb = np.asarray(b["recall"], float), np.asarray(b["precision"], float)
+    if ra.size == 0 or rb.size == 0:
+        return 0.0 if ra.size == rb.size else 1.0
+    top = min(ra[-1], rb[-1])
+    grid = np.linspace(0.0, top, 101)
+    gap = np.abs(np.interp(grid, ra, pa) - np.interp(grid, rb, pb)).max() if top > 0 else 0.0
+    return float(max(gap, abs(ra[-1] - rb[-1])))
+
+
+def curve_groups(curves: dict, tolerance: float = OVERLAP_TOLERANCE) -> list[list[str]]:
+    """The IoU keys of ``curves`` in order, consecutive ones that overlap (within ``tolerance``) grouped."""
+    groups: list[list[str]] = []
+    for key in sorted(curves, key=float):
+        if groups and _curve_distance(curves[groups[-1][0]], curves[key]) <= tolerance:
+            groups[-1].append(key)
+        else:
+            groups.append([key])
+    return groups
+
+
+def _f1_label(f1s: list[float]) -> str:
+    lo, hi = 100 * min(f1s), 100 * max(f1s)
+    return f"F1 {lo:.1f}" if f"{lo:.1f}" == f"{hi:.1f}" else f"F1 {lo:.1f}-{hi:.1f}"
+
+
+def _draw_curves(ax, curves: dict, detection: dict, label: str) -> int:
+    """One line per group of overlapping curves, its legend naming every IoU in it; returns the lines drawn."""
+    import matplotlib.pyplot as plt
+
+    colours = plt.get_cmap("viridis")
+    groups = curve_groups(curves)
+    for i, keys in enumerate(groups):
+        c = curves[keys[0]]
+        f1s = [detection.get(k, {}).get("f1_equal_pr", {}).get("f1", 0.0) for k in keys]
+        ious = f"IoU {keys[0]}" if len(keys) == 1 else f"IoU {keys[0]}-{keys[-1]} (overlapping)"
+        ax.plot(c["recall"], c["precision"], _LINE_STYLES[i % len(_LINE_STYLES)],
+                color=colours(i / max(1, len(groups) - 1) * 0.9), linewidth=1.8,
+                label=f"{ious}, {_f1_label(f1s)}")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("Recall")
+    ax.set_ylabel("Precision")
+    ax.set_title(label, fontsize=10)
+    ax.grid(alpha=0.3)
+    if groups and any(len(curves[k[0]]["recall"]) for k in groups):
+        ax.legend(loc="lower left", fontsize=7)
+    else:
+        ax.text(0.5, 0.5, "no detections", ha="center", va="center", transform=ax.transAxes)
+    return len(groups)
+
+
 def write_plots(result: dict, out_dir: str | Path, title: str = "") -> list[Path]:
-    """P-R curves (like the paper's figures) and the quality confusion matrix as PNGs.
+    """P-R curves (like the paper's figures), per-quality curves and the quality confusion matrix as PNGs.
+
+    Curves of different IoU thresholds that lie on top of each other are drawn once, their legend entry
+    naming every threshold they stand for, so each legend entry is a line one can see. The confusion matrix
+    shows row percent and the count of matched detections in each cell.
 
     Returns:
         The paths written.
@@ -404,20 +474,10 @@ def write_plots(result: dict, out_dir: str | Path, title: str = "") -> list[Path
     out.mkdir(parents=True, exist_ok=True)
     paths = []
 
-    def _curves(ax, curves: dict, label: str):
-        for key, c in curves.items():
-            ax.plot(c["recall"], c["precision"], label=f"IoU = {key}")
-        ax.set_xlim(0, 1)
-        ax.set_ylim(0, 1.02)
-        ax.set_xlabel("Recall Score")
-        ax.set_ylabel("Precision Score")
-        ax.set_title(label)
-        ax.grid(alpha=0.3)
-        ax.legend(loc="lower left", fontsize=8)
-
     fig, ax = plt.subplots(figsize=(5, 4.5))
     f1 = result["detection"].get(f"{QUALITY_IOU:.1f}", {}).get("f1_equal_pr", {}).get("f1", float("nan"))
-    _curves(ax, result["curves"], f"{title} any fruit (F1@0.4 = {100 * f1:.1f})".strip())
+    _draw_curves(ax, result["curves"], result["detection"],
+                 f"{title} any fruit (F1@0.4 = {100 * f1:.1f})".strip())
     fig.tight_layout()
     p = out / "pr_curves.png"
     fig.savefig(p, dpi=110)
@@ -429,7 +489,8 @@ def write_plots(result: dict, out_dir: str | Path, title: str = "") -> list[Path
         fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 4.2), squeeze=False)
         for ax, q in zip(axes[0], names):
             f1q = result["per_quality"][q].get(f"{QUALITY_IOU:.1f}", {}).get("f1_equal_pr", {}).get("f1", float("nan"))
-            _curves(ax, result["per_quality_curves"][q], f"{q} (F1@0.4 = {100 * f1q:.1f})")
+            _draw_curves(ax, result["per_quality_curves"][q], result["per_quality"][q],
+                         f"{q}: detections graded {q} vs {q} fruit (F1@0.4 = {100 * f1q:.1f})")
         fig.tight_layout()
         p = out / "pr_curves_per_quality.png"
         fig.savefig(p, dpi=110)
@@ -438,20 +499,22 @@ def write_plots(result: dict, out_dir: str | Path, title: str = "") -> list[Path
 
     q = result["quality"]
     pct = np.array([[np.nan if v is None else v for v in row] for row in q["confusion_row_percent"]], float)
+    counts = np.asarray(q["confusion_counts"], np.int64)
     names = result["qualities"]
-    fig, ax = plt.subplots(figsize=(4.2, 3.8))
+    fig, ax = plt.subplots(figsize=(1.6 * len(names) + 1.6, 1.4 * len(names) + 1.4))
     ax.imshow(np.nan_to_num(pct), cmap="Blues", vmin=0, vmax=100)
     for i in range(len(names)):
         for j in range(len(names)):
             v = pct[i, j]
-            ax.text(j, i, "-" if np.isnan(v) else f"{v:.1f}", ha="center", va="center",
-                    color="white" if (not np.isnan(v) and v > 60) else "black")
+            ax.text(j, i, "-" if np.isnan(v) else f"{v:.1f} %\n({counts[i, j]})", ha="center", va="center",
+                    fontsize=9, color="white" if (not np.isnan(v) and v > 60) else "black")
     ax.set_xticks(range(len(names)), names)
-    ax.set_yticks(range(len(names)), names)
+    ax.set_yticks(range(len(names)), [f"{n} ({counts[i].sum()})" for i, n in enumerate(names)])
     ax.set_xlabel("predicted quality")
-    ax.set_ylabel("true quality")
+    ax.set_ylabel("true quality (matched fruit)")
     avg = q["average_accuracy"]
-    ax.set_title(f"quality @ IoU {q['iou']} (avg {avg:.1f} %)" if avg is not None else "quality")
+    ax.set_title(f"quality @ IoU {q['iou']}: row %, (count)\navg accuracy {avg:.1f} %" if avg is not None
+                 else f"quality @ IoU {q['iou']}: no matched fruit", fontsize=10)
     fig.tight_layout()
     p = out / "quality_confusion.png"
     fig.savefig(p, dpi=110)

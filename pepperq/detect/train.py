@@ -7,7 +7,9 @@ A run directory holds::
     model.safetensors   the final weights (fp16; what is shipped)
     state.pt            optimiser/scheduler/progress, loaded with ``torch.load(weights_only=True)``
                         (tensors and plain containers only: no pickled code runs)
-    history.jsonl       one JSON line per logged step and per validation
+    history.jsonl       one JSON line per logged step and per validation (F1 as 0-1 fractions, accuracy in %)
+    results.csv         one row per step (losses) and per validation (F1, quality accuracy in %), appended
+                        as training goes; results.png its plot, redrawn at every validation (run_log.py)
 
 A run never replaces another silently: :func:`train_detector` refuses a folder holding a run unless
 asked to resume it or to overwrite it, and :func:`new_run_dir` picks ``out``, ``out2``, ``out3``, ...
@@ -33,6 +35,7 @@ from pepperq.config import DetectorConfig
 from pepperq.detect.data import AugmentSettings, DetectionDataset, Sample, collate
 from pepperq.detect.inference import outputs_to_detections
 from pepperq.detect.models import BACKBONES, build_model
+from pepperq.detect.run_log import RunLog
 from pepperq.detect.weights import load_weights, save_weights
 from pepperq.detect.metrics import FrameTruth, evaluate_detections
 from pepperq.types import QualityClasses
@@ -159,7 +162,7 @@ class TrainResult:
 
 #: The files a training run writes into its folder.
 RUN_FILES: tuple[str, ...] = ("last.safetensors", "best.safetensors", "model.safetensors", "state.pt",
-                              "history.jsonl")
+                              "history.jsonl", "results.csv", "results.png")
 
 
 def new_run_dir(out: str | Path) -> Path:
@@ -502,9 +505,11 @@ class _Run:
         self.backbone_params = list(model.backbone.body.parameters())
         self.t0 = time.monotonic()
         self._history_file = open(run_dir / "history.jsonl", "a", encoding="utf-8")
+        self.results = RunLog(run_dir, config.qualities, keep_upto_step=progress.step)  # results.csv / .png
 
     def close(self) -> None:
         self._history_file.close()
+        self.results.close()
 
     def elapsed_s(self) -> float:
         """Wall time of the whole run so far (earlier sessions included), s."""
@@ -548,7 +553,10 @@ class _Run:
         _set_transform_size(self.model, s.crop_px, self.config)
         self.model.train()
         self.log({"type": "val", "epoch": epoch, "step": p.step, **summary})
-        log.info("epoch %d val: F1@0.4 %.3f, quality acc %s", epoch, summary["val_f1_04"], summary["val_quality_acc"])
+        self.results.validation(p.step, epoch, summary)
+        acc = summary["val_quality_acc"]
+        log.info("epoch %d val: F1@0.4 %.1f %%, quality acc %s %%", epoch, 100 * summary["val_f1_04"],
+                 "n/a" if acc is None else f"{acc:.1f}")
         p.stale_vals += 1
         if p.best_f1 is None or summary["val_f1_04"] > p.best_f1:
             p.stale_vals = 0
@@ -630,6 +638,7 @@ class _Run:
             log.info("backbone unfrozen at step %d", p.step)
         vals = {k: float(v.detach()) for k, v in losses.items()}
         vals["loss"] = float(loss.detach())
+        self.results.step(p.step, epoch, lr, vals)
         if self.on_step is not None:
             self.on_step(p.step, self.total_steps, vals)
         if p.step % 20 == 0:

@@ -5,9 +5,11 @@
 ``pepperq compare-trackers``  the paper's tracker beside SORT, ByteTrack and OC-SORT
 ``pepperq frame-rate-sweep``  plain vs motion-compensated tracker at 1, 1/2, 1/4, 1/8 of the frame rate
 
-Detections come from the ground truth (``gt``) or a degraded copy standing in for a detector
-(``gt-noisy``). Tracker settings: ``--config farm.toml`` ([tracker] table), ``--tracker-json`` (the
-``best_config`` of a tune-tracker result), then ``--set key=value`` overrides, in that order.
+Detections come from a model (``model``, the default: the shipped detector unless ``--model``), the
+ground truth (``gt``: the tracker alone) or a degraded copy standing in for a detector (``gt-noisy``).
+Tracker settings: ``--farm-config farm.toml`` ([tracker] table; ``--config`` is its deprecated spelling),
+``--tracker-json`` (the ``best_config`` of a tune-tracker result), then ``--set key=value`` overrides, in
+that order.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from pepperq.argtypes import DeprecatedAlias, positive_int, probability
 from pepperq.config import ConfigError, TrackerConfig, from_mapping, load_farm_config
 from pepperq.evaluate.grids import TUNING_GRIDS
 from pepperq.track.registry import tracker_names
@@ -29,7 +32,7 @@ from pepperq.types import QualityClasses
 
 
 def _tracker_config(args: argparse.Namespace) -> TrackerConfig:
-    cfg = load_farm_config(args.config).tracker if args.config else TrackerConfig()
+    cfg = load_farm_config(args.farm_config).tracker if args.farm_config else TrackerConfig()
     if args.tracker_json:
         path = Path(args.tracker_json)
         try:
@@ -62,24 +65,32 @@ def _write_json(path: Path | None, doc: Any) -> None:
     os.replace(tmp, path)
 
 
-def _common(p: argparse.ArgumentParser, split_flag: str = "--split") -> None:
+def _common(p: argparse.ArgumentParser, split_help: str = "sub-regions to use") -> None:
     p.add_argument("--captures", required=True, type=Path, nargs="+",
                    help="captures folder(s) (<date>/<row>/<sub_region>/); several farms are pooled (distinct dates)")
-    p.add_argument("--detections", choices=("gt", "gt-noisy", "model"), default="gt",
-                   help="ground-truth boxes, a degraded copy standing in for a detector, or a real model's")
+    p.add_argument("--detections", choices=("model", "gt", "gt-noisy"), default="model",
+                   help="whose boxes the tracker counts: 'model' = the detector's (--model, default the shipped "
+                        "one), what the nightly run counts; 'gt' = the ground-truth boxes, to measure the tracker "
+                        "alone; 'gt-noisy' = a degraded copy of them standing in for a detector (default: model)")
     p.add_argument("--model", default=None,
                    help="with --detections model: a .safetensors file (default: the shipped model)")
     p.add_argument("--detections-cache", type=Path, default=None,
-                   help="with --detections model: keep the model's detections here for later runs")
-    p.add_argument("--threads", type=int, default=None,
+                   help="with --detections model: keep the model's detections here for later runs (default: none, "
+                        "detect again)")
+    p.add_argument("--threads", type=positive_int, default=None,
                    help="with --detections model: torch threads (default: torch's; 1 is fastest beside another job)")
-    p.add_argument(split_flag, dest="split", nargs="*", default=None, metavar="SEL",
-                   help="sub-regions to use: dates, row names or key prefixes (date/row[/sub]); default all")
+    p.add_argument("--split", dest="split", nargs="*", default=None, metavar="SEL",
+                   help=f"{split_help}: dates, row names or key prefixes (date/row[/sub]) (default: all)")
+    p.add_argument("--train-split", dest="split", nargs="*", action=DeprecatedAlias, new="--split",
+                   help=argparse.SUPPRESS)
     p.add_argument("--seed", type=int, default=0, help="seed of the gt-noisy degradation")
-    p.add_argument("--min-visible-fraction", type=float, default=0.3,
+    p.add_argument("--min-visible-fraction", type=probability, default=0.3,
                    help="GT boxes of fruit less visible than this are not detections (and are ignored by "
                    "the MOT metrics)")
-    p.add_argument("--config", type=Path, help="farm TOML whose [tracker] table to use")
+    p.add_argument("--farm-config", type=Path, default=None,
+                   help="farm TOML whose [tracker] table to use (default: none, the paper's tracker settings)")
+    p.add_argument("--config", dest="farm_config", type=Path, action=DeprecatedAlias, new="--farm-config",
+                   help=argparse.SUPPRESS)
     p.add_argument("--tracker-json", type=Path, help="tune-tracker JSON output (its best_config)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrackerConfig field")
     p.add_argument("--json", type=Path, help="write the result as JSON here")
@@ -257,8 +268,8 @@ def register(subparsers) -> None:
                               description="Track every sub-region and tabulate estimated vs ground-truth counts per "
                               "quality, per sub-region, per day and combined, with percent errors.")
     _common(p)
-    p.add_argument("--tracker", default="paper", choices=tracker_names())
-    p.add_argument("--frame-step", type=int, default=1, help="use every N-th frame (N=4: a quarter of the rate)")
+    p.add_argument("--tracker", default="paper", choices=tracker_names(), help="tracker to count with")
+    p.add_argument("--frame-step", type=positive_int, default=1, help="use every N-th frame (N=4: a quarter of the rate)")
     p.add_argument("--mot", action="store_true", help="also compute HOTA / MOTA / IDF1")
     p.add_argument("--mot-export", type=Path, metavar="DIR",
                    help="with --mot: write MOTChallenge gt / tracker files (TrackEval layout) under DIR")
@@ -268,29 +279,32 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("tune-tracker", help="grid-search tracker thresholds on a train split",
                               description="Grid search of gamma_dt, gamma_merge, gamma_bndry and the zones on the "
                               "train split, minimising count error. Never pass the eval split here.")
-    _common(p, "--train-split")
-    p.add_argument("--grid", choices=sorted(TUNING_GRIDS), default="paper")
-    p.add_argument("--per-quality-mean-score", type=float, nargs="*", default=None, metavar="V",
+    _common(p, "sub-regions to tune on (the train split; never the ones you evaluate on)")
+    p.add_argument("--grid", choices=sorted(TUNING_GRIDS), default="paper",
+                   help="which parameter grid to search (pepperq.evaluate.grids.TUNING_GRIDS)")
+    p.add_argument("--per-quality-mean-score", type=probability, nargs="*", default=None, metavar="V",
                    help="after the grid, choose the track mean-score limit per quality class from these values "
                    "(none given: 0, 0.5, 0.6, ..., 0.95)")
     p.add_argument("--per-quality-level", choices=("day", "sub_region", "combined"), default="day",
                    help="with --per-quality-mean-score: sum each quality's |error| per night (default), per "
                    "sub-region, or over the whole split")
-    p.add_argument("--workers", type=int, default=1, help="processes evaluating grid points in parallel")
+    p.add_argument("--workers", type=positive_int, default=1, help="processes evaluating grid points in parallel")
     p.set_defaults(func=_tune)
 
     p = subparsers.add_parser("compare-trackers", help="paper tracker vs SORT / ByteTrack / OC-SORT",
                               description="Run the paper's tracker and the `trackers` package baselines on the same "
                               "detections; count error and HOTA / MOTA / IDF1 side by side.")
     _common(p)
-    p.add_argument("--trackers", nargs="+", default=list(tracker_names()), choices=tracker_names())
+    p.add_argument("--trackers", nargs="+", default=list(tracker_names()), choices=tracker_names(),
+                   help="trackers to run side by side")
     p.set_defaults(func=_compare)
 
     p = subparsers.add_parser("frame-rate-sweep", help="plain vs motion-compensated tracker at reduced frame rates",
                               description="Count error of the plain and the motion-compensated tracker at 1/N of the "
                               "frame rate (every N-th frame).")
     _common(p)
-    p.add_argument("--steps", type=int, nargs="+", default=[1, 2, 4, 8])
+    p.add_argument("--steps", type=positive_int, nargs="+", default=[1, 2, 4, 8],
+                   help="frame steps N: run at 1/N of the frame rate")
     p.add_argument("--no-images", action="store_true",
                    help="estimate motion from the detections only (no image decoding)")
     p.set_defaults(func=_sweep)

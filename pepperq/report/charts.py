@@ -15,11 +15,12 @@ machine under load), and a report draws two charts per row.
 
 from __future__ import annotations
 
-import colorsys
 import datetime as dt
 import math
 from html import escape
 from typing import Sequence
+
+from pepperq.types import quality_colours
 
 __all__ = [
     "bar_chart",
@@ -38,21 +39,6 @@ _NOT_COUNTED = "#9e9e9e"
 
 def _e(text: object) -> str:
     return escape(str(text), quote=True)
-
-
-def quality_colours(k: int) -> tuple[str, ...]:
-    """``k`` colours from green (least ripe) through amber to red (ripest), as ``#rrggbb``."""
-    if k <= 0:
-        return ()
-    if k == 1:
-        return ("#c0392b",)
-    out = []
-    for i in range(k):
-        t = i / (k - 1)
-        hue = (120.0 * (1.0 - t) ** 1.5) / 360.0  # skew so the middle class reads amber, not yellow
-        r, g, b = colorsys.hls_to_rgb(hue, 0.40, 0.62)
-        out.append(f"#{round(r * 255):02x}{round(g * 255):02x}{round(b * 255):02x}")
-    return tuple(out)
 
 
 def nice_ticks(vmax: float, target: int = 5) -> list[float]:

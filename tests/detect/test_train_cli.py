@@ -82,8 +82,10 @@ def test_mismatched_coco_and_images_and_bad_weights_are_refused(tmp_path, capsys
     assert "parallel variant only" in capsys.readouterr().err
     assert main(base + ["--quality-ramp-iters", "100", "--variant", "multiclass"]) == 2
     assert "--quality-ramp-iters applies to the parallel variant only" in capsys.readouterr().err
-    assert main(base + ["--quality-ramp-iters", "-5"]) == 2
-    assert "must be >= 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # refused by argparse, before anything is read
+        main(base + ["--quality-ramp-iters", "-5"])
+    assert exit_.value.code == 2
+    assert "argument --quality-ramp-iters: expected a whole number >= 0, got '-5'" in capsys.readouterr().err
 
 
 def test_resume_without_a_run_is_refused(tmp_path, capsys):

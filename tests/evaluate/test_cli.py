@@ -25,7 +25,7 @@ def captures(tmp_path_factory):
 
 def test_evaluate_counts_prints_the_table_and_writes_json(captures, tmp_path, capsys):
     out = tmp_path / "counts.json"
-    assert main(["evaluate-counts", "--captures", str(captures), "--json", str(out), "--mot", "--per-sub-region",
+    assert main(["evaluate-counts", "--detections", "gt", "--captures", str(captures), "--json", str(out), "--mot", "--per-sub-region",
                  "--mot-export", str(tmp_path / "mot")]) == 0
     # The exported files read back into the same metrics through TrackEval's own evaluator.
     from pepperq.evaluate.mot import mot_metrics_official, read_mot_txt
@@ -48,7 +48,7 @@ def test_evaluate_counts_prints_the_table_and_writes_json(captures, tmp_path, ca
 
 def test_tune_then_evaluate_with_the_tuned_config(captures, tmp_path, capsys):
     tuned = tmp_path / "tuned.json"
-    assert main(["tune-tracker", "--captures", str(captures), "--train-split", "row-01", "--grid", "quick",
+    assert main(["tune-tracker", "--detections", "gt", "--captures", str(captures), "--split", "row-01", "--grid", "quick",
                  "--json", str(tuned)]) == 0
     doc = json.loads(tuned.read_text())
     assert all(k.endswith("/row-01/sub-01") for k in doc["train_sub_regions"])
@@ -56,7 +56,7 @@ def test_tune_then_evaluate_with_the_tuned_config(captures, tmp_path, capsys):
     best = min(doc["results"], key=lambda r: tuple(r["objective"]))
     assert doc["best_config"]["min_match_iou"] == best["params"]["min_match_iou"] in (0.3, 0.5)
     evaluated = tmp_path / "eval.json"
-    assert main(["evaluate-counts", "--captures", str(captures), "--split", "row-02", "--tracker-json", str(tuned),
+    assert main(["evaluate-counts", "--detections", "gt", "--captures", str(captures), "--split", "row-02", "--tracker-json", str(tuned),
                  "--set", "quality_fusion=mean_probs", "--json", str(evaluated)]) == 0
     used = json.loads(evaluated.read_text())["settings"]["tracker_config"]
     assert used == {**doc["best_config"], "quality_fusion": "mean_probs"}
@@ -73,7 +73,7 @@ def test_compare_trackers_and_sweep(captures, tmp_path, capsys):
         lib = evaluate_counts(seqs, TrackerConfig(), QualityClasses(), tracker=r["tracker"])
         assert r["estimated_total"] == lib.combined.estimated["total"], r["tracker"]
     sweep = tmp_path / "sweep.json"
-    assert main(["frame-rate-sweep", "--captures", str(captures), "--steps", "1", "4", "--no-images",
+    assert main(["frame-rate-sweep", "--detections", "gt", "--captures", str(captures), "--steps", "1", "4", "--no-images",
                  "--json", str(sweep)]) == 0
     runs = json.loads(sweep.read_text())["runs"]
     assert [(r["frame_step"], r["variant"]) for r in runs] == [(1, "plain"), (1, "compensated"), (4, "plain"),
@@ -86,9 +86,9 @@ def test_compare_trackers_and_sweep(captures, tmp_path, capsys):
 
 
 def test_bad_split_and_bad_override_are_reported(captures, capsys):
-    assert main(["evaluate-counts", "--captures", str(captures), "--split", "row-99"]) == 2
+    assert main(["evaluate-counts", "--detections", "gt", "--captures", str(captures), "--split", "row-99"]) == 2
     assert "row-99" in capsys.readouterr().err
-    assert main(["evaluate-counts", "--captures", str(captures), "--set", "min_match_iou=2"]) == 2
+    assert main(["evaluate-counts", "--detections", "gt", "--captures", str(captures), "--set", "min_match_iou=2"]) == 2
     assert "min_match_iou" in capsys.readouterr().err
 
 
@@ -97,7 +97,7 @@ def test_tuning_pools_several_captures_folders_and_sets_per_quality_limits(captu
     seq = synthetic_sequence(num_frames=60, num_fruit=12, speed_px=10, seed=7, box_size_px=(40, 50))
     write_synthetic_capture(other, "2026-12-03", "row-01", "sub-01", seq)
     tuned = tmp_path / "tuned.json"
-    assert main(["tune-tracker", "--captures", str(captures), str(other), "--grid", "quick",
+    assert main(["tune-tracker", "--detections", "gt", "--captures", str(captures), str(other), "--grid", "quick",
                  "--per-quality-mean-score", "0", "0.5", "--json", str(tuned)]) == 0
     doc = json.loads(tuned.read_text())
     assert len(doc["train_sub_regions"]) == 5 and "2026-12-03/row-01/sub-01" in doc["train_sub_regions"]
@@ -105,11 +105,11 @@ def test_tuning_pools_several_captures_folders_and_sets_per_quality_limits(captu
     assert [r["value"] for r in doc["per_quality_mean_score"]] == [0.0, 0.5]
     assert "per-quality track mean-score limits" in capsys.readouterr().out
     # The tuned JSON's per-quality limits load back for evaluation.
-    assert main(["evaluate-counts", "--captures", str(other), "--tracker-json", str(tuned)]) == 0
+    assert main(["evaluate-counts", "--detections", "gt", "--captures", str(other), "--tracker-json", str(tuned)]) == 0
 
 
 def test_two_captures_folders_with_the_same_sub_region_are_refused(captures, tmp_path, capsys):
-    assert main(["evaluate-counts", "--captures", str(captures), str(captures)]) == 2
+    assert main(["evaluate-counts", "--detections", "gt", "--captures", str(captures), str(captures)]) == 2
     err = capsys.readouterr().err
     assert "2026-12-01/row-01/sub-01 is also in" in err and "distinct dates" in err
 
@@ -153,7 +153,7 @@ def test_counting_commands_take_the_crops_classes_from_the_captures(tmp_path):
                                  num_qualities=2)
         write_synthetic_capture(tmp_path / "cap", "2026-12-01", row, "sub-01", seq, quality_names=names)
     out = tmp_path / "counts.json"
-    assert main(["evaluate-counts", "--captures", str(tmp_path / "cap"), "--json", str(out)]) == 0
+    assert main(["evaluate-counts", "--detections", "gt", "--captures", str(tmp_path / "cap"), "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert doc["qualities"] == list(names)
     combined = next(r for r in doc["rows"] if r["level"] == "combined")
@@ -161,7 +161,7 @@ def test_counting_commands_take_the_crops_classes_from_the_captures(tmp_path):
     gt = combined["ground_truth"]
     assert gt["unripe"] + gt["ripe"] == gt["total"] > 0 and gt["unripe"] > 0 and gt["ripe"] > 0
     tuned = tmp_path / "tuned.json"
-    assert main(["tune-tracker", "--captures", str(tmp_path / "cap"), "--grid", "quick",
+    assert main(["tune-tracker", "--detections", "gt", "--captures", str(tmp_path / "cap"), "--grid", "quick",
                  "--per-quality-mean-score", "0", "0.5", "--json", str(tuned)]) == 0
     assert len(json.loads(tuned.read_text())["best_config"]["min_track_mean_score_per_quality"]) == 2
 
@@ -185,5 +185,5 @@ def test_captures_naming_different_classes_are_refused(tmp_path, capsys):
     write_synthetic_capture(tmp_path, "2026-12-01", "row-01", "sub-01", seq, quality_names=("unripe", "ripe"))
     seq3 = synthetic_sequence(num_frames=30, num_fruit=4, speed_px=10, seed=2)
     write_synthetic_capture(tmp_path, "2026-12-01", "row-02", "sub-01", seq3)
-    assert main(["evaluate-counts", "--captures", str(tmp_path)]) == 2
+    assert main(["evaluate-counts", "--detections", "gt", "--captures", str(tmp_path)]) == 2
     assert "differ from" in capsys.readouterr().err
