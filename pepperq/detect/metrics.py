@@ -490,7 +490,8 @@ def write_plots(result: dict, out_dir: str | Path, title: str = "") -> list[Path
         for ax, q in zip(axes[0], names):
             f1q = result["per_quality"][q].get(f"{QUALITY_IOU:.1f}", {}).get("f1_equal_pr", {}).get("f1", float("nan"))
             _draw_curves(ax, result["per_quality_curves"][q], result["per_quality"][q],
-                         f"{q}: detections graded {q} vs {q} fruit (F1@0.4 = {100 * f1q:.1f})")
+                         f"{q} (F1@0.4 = {100 * f1q:.1f})")
+        fig.suptitle(f"{title} per quality: detections graded Q against the fruit of quality Q".strip(), fontsize=10)
         fig.tight_layout()
         p = out / "pr_curves_per_quality.png"
         fig.savefig(p, dpi=110)

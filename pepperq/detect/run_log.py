@@ -138,8 +138,9 @@ def plot_results(csv_path: str | Path, png_path: str | Path) -> Path:
     fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(10, 4))
     for col in LOSS_COLUMNS:
         pts = [(_int(r["step"]), _float(r.get(col))) for r in train]
-        pts = [(s, v) for s, v in pts if v is not None]
-        if pts:
+        # A loss of exactly 0 (e.g. no box in a crop) cannot go on the log axis: it is a gap in the line.
+        pts = [(s, v if v > 0 else float("nan")) for s, v in pts if v is not None]
+        if any(v == v for _, v in pts):
             ax_loss.plot(*zip(*pts), label=col, linewidth=2.0 if col == "loss" else 1.0,
                          alpha=1.0 if col == "loss" else 0.7)
     ax_loss.set_xlabel("step")
