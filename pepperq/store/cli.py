@@ -1,4 +1,6 @@
-"""``pepperq sql``: read-only SQL over the track store, printed as a table, CSV or JSON; ``pepperq store verify``.
+"""``pepperq sql``: read-only SQL over the track store, printed as a table, Markdown, CSV or JSON; ``pepperq store verify``.
+
+The SQL comes from the command line, a file (``--file q.sql``) or stdin (``-``).
 
 The query runs only if DuckDB's parser shows it to be one read-only query, on an in-memory
 connection locked in DuckDB's sandbox (:mod:`pepperq.store.sandbox`). It may read only the store's
@@ -28,8 +30,8 @@ __all__ = ["register", "format_table"]
 
 #: Cells wider than this are cut in the text table (CSV and JSON are never cut).
 MAX_CELL = 60
-#: Default --max-rows: rows printed in table format, and in CSV / JSON (an export).
-DEFAULT_MAX_ROWS = {"table": 200, "csv": 1_000_000, "json": 1_000_000}
+#: Default --max-rows: rows printed in table / markdown format, and in CSV / JSON (an export).
+DEFAULT_MAX_ROWS = {"table": 200, "markdown": 200, "csv": 1_000_000, "json": 1_000_000}
 #: Default --timeout, seconds.
 DEFAULT_TIMEOUT_S = 60.0
 #: Largest --timeout, seconds (a day).
@@ -91,9 +93,15 @@ def _register_sql(subparsers: argparse._SubParsersAction) -> None:
             "files other than the store's published files cannot be read unless --allow-files is given."
         ),
     )
-    p.add_argument("query", help='the SQL, e.g. "SELECT row, sum(count) FROM counts GROUP BY row"')
+    p.add_argument("query", nargs="?", default=None,
+                   help='the SQL, e.g. "SELECT row, sum(count) FROM counts GROUP BY row ORDER BY row"; '
+                        "'-' reads it from stdin (default: none, give it here or with --file)")
+    p.add_argument("-f", "--file", default=None, metavar="FILE",
+                   help="read the SQL from this file ('-': stdin) instead of the command line (default: none)")
     p.add_argument("--store", default="store", help="track store folder (default: ./store)")
-    p.add_argument("--format", choices=("table", "csv", "json"), default="table", help="output format")
+    p.add_argument("--format", choices=("table", "markdown", "csv", "json"), default="table",
+                   help="output format: an aligned table (lists of per-quality counts shown as one column per "
+                        "quality), a Markdown (GitHub) table, CSV, or JSON (default: table)")
     p.add_argument("--param", action="append", default=[], metavar="VALUE",
                    help="a value bound to the next '?' in the query (repeatable)")
     p.add_argument("--max-rows", type=_non_negative(int), default=None,
@@ -120,11 +128,37 @@ def _non_negative(kind: type, most: float | None = None) -> Any:
     return parse
 
 
+def _read_query(args: argparse.Namespace) -> str:
+    """The SQL text: the argument, or ``--file`` / ``-`` (stdin).
+
+    Raises:
+        ValueError: neither or both given, an unreadable file, or empty SQL (the message names the source).
+    """
+    if (args.query is None) == (args.file is None):
+        raise ValueError("give the SQL either as the argument or with --file (one of them; '-' reads stdin)")
+    source = args.file if args.file is not None else args.query
+    if args.file is None and source != "-":
+        text, where = source, "the query"
+    elif source == "-":
+        text, where = sys.stdin.read(), "stdin"
+    else:
+        try:
+            with open(source, encoding="utf-8") as fh:
+                text = fh.read()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ValueError(f"{source}: cannot read the SQL file: {exc}") from None
+        where = source
+    if not text.strip():
+        raise ValueError(f"{where}: no SQL in it")
+    return text
+
+
 def _run(args: argparse.Namespace) -> int:
     max_rows = DEFAULT_MAX_ROWS[args.format] if args.max_rows is None else args.max_rows
+    query = _read_query(args)
     try:
         result = TrackStore(args.store).run_query(
-            args.query, list(args.param) if args.param else None, allow_files=args.allow_files,
+            query, list(args.param) if args.param else None, allow_files=args.allow_files,
             timeout_s=args.timeout or None, max_rows=max_rows or None)
     except FileAccessError as exc:
         print(f"pepperq sql: error: {exc}\n(--allow-files lets a query read local files)", file=sys.stderr)
@@ -133,7 +167,7 @@ def _run(args: argparse.Namespace) -> int:
         print(f"pepperq sql: error: {exc}", file=sys.stderr)
         return 2
     sys.stdout.write(render(result.table, args.format, max_rows, truncated=result.truncated))
-    if result.truncated and args.format != "table":
+    if result.truncated and args.format not in ("table", "markdown"):
         print(f"pepperq sql: note: {_cut_note(max_rows)}", file=sys.stderr)
     return 0
 
@@ -154,9 +188,83 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def render(table: pa.Table, fmt: str, max_rows: int = 200, truncated: bool = False) -> str:
-    """``table`` as text: ``"table"`` (aligned columns), ``"csv"`` or ``"json"`` (a list of objects).
+def _is_name_count_list(values: list) -> bool:
+    """A column of ``[{'quality': name, 'count': n}, ...]`` lists (the views' ``by_quality``), NULLs allowed."""
+    seen = False
+    for v in values:
+        if v is None:
+            continue
+        if not isinstance(v, list) or not all(isinstance(e, dict) and set(e) == {"quality", "count"} for e in v):
+            return False
+        seen = True
+    return seen
 
+
+def spread_quality_lists(columns: list[str], rows: list[tuple]) -> tuple[list[str], list[tuple]]:
+    """Each column of per-quality ``{quality, count}`` lists becomes one column per quality, in the lists' order.
+
+    A new column is named by the quality (``green``), or ``<column>.<quality>`` when that name is taken. A
+    quality missing from a row's list is 0 there; a NULL list stays NULL in every column.
+    """
+    out_cols: list[str] = []
+    plan: list[tuple[int, list[str] | None]] = []
+    taken = set(columns)
+    for i, name in enumerate(columns):
+        values = [r[i] for r in rows]
+        if not _is_name_count_list(values):
+            out_cols.append(name)
+            plan.append((i, None))
+            continue
+        qualities: list[str] = []
+        for v in values:
+            for e in v or []:
+                if str(e["quality"]) not in qualities:
+                    qualities.append(str(e["quality"]))
+        for q in qualities:
+            out_cols.append(q if q not in taken else f"{name}.{q}")
+            taken.add(out_cols[-1])
+        plan.append((i, qualities))
+    out_rows = []
+    for r in rows:
+        cells: list = []
+        for i, qualities in plan:
+            if qualities is None:
+                cells.append(r[i])
+            elif r[i] is None:
+                cells.extend([None] * len(qualities))
+            else:
+                got = {str(e["quality"]): e["count"] for e in r[i]}
+                cells.extend(got.get(q, 0) for q in qualities)
+        out_rows.append(tuple(cells))
+    return out_cols, out_rows
+
+
+def _md_cell(v: Any) -> str:
+    text = "NULL" if v is None else json.dumps(_plain(v)) if isinstance(v, (list, dict)) else str(_plain(v))
+    return text.replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ")
+
+
+def format_markdown(columns: list[str], rows: list[tuple], max_rows: int = 200, truncated: bool = False) -> str:
+    """A GitHub-flavoured Markdown table (cells never cut; ``|`` escaped), numbers right-aligned, then a count line."""
+    max_rows = max_rows or len(rows)
+    shown = rows[:max_rows]
+    numeric = [bool(shown) and all(isinstance(r[i], (int, float, decimal.Decimal)) and not isinstance(r[i], bool)
+                                   or r[i] is None for r in shown) for i in range(len(columns))]
+    out = ["| " + " | ".join(_md_cell(c) for c in columns) + " |",
+           "| " + " | ".join("---:" if n else "---" for n in numeric) + " |"]
+    out += ["| " + " | ".join(_md_cell(v) for v in r) + " |" for r in shown]
+    if truncated or len(rows) > max_rows:
+        out.append(f"\n(first {len(shown)} rows shown; {_cut_note(max_rows)})")
+    else:
+        out.append(f"\n({len(rows)} row{'s' if len(rows) != 1 else ''})")
+    return "\n".join(out) + "\n"
+
+
+def render(table: pa.Table, fmt: str, max_rows: int = 200, truncated: bool = False) -> str:
+    """``table`` as text: ``"table"`` (aligned columns), ``"markdown"``, ``"csv"`` or ``"json"`` (a list of objects).
+
+    In the table and markdown formats a column of per-quality ``{quality, count}`` lists (``by_quality``) is
+    shown as one column per quality (:func:`spread_quality_lists`); CSV and JSON keep the list as it is.
     ``truncated`` says the query had more rows than ``table`` (the table format says so in its last line).
     """
     rows = table.to_pylist()
@@ -169,7 +277,10 @@ def render(table: pa.Table, fmt: str, max_rows: int = 200, truncated: bool = Fal
         for r in rows:
             w.writerow([json.dumps(_plain(v)) if isinstance(v, (list, dict)) else _plain(v) for v in r.values()])
         return buf.getvalue()
-    return format_table(table.column_names, [tuple(r.values()) for r in rows], max_rows, truncated)
+    columns, cells = spread_quality_lists(table.column_names, [tuple(r.values()) for r in rows])
+    if fmt == "markdown":
+        return format_markdown(columns, cells, max_rows, truncated)
+    return format_table(columns, cells, max_rows, truncated)
 
 
 def _cell(v: Any) -> str:

@@ -1,0 +1,92 @@
+"""``pepperq sql``: SQL from a file or stdin, Markdown output, per-quality counts as columns in table mode."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import pytest
+
+from pepperq.cli import main
+from pepperq.store import TrackStore
+from pepperq.store.cli import spread_quality_lists
+from tests.store.test_track_store import write
+
+SUMMARY = "SELECT row, fruit, by_quality FROM row_day_summary ORDER BY row"
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Path:
+    s = TrackStore(tmp_path / "store")
+    write(s, "2026-12-01", "r01", "s01", 3)
+    write(s, "2026-12-01", "r02", "s01", 2)
+    s.refresh_views()
+    return s.root
+
+
+def _json(store: Path, capsys) -> list[dict]:
+    assert main(["sql", SUMMARY, "--store", str(store), "--format", "json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_table_shows_per_quality_counts_as_columns(store: Path, capsys) -> None:
+    doc = _json(store, capsys)
+    qualities = [e["quality"] for e in doc[0]["by_quality"]]
+    assert main(["sql", SUMMARY, "--store", str(store)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].split() == ["row", "fruit", *qualities] and "…" not in "".join(out)
+    for line, r in zip(out[2:4], doc):
+        got = dict(zip(qualities, (int(x) for x in line.split()[2:])))
+        assert got == {e["quality"]: e["count"] for e in r["by_quality"]}
+        assert sum(got.values()) == r["fruit"]
+
+
+def test_markdown_output(store: Path, capsys) -> None:
+    doc = _json(store, capsys)
+    assert main(["sql", SUMMARY, "--store", str(store), "--format", "markdown"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header = [c.strip() for c in lines[0].strip("|").split("|")]
+    assert header[:2] == ["row", "fruit"] and len(header) == 2 + len(doc[0]["by_quality"])
+    assert lines[1].startswith("| --- | ---: |")  # text left, numbers right
+    assert [c.strip() for c in lines[2].strip("|").split("|")][:2] == ["r01", str(doc[0]["fruit"])]
+    assert lines[-1] == "(2 rows)"
+    # A '|' inside a value is escaped, so the table keeps its columns.
+    assert main(["sql", "SELECT 'a|b' AS x, 1 AS n", "--store", str(store), "--format", "markdown"]) == 0
+    assert "| a\\|b | 1 |" in capsys.readouterr().out
+
+
+def test_sql_from_a_file_and_from_stdin(store: Path, tmp_path: Path, capsys, monkeypatch) -> None:
+    q = tmp_path / "q.sql"
+    q.write_text("-- fruit per row\nSELECT row, fruit FROM row_day_summary\nORDER BY row\n")
+    assert main(["sql", "--file", str(q), "--store", str(store), "--format", "json"]) == 0
+    from_file = json.loads(capsys.readouterr().out)
+    assert [r["row"] for r in from_file] == ["r01", "r02"]
+    monkeypatch.setattr("sys.stdin", io.StringIO(q.read_text()))
+    assert main(["sql", "-", "--store", str(store), "--format", "json"]) == 0
+    assert json.loads(capsys.readouterr().out) == from_file
+    monkeypatch.setattr("sys.stdin", io.StringIO(q.read_text()))
+    assert main(["sql", "-f", "-", "--store", str(store), "--format", "json"]) == 0
+    assert json.loads(capsys.readouterr().out) == from_file
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["sql"], "either as the argument or with --file"),
+    (["sql", "SELECT 1", "--file", "q.sql"], "either as the argument or with --file"),
+    (["sql", "--file", "missing.sql"], "missing.sql: cannot read the SQL file"),
+    (["sql", "   "], "no SQL in it"),
+])
+def test_bad_sql_sources_exit_2_with_the_reason(store: Path, capsys, argv, message, monkeypatch, tmp_path) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert main(argv + ["--store", str(store)]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_spread_keeps_other_columns_and_handles_null_and_missing_qualities() -> None:
+    cols, rows = spread_quality_lists(
+        ["green", "q"], [("x", [{"quality": "green", "count": 2}]), ("y", None),
+                         ("z", [{"quality": "red", "count": 1}])])
+    assert cols == ["green", "q.green", "red"]  # 'green' was taken by a column of the query
+    assert rows == [("x", 2, 0), ("y", None, None), ("z", 0, 1)]
+    # A list of other structs is left alone.
+    assert spread_quality_lists(["l"], [([{"a": 1}],)]) == (["l"], [([{"a": 1}],)])
