@@ -100,3 +100,29 @@ def test_oracle_on_plain_images_is_refused_saying_why(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--model oracle reads the ground truth of capture folders" in err and str(img) in err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_video_file_and_an_image_folder_with_the_shipped_model(tmp_path, capsys):
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5, (96, 64))
+    for i in range(3):
+        writer.write(np.full((64, 96, 3), 40 * i, np.uint8))
+    writer.release()
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "a.png"), np.zeros((64, 96, 3), np.uint8))
+    (folder / "notes.txt").write_text("beside the frames: not read, not an error")
+    out = tmp_path / "det"
+    assert main(["detect", str(video), str(folder), "--out", str(out), "--no-draw", "--threads", "1"]) == 0
+    names = [im["file_name"] for im in json.loads((out / "detections.json").read_text())["images"]]
+    assert names == ["clip_000000.jpg", "clip_000001.jpg", "clip_000002.jpg", "a.png"]
+
+
+def test_a_video_capture_with_the_oracle(tmp_path):
+    root = tmp_path / "captures"
+    assert main(["simulate", "--out", str(root), "--days", "1", "--rows", "1", "--sub-regions", "1",
+                 "--frames", "4", "--size", "160x120", "--video"]) == 0
+    out = tmp_path / "det"
+    assert main(["detect", str(root), "--out", str(out), "--model", "oracle", "--no-draw"]) == 0
+    doc = json.loads((out / "detections.json").read_text())
+    assert [im["file_name"][-10:] for im in doc["images"]] == [f"{i:06d}.jpg" for i in range(4)]
