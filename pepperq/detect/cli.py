@@ -401,6 +401,12 @@ def _detectors(args: argparse.Namespace, items):
             return made[item.path]
 
         return for_item, for_item(items[0])
+    if args.model is not None and not Path(args.model).exists():
+        import difflib
+
+        near = difflib.get_close_matches(args.model, ["oracle"], n=1, cutoff=0.6)
+        hint = "; did you mean --model oracle?" if near else ""
+        raise ValueError(f"{args.model}: model file not found{hint}")
     det = load_detector(args.model, num_threads=args.threads)
     return (lambda item: det), det
 

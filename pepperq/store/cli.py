@@ -59,6 +59,36 @@ def _register_store(subparsers: argparse._SubParsersAction) -> None:
     v.add_argument("--store", default="store", help="track store folder (default: ./store)")
     v.add_argument("--check-only", action="store_true", help="report problems, change nothing")
     v.set_defaults(func=_verify)
+    r = sub.add_parser(
+        "rehome",
+        help="point pepperq.duckdb's views at this folder (after moving or copying a store)",
+        description=(
+            "Rewrite the views of <store>/pepperq.duckdb with this folder's absolute paths, so any DuckDB "
+            "client opens it from any folder. Needed after a store was moved or copied (a night's run does "
+            "it too); until then pepperq reads the store's own files and warns."
+        ),
+    )
+    r.add_argument("--store", default="store", help="track store folder (default: ./store)")
+    r.set_defaults(func=_rehome)
+
+
+def _rehome(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from pepperq.store.layout import PUBLISHED_DIR
+
+    store = TrackStore(args.store)
+    if not (store.root / PUBLISHED_DIR).is_dir():
+        print(f"pepperq store rehome: error: {store.root}: not a pepperq store (no {PUBLISHED_DIR}/ folder)",
+              file=sys.stderr)
+        return 2
+    try:
+        views = store.refresh_views()
+    except StoreError as exc:
+        print(f"pepperq store rehome: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{Path(store.db_path)}: {len(views)} views now read {store.root}")
+    return 0
 
 
 def _verify(args: argparse.Namespace) -> int:

@@ -114,7 +114,7 @@ class StoreQueries(NightPublisher):
             con.execute("SET file_search_path = ?", [str(self.root)])
             for f in files:
                 try:
-                    con.execute(f.read_text(encoding="utf-8"))
+                    con.execute(rooted_sql(f.read_text(encoding="utf-8"), self.root))
                 except duckdb.Error as exc:
                     raise StoreError(f"{f}: view definition failed: {exc}") from None
             views = [r[0] for r in con.execute(
@@ -153,10 +153,18 @@ class StoreQueries(NightPublisher):
         """
         if not allow_files:
             return self.sandboxed(allow_files=False)
+        con = None
         if self.db_path.is_file() and not snapshot:
             con = _connect_with_retry(self.db_path, read_only=True, retries=retries, delay_s=delay_s)
             con.execute("SET file_search_path = ?", [str(self.root)])
-        else:
+            elsewhere = _views_root_elsewhere(con, self.root)
+            if elsewhere:  # a copied or moved store: its database's views still read the old folder
+                log.warning("%s: its views read %s (the store was moved or copied); reading this store's files "
+                            "instead. `pepperq store rehome --store %s` points the database here",
+                            self.db_path, elsewhere, self.root)
+                con.close()
+                con = None
+        if con is None:
             con = self._memory_views()
             self._pin_published(con, nights if snapshot else None)
         con.execute("SET lock_configuration = true")
@@ -281,3 +289,37 @@ def _connect_with_retry(path: Path, read_only: bool, retries: int, delay_s: floa
             last = exc
             time.sleep(delay_s)
     raise StoreError(f"{path}: the store database stays locked by another process: {last}")
+
+
+def rooted_sql(sql: str, root: Path) -> str:
+    """View SQL with the store-relative ``'published/...`` paths made absolute under ``root``.
+
+    ``pepperq.duckdb`` gets its views this way, so any DuckDB client opens it from any folder (DuckDB does
+    not keep ``file_search_path`` in a database file). A moved or copied store is pointed at its new folder
+    by :meth:`refresh_views` (``pepperq store rehome``). A root holding glob characters (``*?[{``) would
+    make the paths patterns: such a store keeps relative paths (open it from its folder), logged.
+    """
+    posix = Path(root).as_posix().rstrip("/")
+    if any(c in posix for c in "*?[]{}"):
+        log.warning("%s: glob characters in the store path; its database views keep relative paths (open it "
+                    "from inside the store folder)", root)
+        return sql
+    return sql.replace("'published/", "'" + posix.replace("'", "''") + "/published/")
+
+
+def _views_root_elsewhere(con: duckdb.DuckDBPyConnection, root: Path) -> str | None:
+    """The other folder the database's ``counts`` view reads (a moved / copied store), or ``None``."""
+    try:
+        row = con.execute("SELECT sql FROM duckdb_views() WHERE view_name = 'counts' AND NOT internal").fetchone()
+    except duckdb.Error:
+        return None
+    if not row or "'published/" in row[0]:
+        return None  # no view yet, or relative paths (a database of before): resolved by file_search_path
+    here = "'" + Path(root).as_posix().rstrip("/").replace("'", "''") + "/published/"
+    if here in row[0]:
+        return None
+    start = row[0].find("read_parquet('")
+    if start < 0:
+        return None
+    path = row[0][start + len("read_parquet('"):].split("/published/")[0]
+    return path.replace("''", "'")

@@ -3,7 +3,7 @@
 Layout under the store root (hive-partitioned by date and row)::
 
     store.json                                   {"schema_version": 1, ...}
-    pepperq.duckdb                               views from sql/*.sql (relative paths)
+    pepperq.duckdb                               views from sql/*.sql (paths made absolute: opens anywhere)
     sql/*.sql                                    copies of the view SQL last applied
     data/date=YYYY-MM-DD/row=<row>/              the source of truth, one slice per sub-region
         sub_region=<sr>  -> .gen~<sr>~<run_id>   symlink: the committed slice
@@ -37,8 +37,10 @@ a change behind the store's back be found: every publish checks size and mtime (
 mtime moved), :meth:`TrackStore.verify` (``pepperq store verify``) hashes every file, and a night found
 changed is republished from its slices.
 
-The views' SQL uses paths relative to the store root, so any DuckDB client started in the store
-folder (``cd store && duckdb pepperq.duckdb``) can query them. :meth:`TrackStore.query` (and
+The views' SQL in ``sql/`` uses paths relative to the store root (any DuckDB client started in the
+store folder can run it); ``pepperq.duckdb`` gets them absolute (:func:`pepperq.store.queries.rooted_sql`),
+so ``duckdb <store>/pepperq.duckdb`` works from any folder, and ``pepperq store rehome`` rewrites them
+after the store moved. :meth:`TrackStore.query` (and
 ``pepperq sql``) runs on an in-memory connection whose views are pinned to the published night
 folders, locked in DuckDB's sandbox, and runs a statement only once DuckDB's parser shows it to be one
 read-only query (:mod:`pepperq.store.sandbox`).

@@ -126,3 +126,12 @@ def test_a_video_capture_with_the_oracle(tmp_path):
     assert main(["detect", str(root), "--out", str(out), "--model", "oracle", "--no-draw"]) == 0
     doc = json.loads((out / "detections.json").read_text())
     assert [im["file_name"][-10:] for im in doc["images"]] == [f"{i:06d}.jpg" for i in range(4)]
+
+
+def test_a_misspelt_oracle_gets_a_hint(farm, tmp_path, capsys):
+    assert main(["detect", str(farm), "--out", str(tmp_path / "out"), "--model", "orcale"]) == 2
+    assert "orcale: model file not found; did you mean --model oracle?" in capsys.readouterr().err
+    assert main(["detect", str(farm), "--out", str(tmp_path / "out"), "--model", "mine.safetensors"]) == 2
+    err = capsys.readouterr().err
+    assert "mine.safetensors: model file not found" in err and "oracle" not in err
+    assert not (tmp_path / "out").exists()
