@@ -305,6 +305,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     from pepperq.detect.train import evaluate_model
     from pepperq.detect.metrics import write_plots, write_results
 
+    if args.model == "oracle":
+        raise ValueError("--model oracle is the ground truth itself: evaluate scores a model file against the "
+                         "COCO ground truth (use `pepperq detect --model oracle` on capture folders to draw it)")
     det = load_detector(args.model, num_threads=args.threads)
     cmap = merge_category_maps(det.category_map, parse_category_map(args.category_map))
     if any(k != v for k, v in det.category_map.items()):
@@ -390,9 +393,11 @@ def _detectors(args: argparse.Namespace, items):
     if args.model == "oracle":
         factory = getattr(args, "detector_factory", None)
         bad = [str(i.path) for i in items if i.kind != "capture"]
-        if bad or factory is None:
+        if bad:
             raise ValueError(f"--model oracle reads the ground truth of capture folders (with manifest.json); "
-                             f"{bad[0] if bad else 'this caller'} is not one")
+                             f"{bad[0]} is not one")
+        if factory is None:  # register() used without pepperq.cli.build_parser
+            raise ValueError("--model oracle needs the nightly pipeline's detector factory: run `pepperq detect`")
         made: dict = {}
 
         def for_item(item):

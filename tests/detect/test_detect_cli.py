@@ -135,3 +135,10 @@ def test_a_misspelt_oracle_gets_a_hint(farm, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "mine.safetensors: model file not found" in err and "oracle" not in err
     assert not (tmp_path / "out").exists()
+
+
+def test_evaluate_with_the_oracle_says_why_not(tmp_path, capsys):
+    assert main(["evaluate", "--model", "oracle", "--coco", "c.json", "--images", str(tmp_path),
+                 "--out", str(tmp_path / "ev")]) == 2
+    assert "--model oracle is the ground truth itself" in capsys.readouterr().err
+    assert not (tmp_path / "ev").exists()
