@@ -22,7 +22,10 @@ Layout::
       "source": {"kind": "frames", "pattern": "frames/{index:06d}.jpg"}
              or {"kind": "video", "path": "video.mkv"},
       "num_frames": 300,                   # optional: expected frame count
-      "depth": {"pattern": "depth/{index:06d}.png"},          # optional
+      "depth": {"pattern": "depth/{index:06d}.png",           # optional: 16-bit PNGs, 0 = no depth
+                "scale_m": 0.001},                               #   metres per unit (default 0.001: mm)
+      "intrinsics": {"fx": 473.6, "fy": 473.6, "cx": 320.0, "cy": 240.0},  # optional: pinhole, px
+      "odometry": {"path": "odometry.csv"},                  # optional: per-frame camera position
       "ground_truth": {"boxes": "ground_truth/boxes.parquet",
                        "counts": "ground_truth/counts.json"},  # optional
       "row_offset_m": 0.0,                 # optional: where along the row the sub-region starts
@@ -33,7 +36,9 @@ Layout::
 Every number must be finite and in its range, or the manifest is refused naming the file, the key and the
 value (one NaN or 1e308 would otherwise reach the store and every later report): ``frame_rate_hz`` in
 [0.1, 1000] Hz, ``frame_size`` 8..16384 px a side, ``num_frames`` 0..1 000 000 (18.5 h at 15 Hz),
-``row_offset_m`` in [0, 10 000] m and ``length_m`` in (0, 10 000] m (a greenhouse row is far shorter).
+``row_offset_m`` in [0, 10 000] m and ``length_m`` in (0, 10 000] m (a greenhouse row is far shorter);
+``intrinsics`` ``fx``, ``fy`` in (0, 100 x width] px and the principal point inside the frame; ``depth.scale_m``
+in [1e-6, 0.1]. The odometry file itself is read and checked by :mod:`pepperq.capture.odometry`.
 
 ``start_time`` must lie in the night of its date folder: on that date or the next one, in the manifest's own
 UTC offset (a night's capture starts in the evening and may run past midnight). A start on another day means
@@ -59,6 +64,7 @@ from typing import Any, Iterator
 from pepperq.types import validate_name
 
 __all__ = [
+    "CameraIntrinsics",
     "DIRECTIONS",
     "MANIFEST_NAME",
     "CaptureError",
@@ -79,6 +85,8 @@ _DATE_RE = re.compile(r"^\d{4}-\d{2}-\d{2}$")
 MIN_FRAME_RATE_HZ, MAX_FRAME_RATE_HZ = 0.1, 1000.0
 MAX_NUM_FRAMES = 1_000_000
 MAX_ROW_M = 10_000.0
+#: Depth PNG units: a RealSense D4xx writes millimetres (an SR300 1/8 mm: ``"scale_m": 0.000125``).
+DEFAULT_DEPTH_SCALE_M = 0.001
 # Relative paths inside a sub-region folder: no absolute paths, no '..'.
 _REL_RE = re.compile(r"^(?!/)(?!.*(^|/)\.\.(/|$))[A-Za-z0-9_./{}:-]+$")
 
@@ -101,6 +109,21 @@ def parse_date(text: str, where: str = "date") -> dt.date:
 
 
 @dataclass(frozen=True)
+class CameraIntrinsics:
+    """A pinhole camera's intrinsics in px: a point (X, Y, Z) in the camera frame images at
+    ``(cx + fx * X / Z, cy + fy * Y / Z)``. Lens distortion is assumed corrected (a RealSense's colour stream
+    is rectified)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def to_json(self) -> dict[str, float]:
+        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
+
+
+@dataclass(frozen=True)
 class Manifest:
     """A validated sub-region manifest. Paths are relative to the sub-region folder."""
 
@@ -119,6 +142,9 @@ class Manifest:
     length_m: float | None = None
     qualities: tuple[str, ...] | None = None
     format_version: int = FORMAT_VERSION
+    depth_scale_m: float = DEFAULT_DEPTH_SCALE_M
+    intrinsics: CameraIntrinsics | None = None
+    odometry_path: str | None = None
 
     def to_json(self) -> dict[str, Any]:
         d: dict[str, Any] = {
@@ -138,6 +164,12 @@ class Manifest:
             d["num_frames"] = self.num_frames
         if self.depth_pattern:
             d["depth"] = {"pattern": self.depth_pattern}
+            if self.depth_scale_m != DEFAULT_DEPTH_SCALE_M:
+                d["depth"]["scale_m"] = self.depth_scale_m
+        if self.intrinsics is not None:
+            d["intrinsics"] = self.intrinsics.to_json()
+        if self.odometry_path:
+            d["odometry"] = {"path": self.odometry_path}
         if self.gt_boxes or self.gt_counts:
             d["ground_truth"] = {k: v for k, v in (("boxes", self.gt_boxes), ("counts", self.gt_counts)) if v}
         if self.row_offset_m is not None:
@@ -212,7 +244,7 @@ def manifest_from_json(data: Any, where: str, night: dt.date | None = None) -> M
         raise CaptureError(f"{where}: manifest must be a JSON object, got {type(data).__name__}")
     known = {
         "format_version", "camera", "frame_rate_hz", "frame_size", "direction", "start_time", "source",
-        "num_frames", "depth", "ground_truth", "row_offset_m", "length_m", "qualities",
+        "num_frames", "depth", "ground_truth", "row_offset_m", "length_m", "qualities", "intrinsics", "odometry",
     }
     unknown = sorted(set(data) - known)
     if unknown:
@@ -256,6 +288,15 @@ def manifest_from_json(data: Any, where: str, night: dt.date | None = None) -> M
         raise CaptureError(f"{where}: num_frames must be >= 0 and at most {MAX_NUM_FRAMES}, got {num_frames}")
     depth = _get(data, "depth", dict, where, required=False)
     depth_pattern = _rel(_get(depth, "pattern", str, f"{where}: depth"), where, "depth.pattern") if depth else None
+    depth_scale = _depth_scale(depth or {}, where)
+    intrinsics = _intrinsics(data, (size[0], size[1]), where)
+    odometry = _get(data, "odometry", dict, where, required=False)
+    odometry_path = None
+    if odometry is not None:
+        unknown = sorted(set(odometry) - {"path"})
+        if unknown:
+            raise CaptureError(f"{where}: odometry has unknown key(s) {unknown} (expected 'path')")
+        odometry_path = _rel(_get(odometry, "path", str, f"{where}: odometry"), where, "odometry.path")
     gt = _get(data, "ground_truth", dict, where, required=False) or {}
     gt_boxes = _rel(gt["boxes"], where, "ground_truth.boxes") if "boxes" in gt else None
     gt_counts = _rel(gt["counts"], where, "ground_truth.counts") if "counts" in gt else None
@@ -280,7 +321,42 @@ def manifest_from_json(data: Any, where: str, night: dt.date | None = None) -> M
         length_m=length,
         qualities=None if qualities is None else tuple(qualities),
         format_version=version,
+        depth_scale_m=depth_scale,
+        intrinsics=intrinsics,
+        odometry_path=odometry_path,
     )
+
+
+def _depth_scale(depth: dict, where: str) -> float:
+    """``depth.scale_m``: metres per depth-PNG unit, default millimetres."""
+    unknown = sorted(set(depth) - {"pattern", "scale_m"})
+    if unknown:
+        raise CaptureError(f"{where}: depth has unknown key(s) {unknown} (expected 'pattern', 'scale_m')")
+    scale = _get(depth, "scale_m", (int, float), f"{where}: depth", required=False, default=DEFAULT_DEPTH_SCALE_M)
+    if not (math.isfinite(scale) and 1e-6 <= scale <= 0.1):
+        raise CaptureError(f"{where}: depth.scale_m must be metres per unit in [1e-06, 0.1], got {scale!r}")
+    return float(scale)
+
+
+def _intrinsics(data: dict, size: tuple[int, int], where: str) -> CameraIntrinsics | None:
+    """``intrinsics``: fx, fy, cx, cy in px, checked against the frame size."""
+    raw = _get(data, "intrinsics", dict, where, required=False)
+    if raw is None:
+        return None
+    keys = ("fx", "fy", "cx", "cy")
+    unknown, missing = sorted(set(raw) - set(keys)), [k for k in keys if k not in raw]
+    if unknown or missing:
+        raise CaptureError(f"{where}: intrinsics must have exactly {list(keys)} (px); unknown {unknown}, "
+                           f"missing {missing}")
+    values = {k: _get(raw, k, (int, float), f"{where}: intrinsics") for k in keys}
+    w, h = size
+    for k, limit in (("fx", 100.0 * w), ("fy", 100.0 * h)):
+        if not (math.isfinite(values[k]) and 0 < values[k] <= limit):
+            raise CaptureError(f"{where}: intrinsics.{k} must be a focal length in (0, {limit:g}] px, got {values[k]!r}")
+    for k, limit in (("cx", w), ("cy", h)):
+        if not (math.isfinite(values[k]) and 0 <= values[k] <= limit):
+            raise CaptureError(f"{where}: intrinsics.{k} must be inside the frame [0, {limit}] px, got {values[k]!r}")
+    return CameraIntrinsics(*(float(values[k]) for k in keys))
 
 
 def load_manifest(folder: str | Path) -> Manifest:
