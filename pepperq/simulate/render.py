@@ -552,6 +552,12 @@ class SubRegionScene:
             cv2.add(out, col, dst=out)
             if want_depth:
                 depth[st.alpha[rows, c0 : c0 + W] >= 0.5] = int(z * 1000)
+        return self._finish(i, out), depth
+
+    def _finish(self, i: int, out: np.ndarray) -> np.ndarray:
+        """The camera's processing of frame ``i``'s composited light ``out`` (uint8 BGR, changed in place):
+        auto-exposure, gain and vignette, halation, sharpening, sensor noise."""
+        W = self.W
         # Auto-exposure: the camera slowly and partly corrects the brightness (bright sky gaps darken the frame).
         mean = float(out[::8, ::8].mean()) + 1.0
         want = float(np.clip(self.ae_target / mean, 0.6, 1.8))
@@ -570,7 +576,7 @@ class SubRegionScene:
         ny, nx, nb = (int(v) for v in self._noise_offsets[i])
         cv2.add(out, self._noise_pos[nb % 2, ny : ny + self.H, nx : nx + W], dst=out)
         cv2.subtract(out, self._noise_neg[nb % 2, ny : ny + self.H, nx : nx + W], dst=out)
-        return out, depth
+        return out
 
     def frames(self) -> Iterator[tuple[np.ndarray, np.ndarray | None, FrameTruth]]:
         """Yield ``(image BGR uint8 (H, W, 3), depth uint16 mm (H, W) or None, truth)`` per frame, in order.

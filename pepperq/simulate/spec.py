@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pepperq.capture.manifest import DIRECTIONS, MAX_NUM_FRAMES, MIN_FRAME_RATE_HZ
+from pepperq.simulate.camera import FRUIT_WIDTH_M, MotionSpec
 from pepperq.types import validate_name
 
 __all__ = ["FOLIAGE_LEVELS", "FarmSpec", "rng_for", "sub_region_names"]
@@ -71,6 +72,10 @@ class FarmSpec:
         write_depth: also write 16-bit depth PNGs (mm) of the front-most layer per pixel.
         utc_offset_h: UTC offset of the capture clock (the paper's farm is in Queensland, +10).
         video_container: ``"mkv"`` (default: frames before a cut stay readable) or ``"mp4"``.
+        motion: None (default) renders with renderer 1 (:mod:`pepperq.simulate.render`: five flat depth layers,
+            one steady speed; old seeds give the same bytes); a :class:`~pepperq.simulate.camera.MotionSpec`
+            renders with renderer 2 (:mod:`pepperq.simulate.depth_scene`: every object at its own depth,
+            varying speed, stops, drops, shake). ``motion.speed_fw_per_frame`` overrides ``speed_m_s``.
     """
 
     seed: int = 0
@@ -92,10 +97,18 @@ class FarmSpec:
     write_depth: bool = False
     utc_offset_h: float = 10.0
     video_container: str = "mkv"
+    motion: MotionSpec | None = None
 
     def __post_init__(self) -> None:
         def fail(key: str, expected: str, got: object) -> None:
             raise ValueError(f"FarmSpec.{key} must be {expected}, got {got!r}")
+
+        if self.motion is not None:
+            if not isinstance(self.motion, MotionSpec):
+                fail("motion", "None or a MotionSpec", self.motion)
+            fw = self.motion.speed_fw_per_frame
+            if fw is not None and isinstance(self.frame_rate_hz, (int, float)):
+                object.__setattr__(self, "speed_m_s", float(fw * FRUIT_WIDTH_M * self.frame_rate_hz))
 
         if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool):
             fail("seed", "an int", self.seed)
@@ -158,6 +171,11 @@ class FarmSpec:
     @property
     def sub_regions(self) -> tuple[str, ...]:
         return sub_region_names(self.sub_regions_per_row)
+
+    @property
+    def renderer(self) -> int:
+        """1: flat depth layers, steady speed (``motion`` None); 2: per-object depth and real motion."""
+        return 1 if self.motion is None else 2
 
     @property
     def step_m(self) -> float:

@@ -18,6 +18,9 @@ import pyarrow as pa
 
 from pepperq.capture.ground_truth import GT_SCHEMA, write_ground_truth
 from pepperq.capture.manifest import Manifest, SubRegionRef, write_manifest
+from pepperq.capture.odometry import Odometry, write_odometry_csv
+from pepperq.simulate.camera import PinholeCamera
+from pepperq.simulate.depth_scene import DepthScene
 from pepperq.simulate.farm import QUALITY_NAMES
 from pepperq.simulate.render import FrameTruth, SubRegionScene
 from pepperq.simulate.spec import FarmSpec
@@ -28,6 +31,7 @@ __all__ = [
     "counts_document",
     "iter_farm_frames",
     "iter_frames",
+    "make_scene",
     "replace_farm",
     "simulate_farm",
     "simulate_sub_region",
@@ -46,8 +50,19 @@ COUNT_RULE = (
     f"(visible pixels / full silhouette) is >= {COUNT_MIN_VISIBLE_FRACTION}"
 )
 CAMERA = "simulated-realsense-sr300"
+ODOMETRY_NAME = "odometry.csv"
+#: Renderer 2 only: the camera's full true motion (ground truth beside boxes.parquet).
+CAMERA_TRUTH_NAME = "ground_truth/camera.csv"
 #: What a simulated farm's folder holds at its top: date folders and the preview sheet.
 _FARM_ENTRY = re.compile(r"^(\d{4}-\d{2}-\d{2}|preview\.png)$")
+
+
+def make_scene(spec: FarmSpec, row: str, date: dt.date, sub_region_index: int) -> SubRegionScene:
+    """The capture's scene: renderer 1 (:class:`SubRegionScene`) without ``spec.motion``, renderer 2
+    (:class:`~pepperq.simulate.depth_scene.DepthScene`) with it."""
+    if spec.motion is None:
+        return SubRegionScene(spec, row, date, sub_region_index)
+    return DepthScene(spec, row, date, sub_region_index)
 
 
 def _scene(spec: FarmSpec, date: dt.date, row: str, sub_region: str | int) -> SubRegionScene:
@@ -55,7 +70,7 @@ def _scene(spec: FarmSpec, date: dt.date, row: str, sub_region: str | int) -> Su
         if sub_region not in spec.sub_regions:
             raise ValueError(f"sub-region {sub_region!r} is not one of {list(spec.sub_regions)}")
         sub_region = spec.sub_regions.index(sub_region)
-    return SubRegionScene(spec, row, date, int(sub_region))
+    return make_scene(spec, row, date, int(sub_region))
 
 
 def iter_frames(
@@ -118,7 +133,7 @@ def iter_farm_frames(
         for row in wanted:
             for k, name in enumerate(spec.sub_regions):
                 ref = SubRegionRef(Path("."), date, row, name)
-                for img, _depth, truth in SubRegionScene(spec, row, date, k).frames():
+                for img, _depth, truth in make_scene(spec, row, date, k).frames():
                     if truth.index % every_nth_frame:
                         continue
                     if compress:
@@ -165,6 +180,7 @@ def counts_document(scene: SubRegionScene, truths: list[FrameTruth]) -> dict:
     counts = {q: 0 for q in QUALITY_NAMES}
     hidden = {q: 0 for q in QUALITY_NAMES}
     fruit = []
+    z_of = dict(zip((f.fruit_id for f in scene.fruit), scene.fruit_z_m.tolist())) if isinstance(scene, DepthScene) else {}
     for f in sorted(scene.fruit, key=lambda f: f.fruit_id):
         if not scene.owns(f.x_m):
             continue
@@ -172,13 +188,14 @@ def counts_document(scene: SubRegionScene, truths: list[FrameTruth]) -> dict:
         vf = best.get(f.fruit_id, 0.0)
         if vf >= COUNT_MIN_VISIBLE_FRACTION:
             counts[q] += 1
-            fruit.append(
-                {"fruit_id": f.fruit_id, "quality": q, "x_m": round(f.x_m, 4), "juvenile": f.juvenile,
-                 "max_visible_fraction": round(vf, 4)}
-            )
+            entry = {"fruit_id": f.fruit_id, "quality": q, "x_m": round(f.x_m, 4), "juvenile": f.juvenile,
+                     "max_visible_fraction": round(vf, 4)}
+            if z_of:
+                entry["z_m"] = round(z_of[f.fruit_id], 4)  # renderer 2: the fruit's own distance
+            fruit.append(entry)
         else:
             hidden[q] += 1
-    return {
+    doc = {
         "qualities": list(QUALITY_NAMES),
         "counts": counts,
         "total": sum(counts.values()),
@@ -188,6 +205,30 @@ def counts_document(scene: SubRegionScene, truths: list[FrameTruth]) -> dict:
         "foliage": scene.foliage,
         "fruit": fruit,
     }
+    if isinstance(scene, DepthScene):
+        doc["renderer"] = 2
+        doc["motion"] = scene.motion.to_json()
+        doc["speed_m_s"] = scene.spec.speed_m_s
+    return doc
+
+
+def scene_odometry(scene: SubRegionScene) -> Odometry:
+    """The capture's true odometry: renderer 2's trajectory, or renderer 1's steady frames (i / fps)."""
+    if isinstance(scene, DepthScene):
+        return scene.odometry()
+    return Odometry(np.arange(scene.n_frames) / scene.spec.frame_rate_hz, np.asarray(scene.x_cam_m, np.float64))
+
+
+def write_camera_truth(path: Path, scene: DepthScene) -> Path:
+    """Renderer 2's full camera motion per frame (what the odometry does not see: bob, pitch, yaw, roll, drops),
+    for scoring motion estimators: ``frame,timestamp_s,x_m,y_m,pitch_rad,yaw_rad,roll_rad,dropped_before``."""
+    tr = scene.trajectory
+    lines = ["frame,timestamp_s,x_m,y_m,pitch_rad,yaw_rad,roll_rad,dropped_before"]
+    for k in range(len(tr)):
+        lines.append(f"{k},{tr.timestamp_s[k]:.6f},{scene.x_cam_m[k]:.6f},{tr.y_m[k]:.6f},{tr.pitch_rad[k]:.7f},"
+                     f"{tr.yaw_rad[k]:.7f},{tr.roll_rad[k]:.7f},{int(tr.dropped_before[k])}")
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
 
 
 def _start_time(spec: FarmSpec, date: dt.date, row_index: int, sub_index: int) -> dt.datetime:
@@ -205,7 +246,7 @@ def simulate_sub_region(captures: Path, spec: FarmSpec, date: dt.date, row: str,
     Returns:
         The written capture's reference.
     """
-    scene = SubRegionScene(spec, row, date, sub_index)
+    scene = make_scene(spec, row, date, sub_index)
     ref = SubRegionRef(Path(captures), date, row, scene.sub_region)
     final = ref.path
     final.parent.mkdir(parents=True, exist_ok=True)
@@ -238,6 +279,9 @@ def simulate_sub_region(captures: Path, spec: FarmSpec, date: dt.date, row: str,
             writer.release()
         counts = counts_document(scene, truths)
         gt_boxes, gt_counts = write_ground_truth(tmp, truth_table(truths), counts)
+        write_odometry_csv(tmp / ODOMETRY_NAME, scene_odometry(scene))
+        if isinstance(scene, DepthScene):
+            write_camera_truth(tmp / CAMERA_TRUTH_NAME, scene)
         manifest = Manifest(
             frame_rate_hz=float(spec.frame_rate_hz),
             frame_size=spec.frame_size,
@@ -253,6 +297,8 @@ def simulate_sub_region(captures: Path, spec: FarmSpec, date: dt.date, row: str,
             row_offset_m=round(scene.row_offset_m, 6),
             length_m=round(scene.length_m, 6),
             qualities=QUALITY_NAMES,
+            intrinsics=PinholeCamera(*spec.frame_size).intrinsics(),
+            odometry_path=ODOMETRY_NAME,
         )
         write_manifest(tmp, manifest)
         if final.exists():
