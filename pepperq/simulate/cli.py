@@ -7,6 +7,7 @@ import datetime as dt
 import json
 from pathlib import Path
 
+from pepperq.simulate.camera import FRUIT_WIDTH_M, MotionSpec
 from pepperq.simulate.coco import DEFAULT_MIN_VISIBLE_FRACTION, export_coco
 from pepperq.simulate.preview import render_preview
 from pepperq.simulate.spec import FOLIAGE_LEVELS, VIDEO_CONTAINERS, FarmSpec
@@ -50,7 +51,11 @@ def register(subparsers) -> None:
     p.add_argument("--days", type=int, default=d.days)
     p.add_argument("--rows", type=_rows, default=d.rows, help="row count (e.g. 2) or names row-01,row-02")
     p.add_argument("--sub-regions", type=int, default=d.sub_regions_per_row, help="sub-regions per row")
-    p.add_argument("--frames", type=int, default=d.frames_per_sub_region, help="frames per sub-region")
+    p.add_argument("--frames", type=int, default=None,
+                   help=f"frames per sub-region (default {d.frames_per_sub_region}, or from --sub-region-m)")
+    p.add_argument("--sub-region-m", type=float, default=None, metavar="M",
+                   help="sub-region length along the row (m) instead of --frames: frames = M / (speed / fps), "
+                        "so farms at different speeds and frame rates film the same plants")
     p.add_argument("--fps", type=float, default=d.frame_rate_hz)
     p.add_argument("--speed", type=float, default=d.speed_m_s, help="m/s along the row")
     p.add_argument("--direction", choices=("right_to_left", "left_to_right"), default=d.direction)
@@ -65,6 +70,26 @@ def register(subparsers) -> None:
                    help="mkv (default): the frames before a cut (a power loss) stay readable; mp4: its index "
                         "(moov atom) is written last, so a cut file opens in no reader")
     p.add_argument("--depth", action="store_true", help="also write 16-bit depth PNGs (mm)")
+    m = p.add_argument_group(
+        "real motion (renderer 2)",
+        "Every leaf, stem and fruit at its own depth (0.3-0.8 m) through a pinhole camera, with varying speed, "
+        "stops, frame drops and shake; writes odometry.csv and ground_truth/camera.csv. Without --motion the "
+        "flat-layer renderer 1 runs and old seeds give the same frames.")
+    md = MotionSpec()
+    m.add_argument("--motion", action="store_true", help="render with real motion (implied by any option below)")
+    m.add_argument("--speed-fw", type=float, default=None, metavar="S",
+                   help=f"mean speed in fruit widths per frame ({FRUIT_WIDTH_M * 100:g} cm each; 0.2-1.5 the sweep's "
+                        "range); sets --speed to S * fruit width * fps")
+    m.add_argument("--speed-variation", type=float, default=None, help=f"relative speed changes (default "
+                   f"{md.speed_variation})")
+    m.add_argument("--stops", type=float, default=None, help=f"expected stops per sub-region (default "
+                   f"{md.stops_per_capture})")
+    m.add_argument("--drop-rate", type=float, default=None, help=f"share of frames dropped (default {md.drop_rate})")
+    m.add_argument("--shake", type=float, default=None, help=f"camera shake scale, 0 = none (default {md.shake})")
+    m.add_argument("--depth-spread", type=float, default=None,
+                   help=f"scale of each object's own depth, 0 = one depth per layer (default {md.depth_spread})")
+    m.add_argument("--exposure-ms", type=float, default=None, help="exposure for motion blur (default: a share of "
+                   "the frame period per night)")
     p.add_argument("--preview", nargs="?", const="", default=None, metavar="PNG",
                    help="also write a contact sheet (default <out>/preview.png)")
     p.add_argument("--coco", type=Path, default=None, metavar="DIR", help="also export a COCO json + images here")
@@ -83,15 +108,44 @@ def _check_out(out: Path, overwrite: bool) -> None:
                          "--overwrite to replace the whole farm")
 
 
+_MOTION_ARGS = {"speed_fw": "speed_fw_per_frame", "speed_variation": "speed_variation",
+                "stops": "stops_per_capture", "drop_rate": "drop_rate", "shake": "shake",
+                "depth_spread": "depth_spread", "exposure_ms": "exposure_ms"}
+
+
+def motion_from_args(args: argparse.Namespace) -> MotionSpec | None:
+    """The MotionSpec the options ask for, or None (renderer 1) when no motion option is given."""
+    given = {key: getattr(args, name) for name, key in _MOTION_ARGS.items() if getattr(args, name) is not None}
+    if not (args.motion or given):
+        return None
+    return MotionSpec(**given)
+
+
+def frames_for(sub_region_m: float, speed_m_s: float, fps: float) -> int:
+    """Frames that film ``sub_region_m`` of row at ``speed_m_s`` and ``fps`` (at least 1)."""
+    if not (sub_region_m > 0 and speed_m_s > 0 and fps > 0):
+        raise ValueError(f"--sub-region-m must be > 0 m, got {sub_region_m}")
+    return max(1, int(round(sub_region_m * fps / speed_m_s)))
+
+
 def _run(args: argparse.Namespace) -> int:
     try:
         w, h = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
         raise ValueError(f"--size must be WIDTHxHEIGHT, got {args.size!r}") from None
+    motion = motion_from_args(args)
+    speed = args.speed
+    if motion is not None and motion.speed_fw_per_frame is not None:
+        speed = motion.speed_fw_per_frame * FRUIT_WIDTH_M * args.fps
+    if args.frames is not None and args.sub_region_m is not None:
+        raise ValueError("give --frames or --sub-region-m, not both")
+    frames = FarmSpec().frames_per_sub_region if args.frames is None else args.frames
+    if args.sub_region_m is not None:
+        frames = frames_for(args.sub_region_m, speed, args.fps)
     spec = FarmSpec(
         seed=args.seed, start_date=args.start_date, days=args.days, rows=args.rows,
-        sub_regions_per_row=args.sub_regions, frames_per_sub_region=args.frames, frame_rate_hz=args.fps,
-        speed_m_s=args.speed, direction=args.direction, foliage=args.foliage, quality_mix=args.quality_mix,
+        sub_regions_per_row=args.sub_regions, frames_per_sub_region=frames, frame_rate_hz=args.fps,
+        speed_m_s=speed, direction=args.direction, motion=motion, foliage=args.foliage, quality_mix=args.quality_mix,
         juvenile_frac=args.juvenile_frac, frame_size=(w, h), output="video" if args.video else "frames",
         jpeg_quality=args.jpeg_quality, fruit_per_m=args.fruit_per_m, write_depth=args.depth,
         video_container=args.video_container,

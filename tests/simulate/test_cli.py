@@ -55,3 +55,30 @@ def test_preview_from_spec_shows_each_foliage_level(tmp_path):
     sheet = cv2.imread(str(png))
     # Two captures (one per foliage level) x two frames, 96x72 tiles with a 4 px gutter.
     assert sheet.shape[:2] == (2 * (72 + 4), 2 * (96 + 4))
+
+
+def test_cli_motion_writes_renderer2_capture_with_odometry(tmp_path, capsys):
+    from pepperq.capture.manifest import load_manifest
+    from pepperq.capture.odometry import load_odometry
+    from pepperq.simulate.camera import FRUIT_WIDTH_M
+
+    out = tmp_path / "cap"
+    rc = main(["simulate", "--out", str(out), "--start-date", "2026-11-01", "--days", "1", "--rows", "1",
+               "--sub-regions", "1", "--size", "96x72", "--fps", "10", "--speed-fw", "1.0", "--sub-region-m", "0.77",
+               "--depth", "--shake", "0"])
+    assert rc == 0
+    sub = out / "2026-11-01" / "row-01" / "sub-01"
+    m = load_manifest(sub)
+    assert m.num_frames == 10  # 0.77 m / (1 fruit width of 0.077 m per frame)
+    odo = load_odometry(sub, m)
+    assert (odo.x_m[-1] - odo.x_m[0]) / 9 == __import__("pytest").approx(FRUIT_WIDTH_M, rel=0.35)
+    counts = json.loads((sub / "ground_truth" / "counts.json").read_text())
+    assert counts["renderer"] == 2 and counts["motion"]["shake"] == 0.0
+    assert counts["speed_m_s"] == __import__("pytest").approx(FRUIT_WIDTH_M * 10)
+
+
+def test_cli_motion_rejects_bad_values(tmp_path, capsys):
+    assert main(["simulate", "--out", str(tmp_path / "a"), "--speed-fw", "9"]) == 2
+    assert "MotionSpec.speed_fw_per_frame must be a number in [0.01, 3], got 9.0" in capsys.readouterr().err
+    assert main(["simulate", "--out", str(tmp_path / "b"), "--frames", "5", "--sub-region-m", "1"]) == 2
+    assert "--frames or --sub-region-m" in capsys.readouterr().err
