@@ -12,8 +12,8 @@ scale ``f / Z`` and pasted each frame, back to front, where the camera of
 
 then the frame turns by ``roll`` about the principal point. Between two frames an object therefore moves
 by ``f * dx / Z`` px: near leaves fastest, fruit at their own speeds, the backdrop slowest. Motion blur
-follows each object's own image speed at that frame (the speed varies), defocus its distance from the focus
-(:data:`FOCUS_M`), and the camera's processing (exposure, white balance, vignetting, halation, sharpening,
+follows each object's own image speed at that frame (the speed varies), defocus its distance
+(:data:`DEFOCUS_Z_M`), and the camera's processing (exposure, white balance, vignetting, halation, sharpening,
 noise) is renderer 1's own, so the two look alike.
 
 Ground truth is computed from the same pixels, with renderer 1's rule: a fruit pixel is visible when the
@@ -62,17 +62,18 @@ from pepperq.simulate.render import (
 from pepperq.simulate.spec import FarmSpec, rng_for
 from pepperq.simulate.sprites import leaf_bank, transform_sprite
 
-__all__ = ["DEPTH_RANGES", "FOCUS_M", "DepthScene"]
+__all__ = ["DEPTH_RANGES", "DepthScene"]
 
 log = logging.getLogger(__name__)
 
 #: (near, far) distance (m) of each plant layer's objects at ``depth_spread = 1``.
 DEPTH_RANGES = {"wall": (0.56, 0.80), "fruit_back": (0.44, 0.56), "fruit_front": (0.34, 0.46), "front": (0.30, 0.36)}
 BACKGROUND_Z_M = dict(LAYERS)["background"]
-#: The camera focuses here; objects blur by DEFOCUS_PER_DIOPTRE * W px per dioptre beyond DEPTH_OF_FIELD_D.
-FOCUS_M = 0.43
-DEFOCUS_PER_DIOPTRE = 0.003
-DEPTH_OF_FIELD_D = 0.3
+#: Defocus (Gaussian sigma as a share of the image width) against distance: renderer 1's per-layer values
+#: (:data:`~pepperq.simulate.render.LAYER_DEFOCUS`) at their layers' depths, linear between: the camera focuses
+#: on the fruit (0.38-0.48 m), the near leaves blur most.
+DEFOCUS_Z_M = (0.28, 0.38, 0.48, 0.62, 1.9)
+DEFOCUS_FRAC = (0.0035, 0.0, 0.0, 0.0012, 0.004)
 
 
 @dataclass
@@ -235,7 +236,7 @@ class DepthScene(SubRegionScene):
         cols = np.floor((gx0 + np.arange(w)) / 8.0).astype(np.int64) % tile.shape[1]
         rows = np.clip(np.round(gy0 + np.arange(h)).astype(np.int64), 0, tile.shape[0] - 1)
         color = color * tile[rows][:, cols][..., None]
-        sigma = DEFOCUS_PER_DIOPTRE * self.W * max(0.0, abs(1 / item.z_m - 1 / FOCUS_M) - DEPTH_OF_FIELD_D)
+        sigma = float(np.interp(item.z_m, DEFOCUS_Z_M, DEFOCUS_FRAC)) * self.W
         if sigma >= 0.4:
             m = int(math.ceil(2 * sigma))
             color = cv2.copyMakeBorder(color, m, m, m, m, cv2.BORDER_CONSTANT, value=0)
@@ -422,7 +423,7 @@ class DepthScene(SubRegionScene):
             return image[crop], ids[crop], None if depth is None else depth[crop]
         m = cv2.getRotationMatrix2D((self.cx + p, self.cy + p), math.degrees(roll), 1.0)
         m[:, 2] -= p
-        image = cv2.warpAffine(image, m, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        image = cv2.warpAffine(image, m, (W, H), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
         ids = cv2.warpAffine(ids.astype(np.float32), m, (W, H), flags=cv2.INTER_NEAREST).astype(np.int32)
         if depth is not None:
             depth = cv2.warpAffine(depth, m, (W, H), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
