@@ -51,13 +51,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--drop-rate", type=float, default=MotionSpec().drop_rate)
     p.add_argument("--shake", type=float, default=MotionSpec().shake)
     p.add_argument("--depth-spread", type=float, default=MotionSpec().depth_spread)
+    p.add_argument("--exposure-ms", type=float, default=None,
+                   help="fixed exposure (motion blur grows with speed); default a share of the frame period per night")
     p.add_argument("--no-depth", action="store_true", help="skip the depth PNGs (then no odometry + depth source)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     w, h = (int(v) for v in args.size.lower().split("x"))
     foliage = tuple(x.strip() for x in args.foliage.split(",") if x.strip())
     motion = MotionSpec(speed_variation=args.speed_variation, stops_per_capture=args.stops, drop_rate=args.drop_rate,
-                        shake=args.shake, depth_spread=args.depth_spread)
+                        shake=args.shake, depth_spread=args.depth_spread, exposure_ms=args.exposure_ms)
     base = FarmSpec(seed=args.seed, start_date=args.start_date, days=len(foliage), foliage=foliage,
                     rows=tuple(f"row-{k + 1:02d}" for k in range(args.rows)), sub_regions_per_row=args.sub_regions,
                     frame_size=(w, h), write_depth=not args.no_depth, motion=motion)

@@ -5,6 +5,11 @@ moving along each row in contiguous sub-regions. Fruit persist across nights (sa
 green -> mixed -> red and are harvested; leaves are stripped on ``sparse`` nights. Frames are composited
 from depth layers (background row, leaf wall, two fruit layers, near leaves) that move with parallax.
 
+With ``FarmSpec(motion=MotionSpec(...))`` renderer 2 (:mod:`pepperq.simulate.depth_scene`) puts every leaf,
+stem and fruit at its own depth behind a pinhole camera that changes speed, stops, drops frames and shakes,
+and writes the true odometry beside each capture; motion=None keeps renderer 1 byte for byte.
+:func:`pepperq.simulate.sweep.write_motion_farm` renders one farm per speed x frame rate for the sweep.
+
 Ground truth per frame: every at-least-partly visible fruit's box (the visible part), id, quality and
 visible fraction (visible pixels / full silhouette, exact from per-fruit masks; see
 :mod:`pepperq.simulate.render`). Counting rule (``counts.json``, :data:`COUNT_RULE`): a fruit counts in
@@ -22,7 +27,9 @@ Public API::
     for ref, index, image, truth in iter_farm_frames(spec, rows=["row-01"], every_nth_frame=5): ...
 """
 
+from pepperq.simulate.camera import FRUIT_WIDTH_M, MotionSpec
 from pepperq.simulate.coco import COCO_CATEGORIES, export_coco
+from pepperq.simulate.depth_scene import DepthScene
 from pepperq.simulate.farm import QUALITY_NAMES
 from pepperq.simulate.preview import render_preview
 from pepperq.simulate.render import FrameTruth, SubRegionScene
@@ -40,9 +47,12 @@ __all__ = [
     "COCO_CATEGORIES",
     "COUNT_MIN_VISIBLE_FRACTION",
     "COUNT_RULE",
+    "DepthScene",
     "FOLIAGE_LEVELS",
+    "FRUIT_WIDTH_M",
     "FarmSpec",
     "FrameTruth",
+    "MotionSpec",
     "QUALITY_NAMES",
     "SubRegionScene",
     "export_coco",

@@ -92,7 +92,8 @@ class MotionSpec:
         stops_per_capture: expected number of stops per sub-region capture (Poisson), each 0.3-1 s.
         drop_rate: share of frames the camera drops (the next frame comes a period later).
         shake: scale of the camera shake (0 = none, 1 = a 3 mm bob, 0.25 / 0.08 / 0.3 degree pitch / yaw / roll).
-        depth_spread: scale of each object's own distance around its layer's (0 = the five flat layers).
+        depth_spread: scale of each object's own distance about the middle of its layer's range (0 = one depth per
+            layer; see :data:`pepperq.simulate.depth_scene.DEPTH_RANGES`).
         exposure_ms: exposure time, for motion blur; None = a share (0.15-0.45, per night) of the frame period,
             as renderer 1.
     """
@@ -220,7 +221,10 @@ def camera_trajectory(
     slot = np.arange(n) + np.cumsum(drops)
     n_slots = int(slot[-1]) + 1 if n else 0
     fps = float(frame_rate_hz)
-    in_slots = lambda periods_s: (periods_s[0] * fps, periods_s[1] * fps)  # noqa: E731
+
+    def in_slots(periods_s: tuple[float, float]) -> tuple[float, float]:
+        return periods_s[0] * fps, periods_s[1] * fps
+
     speed = 1.0 + motion.speed_variation * _smooth(rng, n_slots, in_slots(SPEED_PERIOD_S))
     speed = np.maximum(speed, 0.15) * _stop_envelope(rng, n_slots, motion.stops_per_capture, fps)
     if not speed.sum() > 0:
@@ -232,7 +236,8 @@ def camera_trajectory(
     t = slot * period + rng.uniform(0, 0.02 * period, n)
     s = motion.shake
     deg = math.pi / 180
-    bob = s * (SHAKE_BOB_M[0] * _smooth(rng, n_slots, in_slots(BOB_PERIOD_S))[slot] + SHAKE_BOB_M[1] * rng.standard_normal(n))
+    bob = _smooth(rng, n_slots, in_slots(BOB_PERIOD_S))[slot]
+    bob = s * (SHAKE_BOB_M[0] * bob + SHAKE_BOB_M[1] * rng.standard_normal(n))
     rot = []
     for amp, jitter in (SHAKE_PITCH_DEG, SHAKE_YAW_DEG, SHAKE_ROLL_DEG):
         smooth = _smooth(rng, n_slots, in_slots(ROTATION_PERIOD_S))[slot]

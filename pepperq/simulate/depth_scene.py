@@ -28,7 +28,6 @@ backdrop. The odometry (:meth:`DepthScene.odometry`) is the camera's true positi
 from __future__ import annotations
 
 import datetime as dt
-import logging
 import math
 from dataclasses import dataclass
 from typing import Iterator
@@ -63,8 +62,6 @@ from pepperq.simulate.spec import FarmSpec, rng_for
 from pepperq.simulate.sprites import leaf_bank, transform_sprite
 
 __all__ = ["DEPTH_RANGES", "DepthScene"]
-
-log = logging.getLogger(__name__)
 
 #: (near, far) distance (m) of each plant layer's objects at ``depth_spread = 1``.
 DEPTH_RANGES = {"wall": (0.56, 0.80), "fruit_back": (0.44, 0.56), "fruit_front": (0.34, 0.46), "front": (0.30, 0.36)}
@@ -184,8 +181,9 @@ class DepthScene(SubRegionScene):
             s = _fruit_sprite(spec.seed, int(pop.fruit_id[k]), float(st.width_m[k] * ppm), float(st.height_m[k] * ppm),
                               float(st.redness[k]), bool(st.juvenile[k]), int(pop.lobes[k]), float(pop.tilt_deg[k]))
             fi = len(self.fruit)
-            self.fruit.append(SceneFruit(fruit_id=int(pop.fruit_id[k]), x_m=float(pop.x_m[k]), quality=int(st.quality[k]),
-                                         juvenile=bool(st.juvenile[k]), layer=layer, area_px=int(s.mask.sum())))
+            self.fruit.append(SceneFruit(fruit_id=int(pop.fruit_id[k]), x_m=float(pop.x_m[k]),
+                                         quality=int(st.quality[k]), juvenile=bool(st.juvenile[k]), layer=layer,
+                                         area_px=int(s.mask.sum())))
             shade = rng_for(spec.seed, "fruit-shade", int(pop.fruit_id[k]), self.date).uniform(0.62, 1.1)
             color = s.color * np.float32(LAYER_LIGHT[layer] * shade)
             item = _Item("fruit", layer, int(k), float(pop.x_m[k]), float(pop.y_m[k]), z,

@@ -73,7 +73,8 @@ def write_motion_farm(
         name = cell_name(s, f)
         refs = replace_farm(out / name, spec)
         total = sum(read_counts(ref)["total"] for ref in refs)
-        cells.append({"name": name, "speed_fw_per_frame": float(s), "fps": float(f), "speed_m_s": round(spec.speed_m_s, 6),
+        cells.append({"name": name, "speed_fw_per_frame": float(s), "fps": float(f),
+                      "speed_m_s": round(spec.speed_m_s, 6),
                       "frames_per_sub_region": spec.frames_per_sub_region, "captures": name, "true_total": total})
         log.info("%s: %d captures, %d frames each, %d fruit", name, len(refs), spec.frames_per_sub_region, total)
     shared = {k: v for k, v in dataclasses.asdict(base).items() if k not in ("frame_rate_hz", "frames_per_sub_region",

@@ -180,7 +180,9 @@ def counts_document(scene: SubRegionScene, truths: list[FrameTruth]) -> dict:
     counts = {q: 0 for q in QUALITY_NAMES}
     hidden = {q: 0 for q in QUALITY_NAMES}
     fruit = []
-    z_of = dict(zip((f.fruit_id for f in scene.fruit), scene.fruit_z_m.tolist())) if isinstance(scene, DepthScene) else {}
+    z_of = {}
+    if isinstance(scene, DepthScene):
+        z_of = dict(zip((f.fruit_id for f in scene.fruit), scene.fruit_z_m.tolist()))
     for f in sorted(scene.fruit, key=lambda f: f.fruit_id):
         if not scene.owns(f.x_m):
             continue

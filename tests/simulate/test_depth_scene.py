@@ -193,3 +193,28 @@ def test_renderer1_capture_gets_steady_odometry(tmp_path):
     np.testing.assert_allclose(np.diff(odo.timestamp_s), 1 / spec.frame_rate_hz, atol=2e-6)
     np.testing.assert_allclose(np.diff(odo.x_m), spec.step_m, atol=2e-6)
     assert not (ref.path / "ground_truth" / "camera.csv").exists()
+
+
+def test_left_to_right_moves_fruit_right_and_odometry_decreases():
+    spec = dataclasses.replace(BASE, direction="left_to_right", frames_per_sub_region=12)
+    scene, frames = _scene(spec)
+    odo = scene.odometry()
+    assert np.all(np.diff(odo.x_m) < 0)
+    moved = []
+    for seen in _tracks(frames).values():
+        full = sorted(i for i, (_x, _y, b, vf) in seen.items() if vf >= 0.9999 and b[0] > 0 and b[2] < 192)
+        if len(full) >= 2:
+            moved.append(seen[full[-1]][0] - seen[full[0]][0])
+    assert moved and all(m > 0 for m in moved)
+
+
+def test_empty_and_one_frame_captures(tmp_path):
+    spec = dataclasses.replace(BASE, fruit_per_m=0.0, frames_per_sub_region=1, output="video")
+    (ref,) = simulate_farm(tmp_path, spec)
+    m = load_manifest(ref.path)
+    gt = load_ground_truth(ref.path, m)
+    assert len(gt.fruit_id) == 0 and gt.counts == {"green": 0, "mixed": 0, "red": 0}
+    assert len(load_odometry(ref.path, m)) == 1
+    _scene_, frames = _scene(spec)
+    (img, depth, truth), = frames
+    assert img.shape == (144, 192, 3) and depth.shape == (144, 192) and truth.xyxy.shape == (0, 4)
