@@ -187,7 +187,7 @@ class DepthScene(SubRegionScene):
             shade = rng_for(spec.seed, "fruit-shade", int(pop.fruit_id[k]), self.date).uniform(0.62, 1.1)
             color = s.color * np.float32(LAYER_LIGHT[layer] * shade)
             item = _Item("fruit", layer, int(k), float(pop.x_m[k]), float(pop.y_m[k]), z,
-                         max(s.alpha.shape) / 2, fruit_index=fi)
+                         float(max(s.alpha.shape)), fruit_index=fi)  # the anchor need not be central
             item.sprite = self._finish_sprite(item, color, s.alpha, s.mask, s.anchor)
             items.append(item)
         self.fruit_z_m = np.array([it.z_m for it in items], np.float64)
