@@ -218,3 +218,32 @@ def test_empty_and_one_frame_captures(tmp_path):
     _scene_, frames = _scene(spec)
     (img, depth, truth), = frames
     assert img.shape == (144, 192, 3) and depth.shape == (144, 192) and truth.xyxy.shape == (0, 4)
+
+
+def test_written_odometry_and_depth_predict_each_fruits_shift(tmp_path):
+    """The contract a motion estimator relies on: -fx * dx / Z from odometry.csv and the depth PNG at the box
+    gives each fully visible fruit's box shift, for fruit at different depths (no shake in this motion)."""
+    spec = dataclasses.replace(BASE, frames_per_sub_region=20, motion=dataclasses.replace(STEADY, speed_variation=0.4))
+    (ref,) = simulate_farm(tmp_path, spec)
+    m = load_manifest(ref.path)
+    odo = load_odometry(ref.path, m)
+    gt = load_ground_truth(ref.path, m)
+    depths, checked = set(), 0
+    for i in range(19):
+        a, b = gt.frame_rows(i), gt.frame_rows(i + 1)
+        depth = read_depth_m(ref.path, i, m)
+        for ra in a:
+            fid = gt.fruit_id[ra]
+            rb = b[gt.fruit_id[b] == fid]
+            if len(rb) != 1 or gt.visible_fraction[ra] < 0.9999 or gt.visible_fraction[rb[0]] < 0.9999:
+                continue
+            box_a, box_b = gt.xyxy[ra], gt.xyxy[rb[0]]
+            if box_a[0] <= 0 or box_b[0] <= 0 or box_a[2] >= 192 or box_b[2] >= 192:
+                continue
+            z = float(box_depth_m(depth, box_a[None], inner=0.3)[0])
+            predicted = odo.image_shift_px(i, i + 1, z, m.intrinsics.fx)
+            measured = (box_b[0] + box_b[2]) / 2 - (box_a[0] + box_a[2]) / 2
+            assert abs(measured - predicted) <= 1.01, (i, int(fid), z)
+            depths.add(round(z, 2))
+            checked += 1
+    assert checked >= 10 and len(depths) >= 3
