@@ -73,7 +73,7 @@ def register(subparsers) -> None:
     m = p.add_argument_group(
         "real motion (renderer 2)",
         "Every leaf, stem and fruit at its own depth (0.3-0.8 m) through a pinhole camera, with varying speed, "
-        "stops, frame drops and shake; writes odometry.csv and ground_truth/camera.csv. Without --motion the "
+        "stops, frame drops and shake; also writes ground_truth/camera.csv (the full motion). Without --motion the "
         "flat-layer renderer 1 runs and old seeds give the same frames.")
     md = MotionSpec()
     m.add_argument("--motion", action="store_true", help="render with real motion (implied by any option below)")
