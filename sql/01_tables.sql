@@ -3,6 +3,10 @@
 -- Paths are relative to the store root: DuckDB resolves them against `file_search_path`
 -- (pepperq sets it), or against the working directory, so any DuckDB client started in the store
 -- folder can run this file:   cd <store> && duckdb -c ".read sql/01_tables.sql" -c "FROM counts"
+-- In <store>/pepperq.duckdb pepperq writes them with the store's absolute path in front of
+-- 'published/' (a database keeps no file_search_path), so it opens from any folder:
+--     duckdb -readonly <store>/pepperq.duckdb -c "FROM counts"
+-- A moved or copied store: `pepperq store rehome --store <new place>` (or its next night) re-points them.
 --
 -- The views read published/date=<YYYY-MM-DD>/<table>.parquet: per night, every sub-region's rows
 -- (columns row, sub_region) concatenated from the source of truth data/date=*/row=*/sub_region=*/

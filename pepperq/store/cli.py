@@ -6,7 +6,8 @@ published files unless ``--allow-files`` is given: DuckDB's table functions (``r
 ``glob``, ...) would otherwise read any local file the user running it can read. It never writes.
 It is interrupted after ``--timeout`` seconds, and at most ``--max-rows`` rows are fetched and printed.
 
-``pepperq store verify`` checks every published night against its manifest (:meth:`TrackStore.verify`).
+``pepperq store verify`` checks every published night against its manifest (:meth:`TrackStore.verify`);
+``pepperq store rehome`` points a moved or copied store's database at its folder (:meth:`TrackStore.rehome`).
 """
 
 from __future__ import annotations
@@ -42,7 +43,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _register_store(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("store", help="check the track store", description="Check the track store.")
+    p = subparsers.add_parser("store", help="check the track store, or point its database at a new folder",
+                              description="Check the track store, or point its database at the folder it was moved to.")
     sub = p.add_subparsers(dest="store_command", metavar="COMMAND", required=True)
     v = sub.add_parser(
         "verify",
@@ -57,6 +59,19 @@ def _register_store(subparsers: argparse._SubParsersAction) -> None:
     v.add_argument("--store", default="store", help="track store folder (default: ./store)")
     v.add_argument("--check-only", action="store_true", help="report problems, change nothing")
     v.set_defaults(func=_verify)
+    h = sub.add_parser(
+        "rehome",
+        help="point pepperq.duckdb's views at the store's folder (after moving or copying the store)",
+        description=(
+            "pepperq.duckdb's views read the published files through absolute paths, so any DuckDB client can "
+            "open it from any folder. A store moved or copied elsewhere still names its old folder (a copy would "
+            "read the original's files) until its next refresh (a night run) or this command, which rewrites "
+            "the views over the store's own folder and changes nothing else. Exit 0: done; 2: not a store, or "
+            "the database is locked by a writer."
+        ),
+    )
+    h.add_argument("--store", default="store", help="track store folder (default: ./store)")
+    h.set_defaults(func=_rehome)
 
 
 def _verify(args: argparse.Namespace) -> int:
@@ -77,6 +92,19 @@ def _verify(args: argparse.Namespace) -> int:
     action = "nothing changed (--check-only)" if args.check_only else f"{len(report.repaired)} repaired"
     print(f"store {args.store}: {nights} checked, {wrong} wrong; {action}")
     return 1
+
+
+def _rehome(args: argparse.Namespace) -> int:
+    store = TrackStore(args.store)
+    try:
+        before = store.database_root()
+        views = store.rehome()
+    except StoreError as exc:
+        print(f"pepperq store rehome: error: {exc}", file=sys.stderr)
+        return 2
+    was = "" if before is None or before == store.root else f" (they read {before} before)"
+    print(f"store {args.store}: {len(views)} views of {store.db_path} now read {store.root}{was}")
+    return 0
 
 
 def _register_sql(subparsers: argparse._SubParsersAction) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import datetime as dt
 import logging
 import os
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -94,15 +95,33 @@ class StoreQueries(NightPublisher):
     def refresh_views(self, retries: int = 20, delay_s: float = 0.25) -> list[str]:
         """Publish changed nights, then (re)create the SQL views from ``sql/*.sql``; returns the view names.
 
-        Also copies the SQL applied into ``<root>/sql/`` so the store is self-describing. A
-        ``pepperq.duckdb`` that is not a DuckDB database any more (overwritten) holds nothing but
-        views: it is moved aside to ``pepperq.duckdb.broken-<id>`` (logged) and made again.
+        The views written into ``pepperq.duckdb`` read the published files through absolute paths
+        (:func:`rooted_sql`), so any DuckDB client opens the database from any folder; a store moved
+        or copied elsewhere is pointed at its new folder by the next refresh or by :meth:`rehome`.
+        Also copies the SQL applied into ``<root>/sql/`` (as written, with relative paths) so the store
+        is self-describing. A ``pepperq.duckdb`` that is not a DuckDB database any more (overwritten)
+        holds nothing but views: it is moved aside to ``pepperq.duckdb.broken-<id>`` (logged) and made again.
 
         Raises:
             StoreError: the database stays locked by another process, or a view fails to bind.
         """
         self.init()
         self.publish_all()
+        return self.rehome(retries=retries, delay_s=delay_s)
+
+    def rehome(self, retries: int = 20, delay_s: float = 0.25) -> list[str]:
+        """(Re)create the views of ``pepperq.duckdb`` over this folder's published files; returns the view names.
+
+        :meth:`refresh_views` without publishing: after a store was moved or copied (``mv``, ``rsync``,
+        a backup restored elsewhere) its database's views still name the old folder (a copy would even
+        read the original's files); this points them here. Changes nothing but the database and
+        ``<root>/sql/``.
+
+        Raises:
+            StoreError: not a store, the database stays locked by another process, or a view fails to bind.
+        """
+        if not (self.root / PUBLISHED_DIR).is_dir():
+            raise StoreError(f"{self.root}: not a pepperq store (no {PUBLISHED_DIR}/ folder); run a night first")
         files = self.sql_files()
         problem = self._database_problem()
         if problem:
@@ -114,7 +133,7 @@ class StoreQueries(NightPublisher):
             con.execute("SET file_search_path = ?", [str(self.root)])
             for f in files:
                 try:
-                    con.execute(f.read_text(encoding="utf-8"))
+                    con.execute(rooted_sql(f.read_text(encoding="utf-8"), self.root))
                 except duckdb.Error as exc:
                     raise StoreError(f"{f}: view definition failed: {exc}") from None
             views = [r[0] for r in con.execute(
@@ -128,6 +147,17 @@ class StoreQueries(NightPublisher):
             _atomic_write_text(sql_copy / f.name, f.read_text(encoding="utf-8"))
         log.info("store %s: %d views refreshed", self.root, len(views))
         return views
+
+    def database_root(self) -> Path | None:
+        """The folder whose published files ``pepperq.duckdb``'s views read (``None``: no database, or
+        views with relative paths, as a store refreshed before pepperq wrote absolute ones)."""
+        if not self.db_path.is_file() or self._database_problem():
+            return None
+        con = _connect_with_retry(self.db_path, read_only=True, retries=20, delay_s=0.25)
+        try:
+            return _views_root(con)
+        finally:
+            con.close()
 
     def connect(
         self, retries: int = 20, delay_s: float = 0.25, snapshot: bool = False, allow_files: bool = True,
@@ -156,6 +186,13 @@ class StoreQueries(NightPublisher):
         if self.db_path.is_file() and not snapshot:
             con = _connect_with_retry(self.db_path, read_only=True, retries=retries, delay_s=delay_s)
             con.execute("SET file_search_path = ?", [str(self.root)])
+            elsewhere = _views_root(con)
+            if elsewhere is not None and elsewhere != Path(os.path.abspath(self.root)):
+                con.close()  # a moved or copied store: its database reads the old folder's files
+                log.warning("%s: its views read %s, not this store (moved or copied?); reading this store's files "
+                            "instead. `pepperq store rehome --store %s` points the database here", self.db_path,
+                            elsewhere / PUBLISHED_DIR, self.root)
+                con = self._memory_views()
         else:
             con = self._memory_views()
             self._pin_published(con, nights if snapshot else None)
@@ -267,6 +304,37 @@ class StoreQueries(NightPublisher):
             return QueryResult(table, truncated)
         finally:
             con.close()
+
+
+#: A path in the view SQL relative to the store root: a quoted string literal starting ``published/``.
+_RELATIVE_PATH = re.compile(r"'(" + PUBLISHED_DIR + r"/[^']*)'")
+#: Characters DuckDB's file globbing gives a meaning to: a store path holding one cannot be named in a view.
+_GLOB_CHARACTERS = frozenset("*?[]{}")
+
+
+def rooted_sql(sql: str, root: Path) -> str:
+    """``sql`` with every ``'published/...'`` path literal made absolute under ``root``.
+
+    DuckDB keeps no setting in a database file (``file_search_path`` included, checked with 1.5.6), so
+    views over relative paths only work from the store folder; with absolute paths any client opens
+    ``pepperq.duckdb`` from anywhere. ``sql/`` keeps the relative form, runnable from the store folder.
+    A store path holding a character DuckDB reads as a file pattern (``*?[]{}``) keeps the relative
+    paths (logged): such a path cannot be named in a pattern.
+    """
+    prefix = os.path.abspath(root)
+    if set(prefix) & _GLOB_CHARACTERS:
+        log.warning("%s: the store's path holds one of %s, which DuckDB reads as a file pattern: pepperq.duckdb's "
+                    "views keep relative paths (open it from the store folder)", prefix, "".join(sorted(_GLOB_CHARACTERS)))
+        return sql
+    quoted = prefix.replace("'", "''")
+    return _RELATIVE_PATH.sub(lambda m: f"'{quoted}/{m.group(1)}'", sql)
+
+
+def _views_root(con: duckdb.DuckDBPyConnection) -> Path | None:
+    """The store folder the ``counts`` view of ``con``'s database reads (``None``: relative paths, or no view)."""
+    row = con.execute("SELECT sql FROM duckdb_views() WHERE view_name = 'counts' AND NOT internal").fetchone()
+    found = re.search(r"'((?:[^']|'')*)/" + PUBLISHED_DIR + r"/date=\*/counts\.parquet'", row[0]) if row else None
+    return Path(found.group(1).replace("''", "'")) if found else None
 
 
 def _connect_with_retry(path: Path, read_only: bool, retries: int, delay_s: float) -> duckdb.DuckDBPyConnection:

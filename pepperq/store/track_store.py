@@ -3,7 +3,7 @@
 Layout under the store root (hive-partitioned by date and row)::
 
     store.json                                   {"schema_version": 1, ...}
-    pepperq.duckdb                               views from sql/*.sql (relative paths)
+    pepperq.duckdb                               views from sql/*.sql (absolute paths to published/)
     sql/*.sql                                    copies of the view SQL last applied
     data/date=YYYY-MM-DD/row=<row>/              the source of truth, one slice per sub-region
         sub_region=<sr>  -> .gen~<sr>~<run_id>   symlink: the committed slice
@@ -37,8 +37,11 @@ a change behind the store's back be found: every publish checks size and mtime (
 mtime moved), :meth:`TrackStore.verify` (``pepperq store verify``) hashes every file, and a night found
 changed is republished from its slices.
 
-The views' SQL uses paths relative to the store root, so any DuckDB client started in the store
-folder (``cd store && duckdb pepperq.duckdb``) can query them. :meth:`TrackStore.query` (and
+The views' SQL (``sql/``) uses paths relative to the store root; the views written into
+``pepperq.duckdb`` read the same files through absolute paths (DuckDB keeps no ``file_search_path`` in a
+database file), so any DuckDB client opens it from any folder (``duckdb -readonly store/pepperq.duckdb``).
+A moved or copied store still names its old folder until the next refresh or :meth:`TrackStore.rehome`
+(``pepperq store rehome``); meanwhile :meth:`TrackStore.connect` notices and reads its own files. :meth:`TrackStore.query` (and
 ``pepperq sql``) runs on an in-memory connection whose views are pinned to the published night
 folders, locked in DuckDB's sandbox, and runs a statement only once DuckDB's parser shows it to be one
 read-only query (:mod:`pepperq.store.sandbox`).
