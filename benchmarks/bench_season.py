@@ -19,7 +19,10 @@ and ``pepperq sql`` itself (in-process). Target: each < 1 s. Writes ``benchmarks
     nice -n 5 .venv/bin/python benchmarks/bench_season.py --nights 10 --rows 4 --out /tmp/s.json  # a quick look
     # a farm of 100 row-sides over a season (>= 20 M detections; results/season_farm.json): build once, then --reuse
     nice -n 10 .venv/bin/python benchmarks/bench_season.py --store /work/season-store/store --nights 100 \
-        --rows 100 --sub-regions 2 --tracks 88 --out benchmarks/results/season_farm.json
+        --rows 100 --sub-regions 2 --tracks 88 --max-minutes 24 --out benchmarks/results/season_farm.json
+    # ... stopped by --max-minutes (exit 3): go on where it stopped (the season is read from <store>.build.json)
+    nice -n 10 .venv/bin/python benchmarks/bench_season.py --store /work/season-store/store --resume \
+        --max-minutes 24 --out benchmarks/results/season_farm.json
 """
 
 from __future__ import annotations
@@ -132,6 +135,11 @@ def time_queries(store: TrackStore, night: str, start: str, repeats: int, out_di
     return results
 
 
+def progress_path(root: Path) -> Path:
+    """Where a build records its season and finished nights (beside the store, so ``rm -r`` of the store keeps it)."""
+    return root.parent / f"{root.name}.build.json"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--store", default="/tmp/pepperq-bench-season")
@@ -142,30 +150,46 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "season.json"))
     p.add_argument("--reuse", action="store_true",
-                   help="only re-time the queries on the store --store built before (night timings from --out)")
+                   help="only re-time the queries on the store --store built before (its <store>.build.json)")
+    p.add_argument("--resume", action="store_true",
+                   help="go on building the store --store from the night after the last one written")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="stop writing nights after this long (exit 3; go on later with --resume)")
     args = p.parse_args(argv)
     root = Path(args.store)
-    if args.reuse:
-        previous = json.loads(Path(args.out).read_text())
+    progress = progress_path(root)
+    season_keys = ("nights", "rows", "sub_regions", "tracks")
+    if args.reuse or args.resume:
+        if not progress.is_file():
+            p.error(f"{progress}: no record of a store built there (build it first, without --reuse / --resume)")
+        previous = json.loads(progress.read_text())
         nights, build_s = previous["nights"], previous["build_s"]
-        args.nights, args.rows, args.sub_regions = (previous["season"][k] for k in ("nights", "rows", "sub_regions"))
+        args.nights, args.rows, args.sub_regions, args.tracks = (previous["season"][k] for k in season_keys)
         store = TrackStore(root)
     else:
         shutil.rmtree(root, ignore_errors=True)
         store = TrackStore(root)
-        rng = np.random.default_rng(0)
-        nights = []
+        nights, build_s = [], 0.0
+    if not args.reuse and len(nights) < args.nights:
         t0 = time.perf_counter()
-        print(f"writing {args.nights} nights x {args.rows} rows x {args.sub_regions} sub-regions to {root} ...",
-              flush=True)
-        for d in range(args.nights):
+        print(f"writing nights {len(nights) + 1}..{args.nights} of {args.nights} nights x {args.rows} rows x "
+              f"{args.sub_regions} sub-regions to {root} ...", flush=True)
+        season = {k: getattr(args, k) for k in season_keys}
+        for d in range(len(nights), args.nights):
+            if args.max_minutes is not None and time.perf_counter() - t0 > args.max_minutes * 60:
+                print(f"stopped after {len(nights)} nights (--max-minutes); go on with --resume", flush=True)
+                return 3
             day = START + dt.timedelta(days=d)
-            nights.append(write_night(store, rng, day, args.rows, args.sub_regions, args.tracks))
+            # One generator per night: a resumed build writes what one run would have.
+            nights.append(write_night(store, np.random.default_rng([0, d]), day, args.rows, args.sub_regions,
+                                      args.tracks))
+            progress.write_text(json.dumps({"season": season, "nights": nights,
+                                            "build_s": build_s + time.perf_counter() - t0}, indent=1))
             if d % 10 == 9:
                 last = nights[-10:]
                 print(f"  {d + 1:4d} nights: last 10 nights write {statistics.mean(n['write_s'] for n in last):.2f} s,"
                       f" refresh {statistics.mean(n['refresh_s'] for n in last):.2f} s per night", flush=True)
-        build_s = time.perf_counter() - t0
+        build_s += time.perf_counter() - t0
     night = nights[-1]["date"]
     start = (dt.date.fromisoformat(night) - dt.timedelta(days=27)).isoformat()
     sizes = {t: store.query(f"SELECT count(*) AS n FROM {t}").column("n").to_pylist()[0]
@@ -190,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_count": os.cpu_count(), "load_average_1m_at_end": os.getloadavg()[0],
         "season": {"nights": args.nights, "rows": args.rows, "sub_regions": args.sub_regions,
                    "slices": args.nights * args.rows * args.sub_regions, "mean_tracks_per_slice": args.tracks},
-        "queries_reused_store": bool(args.reuse), "table_rows": sizes, "build_s": build_s, "night": night,
+        "queries_reused_store": bool(args.reuse), "build_resumed": bool(args.resume), "table_rows": sizes, "build_s": build_s, "night": night,
         "window_start": start,
         "nightly_write_growth": growth, "nights": nights, "queries": queries,
         "worst_query_max_s": worst, "worst_query_median_s": worst_median, "target_s": 1.0,

@@ -1,4 +1,5 @@
-"""``pepperq sql``: read-only SQL over the track store, printed as a table, CSV or JSON; ``pepperq store verify``.
+"""``pepperq sql``: read-only SQL over the track store (argument, file or stdin), printed as a table, markdown,
+CSV or JSON; ``pepperq store verify`` and ``rehome``.
 
 The query runs only if DuckDB's parser shows it to be one read-only query, on an in-memory
 connection locked in DuckDB's sandbox (:mod:`pepperq.store.sandbox`). It may read only the store's
@@ -19,18 +20,21 @@ import decimal
 import io
 import json
 import sys
-from typing import Any
+from pathlib import Path
+from typing import Any, TextIO
 
 import pyarrow as pa
 
 from pepperq.store.track_store import FileAccessError, StoreError, TrackStore
 
-__all__ = ["register", "format_table"]
+__all__ = ["register", "format_table", "format_markdown", "quality_columns", "render", "sql_text"]
 
 #: Cells wider than this are cut in the text table (CSV and JSON are never cut).
 MAX_CELL = 60
 #: Default --max-rows: rows printed in table format, and in CSV / JSON (an export).
-DEFAULT_MAX_ROWS = {"table": 200, "csv": 1_000_000, "json": 1_000_000}
+DEFAULT_MAX_ROWS = {"table": 200, "markdown": 200, "csv": 1_000_000, "json": 1_000_000}
+#: ``--format`` choices.
+FORMATS = ("table", "markdown", "csv", "json")
 #: Default --timeout, seconds.
 DEFAULT_TIMEOUT_S = 60.0
 #: Largest --timeout, seconds (a day).
@@ -114,19 +118,27 @@ def _register_sql(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Run one read-only query (SELECT, WITH, DESCRIBE, SHOW, EXPLAIN) over the store's views: "
             "detections, tracks, counts, runs, attempts, quality_by_row_day, row_day_summary, "
-            "sub_region_summary, night_runs, failures. Anything else (COPY, EXPLAIN ANALYZE, SET, ATTACH, "
-            "INSTALL, more than one statement, a table function that acts) is refused with exit code 2; "
-            "files other than the store's published files cannot be read unless --allow-files is given."
+            "sub_region_summary, night_runs, failures. The SQL is the argument, a file (--file) or standard "
+            "input ('-'). Anything else (COPY, EXPLAIN ANALYZE, SET, ATTACH, INSTALL, more than one statement, "
+            "a table function that acts) is refused with exit code 2; files other than the store's published "
+            "files cannot be read unless --allow-files is given. In table and markdown output a list of "
+            "{quality, count} (the by_quality column of row_day_summary, sub_region_summary) is shown as one "
+            "column per quality."
         ),
     )
-    p.add_argument("query", help='the SQL, e.g. "SELECT row, sum(count) FROM counts GROUP BY row"')
+    p.add_argument("query", nargs="?", default=None,
+                   help='the SQL, e.g. "SELECT row, sum(count) FROM counts GROUP BY row ORDER BY row"; '
+                        "'-' reads it from standard input")
+    p.add_argument("-f", "--file", default=None, metavar="PATH",
+                   help="read the SQL from this file instead ('-': standard input)")
     p.add_argument("--store", default="store", help="track store folder (default: ./store)")
-    p.add_argument("--format", choices=("table", "csv", "json"), default="table", help="output format")
+    p.add_argument("--format", choices=FORMATS, default="table",
+                   help="output format (default: table; markdown: a pipe table to paste into a document)")
     p.add_argument("--param", action="append", default=[], metavar="VALUE",
                    help="a value bound to the next '?' in the query (repeatable)")
     p.add_argument("--max-rows", type=_non_negative(int), default=None,
-                   help="rows fetched and printed, the rest cut with a note (default 200 in table format, "
-                        "1000000 in csv/json; 0: no cap)")
+                   help="rows fetched and printed, the rest cut with a note (default 200 in table and markdown "
+                        "format, 1000000 in csv/json; 0: no cap)")
     # At most a day: a timer beyond the platform's limit (1e308 s) makes its thread fail instead of waiting.
     p.add_argument("--timeout", type=_non_negative(float, most=MAX_TIMEOUT_S), default=DEFAULT_TIMEOUT_S,
                    metavar="SECONDS", help=f"interrupt the query after this many seconds (default "
@@ -148,11 +160,45 @@ def _non_negative(kind: type, most: float | None = None) -> Any:
     return parse
 
 
+class _SqlSourceError(ValueError):
+    """The SQL could not be read (no query, both a query and --file, a missing or empty file)."""
+
+
+def sql_text(query: str | None, file: str | None, stdin: TextIO) -> str:
+    """The SQL to run: the argument, the ``--file`` or standard input (``-`` as either).
+
+    Raises:
+        _SqlSourceError: none or both given, the file unreadable, or the SQL empty (the message names the source).
+    """
+    if (query is None) == (file is None):
+        raise _SqlSourceError("give the SQL as the argument or with --file (one of them; '-' reads standard input)"
+                              if query is None else "give the SQL as the argument or with --file, not both")
+    source = file if file is not None else query
+    if file is not None or query == "-":
+        where = "standard input" if source == "-" else f"--file {source}"
+        try:
+            text = stdin.read() if source == "-" else Path(source).read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise _SqlSourceError(f"{where}: no such file") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise _SqlSourceError(f"{where}: cannot read the SQL: {exc}") from None
+    else:
+        where, text = "the query argument", source
+    if not text.strip():
+        raise _SqlSourceError(f"{where}: no SQL in it (empty)")
+    return text
+
+
 def _run(args: argparse.Namespace) -> int:
     max_rows = DEFAULT_MAX_ROWS[args.format] if args.max_rows is None else args.max_rows
     try:
+        sql = sql_text(args.query, args.file, sys.stdin)
+    except _SqlSourceError as exc:
+        print(f"pepperq sql: error: {exc}", file=sys.stderr)
+        return 2
+    try:
         result = TrackStore(args.store).run_query(
-            args.query, list(args.param) if args.param else None, allow_files=args.allow_files,
+            sql, list(args.param) if args.param else None, allow_files=args.allow_files,
             timeout_s=args.timeout or None, max_rows=max_rows or None)
     except FileAccessError as exc:
         print(f"pepperq sql: error: {exc}\n(--allow-files lets a query read local files)", file=sys.stderr)
@@ -183,24 +229,72 @@ def _plain(value: Any) -> Any:
 
 
 def render(table: pa.Table, fmt: str, max_rows: int = 200, truncated: bool = False) -> str:
-    """``table`` as text: ``"table"`` (aligned columns), ``"csv"`` or ``"json"`` (a list of objects).
+    """``table`` as text: ``"table"`` (aligned columns), ``"markdown"``, ``"csv"`` or ``"json"`` (a list of objects).
 
     ``truncated`` says the query had more rows than ``table`` (the table format says so in its last line).
+    Table and markdown show a per-quality list as one column per quality (:func:`quality_columns`).
     """
-    rows = table.to_pylist()
     if fmt == "json":
-        return json.dumps([_plain(r) for r in rows], indent=2) + "\n"
+        return json.dumps([_plain(r) for r in table.to_pylist()], indent=2) + "\n"
     if fmt == "csv":
         buf = io.StringIO()
         w = csv.writer(buf)
         w.writerow(table.column_names)
-        for r in rows:
+        for r in table.to_pylist():
             w.writerow([json.dumps(_plain(v)) if isinstance(v, (list, dict)) else _plain(v) for v in r.values()])
         return buf.getvalue()
-    return format_table(table.column_names, [tuple(r.values()) for r in rows], max_rows, truncated)
+    columns, rows = quality_columns(table)
+    if fmt == "markdown":
+        return format_markdown(columns, rows, max_rows, numeric=_numeric_columns(table, columns))
+    return format_table(columns, rows, max_rows, truncated)
 
 
-def _cell(v: Any) -> str:
+def _is_per_quality(type_: pa.DataType) -> bool:
+    """A list of ``{quality, count}`` structs (as ``row_day_summary.by_quality``)."""
+    return (pa.types.is_list(type_) or pa.types.is_large_list(type_)) and pa.types.is_struct(type_.value_type) \
+        and {type_.value_type.field(i).name for i in range(type_.value_type.num_fields)} == {"quality", "count"}
+
+
+def quality_columns(table: pa.Table) -> tuple[list[str], list[tuple]]:
+    """Column names and rows of ``table`` with every per-quality list spread into one column per quality.
+
+    The qualities are taken in the order the lists give them (the views order them by quality index);
+    a quality a row's list lacks is ``NULL`` there. The new columns are named after the qualities, or
+    ``<column>.<quality>`` when that name is taken or the table has several such lists.
+    """
+    spread = [name for name, field in zip(table.column_names, table.schema) if _is_per_quality(field.type)]
+    rows = table.to_pylist()
+    if not spread:
+        return table.column_names, [tuple(r.values()) for r in rows]
+    qualities = {name: list(dict.fromkeys(q["quality"] for r in rows for q in (r[name] or []) if q)) for name in spread}
+    taken = set(table.column_names)
+    bare = len(spread) == 1 and not (set(qualities[spread[0]]) & taken)
+    columns: list[str] = []
+    for name in table.column_names:
+        if name in qualities:
+            columns += [q if bare else f"{name}.{q}" for q in qualities[name]]
+        else:
+            columns.append(name)
+    out = []
+    for r in rows:
+        cells: list[Any] = []
+        for name in table.column_names:
+            if name in qualities:
+                have = {q["quality"]: q["count"] for q in (r[name] or []) if q}
+                cells += [have.get(q) for q in qualities[name]]
+            else:
+                cells.append(r[name])
+        out.append(tuple(cells))
+    return columns, out
+
+
+def _numeric_columns(table: pa.Table, columns: list[str]) -> list[bool]:
+    numeric = {name: pa.types.is_integer(f.type) or pa.types.is_floating(f.type) or pa.types.is_decimal(f.type)
+               for name, f in zip(table.column_names, table.schema)}
+    return [numeric.get(c, True) for c in columns]  # a spread quality column holds counts
+
+
+def _cell(v: Any, cut: bool = True) -> str:
     if v is None:
         return "NULL"
     if isinstance(v, float):
@@ -209,7 +303,7 @@ def _cell(v: Any) -> str:
         text = json.dumps(_plain(v))
     else:
         text = str(_plain(v))
-    return text if len(text) <= MAX_CELL else text[: MAX_CELL - 1] + "…"
+    return text if not cut or len(text) <= MAX_CELL else text[: MAX_CELL - 1] + "…"
 
 
 def format_table(columns: list[str], rows: list[tuple], max_rows: int = 200, truncated: bool = False) -> str:
@@ -224,4 +318,19 @@ def format_table(columns: list[str], rows: list[tuple], max_rows: int = 200, tru
     else:
         more = f" (showing {max_rows})" if len(rows) > max_rows else ""
         out.append(f"({len(rows)} row{'s' if len(rows) != 1 else ''}{more})")
+    return "\n".join(out) + "\n"
+
+
+def _markdown_cell(v: Any) -> str:
+    return _cell(v, cut=False).replace("\\", "\\\\").replace("|", "\\|").replace("\r", " ").replace("\n", " ")
+
+
+def format_markdown(columns: list[str], rows: list[tuple], max_rows: int = 200,
+                    numeric: list[bool] | None = None) -> str:
+    """A markdown (GitHub) pipe table: cells never cut, ``|`` escaped, numeric columns right-aligned."""
+    max_rows = max_rows or len(rows)
+    numeric = numeric or [False] * len(columns)
+    line = lambda cells: "| " + " | ".join(cells) + " |"  # noqa: E731
+    out = [line([_markdown_cell(c) for c in columns]), line(["---:" if n else "---" for n in numeric])]
+    out += [line([_markdown_cell(v) for v in r]) for r in rows[:max_rows]]
     return "\n".join(out) + "\n"

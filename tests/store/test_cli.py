@@ -132,3 +132,56 @@ def test_store_verify_of_a_missing_store_is_a_clear_error(tmp_path: Path, capsys
 def test_store_verify_of_a_clean_store_exits_0(store: Path, capsys) -> None:
     assert main(["store", "verify", "--store", str(store), "--check-only"]) == 0
     assert "1 night checked" in capsys.readouterr().out
+
+
+def test_sql_from_a_file_and_from_stdin(store: Path, tmp_path: Path, capsys, monkeypatch) -> None:
+    import io
+
+    sql = "SELECT row, sum(count)::INT AS fruit FROM counts GROUP BY row ORDER BY row"
+    path = tmp_path / "q.sql"
+    path.write_text(sql + "\n", encoding="utf-8")
+    assert main(["sql", "--file", str(path), "--store", str(store), "--format", "csv"]) == 0
+    assert capsys.readouterr().out.splitlines() == ["row,fruit", "r01,3", "r02,2"]
+    monkeypatch.setattr("sys.stdin", io.StringIO(sql.replace("ORDER BY row", "ORDER BY row DESC")))
+    assert main(["sql", "-", "--store", str(store), "--format", "csv"]) == 0
+    assert capsys.readouterr().out.splitlines() == ["row,fruit", "r02,2", "r01,3"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    ([], "give the SQL as the argument or with --file"),
+    (["SELECT 1", "--file", "x.sql"], "not both"),
+    (["--file", "{missing}"], "no such file"),
+    (["--file", "{empty}"], "no SQL in it"),
+    (["   "], "the query argument: no SQL in it"),
+])
+def test_sql_source_errors_name_the_source(store: Path, tmp_path: Path, capsys, argv, message) -> None:
+    (tmp_path / "empty.sql").write_text("\n  \n", encoding="utf-8")
+    argv = [a.format(missing=tmp_path / "missing.sql", empty=tmp_path / "empty.sql") for a in argv]
+    assert main(["sql", *argv, "--store", str(store)]) == 2
+    err = capsys.readouterr().err
+    assert message in err
+    if message == "no such file":
+        assert "missing.sql" in err
+
+
+def test_markdown_output_is_a_pipe_table(store: Path, capsys) -> None:
+    sql = "SELECT row, sum(count)::INT AS fruit, 'a|b' AS note FROM counts GROUP BY row ORDER BY row"
+    assert main(["sql", sql, "--store", str(store), "--format", "markdown"]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        "| row | fruit | note |", "| --- | ---: | --- |", "| r01 | 3 | a\\|b |", "| r02 | 2 | a\\|b |"]
+
+
+def test_per_quality_lists_become_one_column_per_quality(store: Path, capsys) -> None:
+    sql = "SELECT row, fruit, by_quality FROM row_day_summary ORDER BY row"
+    assert main(["sql", sql, "--store", str(store), "--format", "markdown"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header = [c.strip() for c in lines[0].strip("|").split("|")]
+    assert header[:2] == ["row", "fruit"] and "red" in header and "by_quality" not in header
+    red = header.index("red")
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in lines[2:]]
+    assert [(c[0], c[1], c[red]) for c in cells] == [("r01", "3", "3"), ("r02", "2", "2")]
+    # The sum of the quality columns is the row's fruit.
+    assert all(sum(int(v) for v in c[2:]) == int(c[1]) for c in cells)
+    # JSON keeps the list as it is.
+    assert main(["sql", sql, "--store", str(store), "--format", "json"]) == 0
+    assert {q["quality"] for q in json.loads(capsys.readouterr().out)[0]["by_quality"]} >= {"red"}
