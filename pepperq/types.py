@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
-from typing import Iterable, Protocol, Sequence, runtime_checkable
+from typing import Iterable, Literal, Protocol, Sequence, get_args, runtime_checkable
 
 import numpy as np
 
 __all__ = [
     "DEFAULT_QUALITIES",
+    "DIRECTIONS",
+    "Direction",
     "NAME_PATTERN",
     "QualityClasses",
     "Detections",
@@ -24,6 +26,12 @@ __all__ = [
     "xywh_to_xyxy",
     "xyxy_to_xywh",
 ]
+
+#: The apparent motion of the plants across the image (a manifest's ``direction``): with ``right_to_left``
+#: fruit enter at the right edge and leave at the left (the camera moves towards the row's +x).
+Direction = Literal["right_to_left", "left_to_right"]
+#: Every :data:`Direction`, in that order (``right_to_left`` is the default everywhere).
+DIRECTIONS: tuple[Direction, ...] = get_args(Direction)
 
 #: Row and sub-region names: letters, digits, '-', '_' and '.', starting with a letter or digit,
 #: at most 64 characters. Checked before a name reaches a path or a query (no '..', '/', quotes,

@@ -64,3 +64,15 @@ def test_box_format_round_trip(rows):
     xywh = np.array(rows, np.float32).reshape(-1, 4)
     back = xyxy_to_xywh(xywh_to_xyxy(xywh))
     np.testing.assert_allclose(back, xywh, rtol=1e-5, atol=1e-3)
+
+
+def test_directions_are_defined_once() -> None:
+    from typing import get_args
+
+    from pepperq.capture import manifest
+    from pepperq.simulate import spec
+    from pepperq.track import paper
+    from pepperq.types import DIRECTIONS, Direction
+
+    assert DIRECTIONS == get_args(Direction) == ("right_to_left", "left_to_right")
+    assert manifest.DIRECTIONS is DIRECTIONS and paper.DIRECTIONS is DIRECTIONS and spec.DIRECTIONS is DIRECTIONS

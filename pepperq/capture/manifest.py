@@ -56,7 +56,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
-from pepperq.types import validate_name
+from pepperq.types import DIRECTIONS, Direction, validate_name
 
 __all__ = [
     "DIRECTIONS",
@@ -73,7 +73,6 @@ __all__ = [
 
 MANIFEST_NAME = "manifest.json"
 FORMAT_VERSION = 1
-DIRECTIONS = ("right_to_left", "left_to_right")
 _DATE_RE = re.compile(r"^\d{4}-\d{2}-\d{2}$")
 #: Ranges of the manifest's numbers (see the module docstring).
 MIN_FRAME_RATE_HZ, MAX_FRAME_RATE_HZ = 0.1, 1000.0
@@ -106,7 +105,7 @@ class Manifest:
 
     frame_rate_hz: float
     frame_size: tuple[int, int]  # (width, height) px
-    direction: str
+    direction: Direction
     start_time: dt.datetime
     source_kind: str  # "frames" | "video"
     source_path: str  # pattern for frames, file for video

@@ -11,6 +11,7 @@ from pepperq.simulate.coco import DEFAULT_MIN_VISIBLE_FRACTION, export_coco
 from pepperq.simulate.preview import render_preview
 from pepperq.simulate.spec import FOLIAGE_LEVELS, VIDEO_CONTAINERS, FarmSpec
 from pepperq.simulate.writer import read_counts, replace_farm, simulate_farm
+from pepperq.types import DIRECTIONS
 
 
 def _csv(text: str) -> tuple[str, ...]:
@@ -53,7 +54,7 @@ def register(subparsers) -> None:
     p.add_argument("--frames", type=int, default=d.frames_per_sub_region, help="frames per sub-region")
     p.add_argument("--fps", type=float, default=d.frame_rate_hz)
     p.add_argument("--speed", type=float, default=d.speed_m_s, help="m/s along the row")
-    p.add_argument("--direction", choices=("right_to_left", "left_to_right"), default=d.direction)
+    p.add_argument("--direction", choices=DIRECTIONS, default=d.direction)
     p.add_argument("--foliage", type=_csv, default=d.foliage, help=f"per night, cycled; of {','.join(FOLIAGE_LEVELS)}")
     p.add_argument("--quality-mix", type=_mix, default=d.quality_mix, help="green,mixed,red shares")
     p.add_argument("--juvenile-frac", type=float, default=d.juvenile_frac)

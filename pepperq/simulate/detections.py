@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pepperq.types import Detections
+from pepperq.types import Detections, Direction
 
 __all__ = ["SyntheticSequence", "synthetic_sequence", "write_synthetic_capture"]
 
@@ -40,7 +40,7 @@ def synthetic_sequence(
     num_fruit: int = 40,
     speed_px: float = 8.0,
     frame_size: tuple[int, int] = (640, 480),
-    direction: str = "right_to_left",
+    direction: Direction = "right_to_left",
     box_size_px: tuple[float, float] = (40.0, 70.0),
     miss_prob: float = 0.0,
     jitter_px: float = 0.0,
@@ -117,7 +117,7 @@ def synthetic_sequence(
 
 
 def write_synthetic_capture(
-    captures, date: str, row: str, sub_region: str, seq: SyntheticSequence, direction: str = "right_to_left",
+    captures, date: str, row: str, sub_region: str, seq: SyntheticSequence, direction: Direction = "right_to_left",
     frame_rate_hz: float = 15.0, quality_names: tuple[str, ...] = ("green", "mixed", "red"),
 ):
     """Write ``seq`` as a capture folder with ground truth only (no images), for tests and demos.

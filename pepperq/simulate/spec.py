@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pepperq.capture.manifest import DIRECTIONS, MAX_NUM_FRAMES, MIN_FRAME_RATE_HZ
-from pepperq.types import validate_name
+from pepperq.capture.manifest import MAX_NUM_FRAMES, MIN_FRAME_RATE_HZ
+from pepperq.types import DIRECTIONS, Direction, validate_name
 
 __all__ = ["FOLIAGE_LEVELS", "FarmSpec", "rng_for", "sub_region_names"]
 
@@ -81,7 +81,7 @@ class FarmSpec:
     frames_per_sub_region: int = 120
     frame_rate_hz: float = 15.0
     speed_m_s: float = 0.1
-    direction: str = "right_to_left"
+    direction: Direction = "right_to_left"
     foliage: tuple[str, ...] = ("dense", "sparse")
     quality_mix: tuple[float, float, float] = (0.36, 0.08, 0.56)
     juvenile_frac: float = 0.1

@@ -60,7 +60,7 @@ from pepperq.track.kernel import associate
 from pepperq.track.motion import ImageShiftEstimator
 from pepperq.track.relink import merge_forward_backward, relink_tracks
 from pepperq.track.tracks import Track, fuse_quality
-from pepperq.types import Detections
+from pepperq.types import DIRECTIONS, Detections, Direction
 
 # Track, its building and the counting rule live in their own modules (tracks, building, count_rule);
 # they are re-exported here, where callers have always found them.
@@ -78,8 +78,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-DIRECTIONS = ("right_to_left", "left_to_right")
 
 
 def greedy_match(similarity: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
@@ -128,7 +126,7 @@ class PaperTracker:
         self,
         cfg: TrackerConfig | None = None,
         frame_size: tuple[int, int] = (640, 480),
-        direction: str = "right_to_left",
+        direction: Direction = "right_to_left",
         num_qualities: int = 3,
     ) -> None:
         self.cfg = cfg if cfg is not None else TrackerConfig()

@@ -12,7 +12,7 @@ from typing import Callable
 from pepperq.config import TrackerConfig
 from pepperq.track.baselines import BASELINES, BaselineTracker
 from pepperq.track.paper import PaperTracker
-from pepperq.types import Tracker
+from pepperq.types import Direction, Tracker
 
 __all__ = ["TRACKERS", "TrackerFactory", "make_tracker", "register_tracker", "tracker_names"]
 
@@ -20,14 +20,14 @@ __all__ = ["TRACKERS", "TrackerFactory", "make_tracker", "register_tracker", "tr
 TrackerFactory = Callable[..., Tracker]
 
 
-def _paper(cfg: TrackerConfig, *, frame_size: tuple[int, int], direction: str, num_qualities: int,
+def _paper(cfg: TrackerConfig, *, frame_size: tuple[int, int], direction: Direction, num_qualities: int,
            frame_rate_hz: float) -> Tracker:
     del frame_rate_hz  # the paper's tracker counts in frames
     return PaperTracker(cfg, frame_size=frame_size, direction=direction, num_qualities=num_qualities)
 
 
 def _baseline(name: str) -> TrackerFactory:
-    def make(cfg: TrackerConfig, *, frame_size: tuple[int, int], direction: str, num_qualities: int,
+    def make(cfg: TrackerConfig, *, frame_size: tuple[int, int], direction: Direction, num_qualities: int,
              frame_rate_hz: float) -> Tracker:
         del direction  # the baselines have no start / stop zones
         # The same counting rule as the paper tracker's, so a comparison is of tracking, not of counting.
@@ -59,7 +59,7 @@ def register_tracker(name: str, factory: TrackerFactory) -> None:
     TRACKERS[name] = factory
 
 
-def make_tracker(name: str, cfg: TrackerConfig, frame_size: tuple[int, int], direction: str, num_qualities: int,
+def make_tracker(name: str, cfg: TrackerConfig, frame_size: tuple[int, int], direction: Direction, num_qualities: int,
                  frame_rate_hz: float = 15.0) -> Tracker:
     """A new tracker by name, for one sub-region run.
 

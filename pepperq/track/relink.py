@@ -20,6 +20,7 @@ from pepperq.config import TrackerConfig
 from pepperq.track.boxes import centres_2d
 from pepperq.track.building import tracks_from_log
 from pepperq.track.tracks import Track
+from pepperq.types import Direction
 
 __all__ = ["merge_forward_backward", "relink_tracks", "track_velocities"]
 
@@ -57,7 +58,7 @@ def track_velocities(tracks: Sequence[Track]) -> np.ndarray:
     return own
 
 
-def relink_tracks(tracks: Sequence[Track], cfg: TrackerConfig, direction: str = "right_to_left") -> list[Track]:
+def relink_tracks(tracks: Sequence[Track], cfg: TrackerConfig, direction: Direction = "right_to_left") -> list[Track]:
     """Join fragments of one fruit: the tail of track A to the head of a later track B.
 
     A pair is a candidate when B starts 1..``cfg.relink_max_gap_frames`` frames after A's last
