@@ -139,7 +139,8 @@ class FruitPosition:
 class Transition:
     """Fruit of one row seen as ``from_quality`` on one night and ``to_quality`` ``days`` later.
 
-    Gathered by matching fruit between consecutive nights by their position along the row.
+    Gathered by matching fruit between consecutive nights by their position along the row; one per row x
+    ``days`` x change, summed over the window's pairs of nights that far apart.
     """
 
     row: str

@@ -33,16 +33,17 @@ from pepperq.report.model import (
 )
 from pepperq.report.model_card import model_info
 from pepperq.report.plan import harvest_ready_index
+from pepperq.report.transitions import match_transitions
 from pepperq.resources import sql_dir
 from pepperq.types import QualityClasses, validate_name
 
-__all__ = ["REPORT_QUERIES", "load_night_data", "report_sql_dir", "run_report_query"]
+__all__ = ["REPORT_QUERIES", "load_night_data", "report_sql_dir", "report_transitions", "run_report_query"]
 
 log = logging.getLogger(__name__)
 
 #: The report's query macros, one per ``sql/<name>.sql`` file.
 REPORT_QUERIES = ("report_sub_regions", "report_counts", "report_expected", "report_positions", "report_transitions",
-                  "report_unusable", "report_refused", "report_tracker")
+                  "report_transition_fruit", "report_unusable", "report_refused", "report_tracker")
 
 #: The message of a sub-region found in the captures but with no run or attempt in the store.
 CAPTURED_NOT_PROCESSED = "captured but not processed"
@@ -68,18 +69,31 @@ def _define_macros(con, sql_dir: Path) -> None:
             raise ValueError(f"{path}: report query does not bind against the store: {exc}") from None
 
 
+def _call(con, name: str, params: list[Any]):
+    if name not in REPORT_QUERIES:
+        raise ValueError(f"unknown report query {name!r}; expected one of {REPORT_QUERIES}")
+    placeholders = ", ".join("?" for _ in params)
+    return con.execute(f"SELECT * FROM {name}({placeholders})", params)  # name is from the fixed list above
+
+
 def run_report_query(con, name: str, params: list[Any]) -> list[dict[str, Any]]:
     """Call report macro ``name`` with bound ``params``; returns the rows as dicts.
 
     Raises:
         ValueError: ``name`` is not one of :data:`REPORT_QUERIES`.
     """
-    if name not in REPORT_QUERIES:
-        raise ValueError(f"unknown report query {name!r}; expected one of {REPORT_QUERIES}")
-    placeholders = ", ".join("?" for _ in params)
-    cur = con.execute(f"SELECT * FROM {name}({placeholders})", params)  # name is from the fixed list above
+    cur = _call(con, name, params)
     cols = [d[0] for d in cur.description]
     return [dict(zip(cols, r)) for r in cur.fetchall()]
+
+
+def report_transitions(con, start: dt.date, night: dt.date, tolerance_m: float,
+                       per_night: bool = True) -> list[dict[str, Any]]:
+    """The rows of ``sql/report_transitions.sql`` for the window, matched in numpy from ``report_transition_fruit``
+    (:func:`pepperq.report.transitions.match_transitions`: the same rows, several times faster on a season's
+    window; ``per_night=False``: summed over a row's nights with the same gap, with ``days``)."""
+    return match_transitions(_call(con, "report_transition_fruit", [start, night]).to_arrow_table(), tolerance_m,
+                             per_night=per_night)
 
 
 def _qualities_from_runs(runs: list[dict[str, Any]], farm: FarmConfig) -> QualityClasses:
@@ -235,8 +249,7 @@ def load_night_data(
         ),
         transitions=tuple(
             Transition(row=t["row"], from_quality=qi(t["from_quality"], "tracks"),
-                       to_quality=qi(t["to_quality"], "tracks"), fruit=int(t["fruit"]),
-                       days=float((t["date"] - t["prev_date"]).days))
+                       to_quality=qi(t["to_quality"], "tracks"), fruit=int(t["fruit"]), days=float(t["days"]))
             for t in rows.transitions
         ),
         models=_models_of(rows.runs, models_dir),
@@ -274,7 +287,8 @@ def _query_night(store, date: dt.date, start: dt.date, tolerance_m: float) -> _N
             counts=run_report_query(con, "report_counts", [start, date]),
             expected=run_report_query(con, "report_expected", [start, date]),
             positions=run_report_query(con, "report_positions", [date]),
-            transitions=run_report_query(con, "report_transitions", [start, date, float(tolerance_m)]),
+            # The ripening estimate needs fruit per row x gap x change, not per night (~30x fewer objects).
+            transitions=report_transitions(con, start, date, float(tolerance_m), per_night=False),
             unusable=_unusable_notes(run_report_query(con, "report_unusable", [date])),
             refused=tuple(RefusedFolder(r["folder"], r["reason"])
                           for r in run_report_query(con, "report_refused", [date])),
