@@ -11,8 +11,11 @@ least-squares slope over the nights, and the first vs last 10 nights).
 At the end every documented query is timed on a fresh read-only connection (as ``pepperq sql``
 opens it): the views (sql/01_tables.sql, sql/02_summaries.sql), the named query
 (sql/queries/night_counts_by_row.sql), each report macro (sql/report_*.sql), the whole report data
-load (``pepperq.report.queries.load_night_data``), the full report (``build_night_reports``, no PDF)
-and ``pepperq sql`` itself (in-process). Target: each < 1 s. Writes ``benchmarks/results/season.json``.
+load (``pepperq.report.queries.load_night_data``), the report's transitions as it computes them
+(``report_transition_fruit`` + numpy), the full report (``build_night_reports``, no PDF) and ``pepperq sql``
+itself (in-process). Target: each < 1 s. Each timing also has the process's CPU time and the load average:
+on a shared machine the wall time says as much about the neighbours as about the query.
+Writes ``benchmarks/results/season.json``.
 
     nice -n 5 .venv/bin/python benchmarks/bench_season.py                   # 100 nights x 20 rows x 4
     nice -n 5 .venv/bin/python benchmarks/bench_season.py --reuse                           # re-time the queries
@@ -83,12 +86,16 @@ def slope_per_100_nights(values: list[float]) -> float:
 
 
 def timed(fn, repeats: int) -> dict:
-    times, rows = [], None
+    """Wall time (the target) and this process's CPU time (every DuckDB thread; what a shared, loaded machine
+    does not inflate), with the 1-minute load average while it ran."""
+    times, cpu, rows = [], [], None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rows = fn()
         times.append(time.perf_counter() - t0)
-    return {"median_s": statistics.median(times), "max_s": max(times), "first_s": times[0], "rows": rows}
+        cpu.append(time.process_time() - c0)
+    return {"median_s": statistics.median(times), "max_s": max(times), "first_s": times[0],
+            "median_cpu_s": statistics.median(cpu), "load_average_1m": os.getloadavg()[0], "rows": rows}
 
 
 def time_queries(store: TrackStore, night: str, start: str, repeats: int, out_dir: Path) -> dict:
@@ -126,7 +133,17 @@ def time_queries(store: TrackStore, night: str, start: str, repeats: int, out_di
 
         results[name] = timed(run, repeats)
     from pepperq.report.build import build_night_reports
-    from pepperq.report.queries import load_night_data
+    from pepperq.report.queries import _define_macros, load_night_data, report_sql_dir, report_transitions
+
+    def transitions_as_the_report_runs_them():
+        con = store.connect(snapshot=True, nights=(start, night))
+        try:
+            _define_macros(con, report_sql_dir())
+            return len(report_transitions(con, dt.date.fromisoformat(start), dt.date.fromisoformat(night), 0.05))
+        finally:
+            con.close()
+
+    results["report transitions (numpy, per night, snapshot)"] = timed(transitions_as_the_report_runs_them, repeats)
 
     day = dt.date.fromisoformat(night)
     results["report data (load_night_data)"] = timed(lambda: len(load_night_data(store, day).sub_regions), repeats)
@@ -196,7 +213,8 @@ def main(argv: list[str] | None = None) -> int:
              for t in ("detections", "tracks", "counts", "runs")}
     queries = time_queries(store, night, start, args.repeats, root.parent / "pepperq-bench-season-reports")
     for name, r in queries.items():
-        print(f"  {name:<45} median {r['median_s']:.3f} s  max {r['max_s']:.3f} s")
+        print(f"  {name:<50} median {r['median_s']:.3f} s  max {r['max_s']:.3f} s  cpu {r['median_cpu_s']:.3f} s "
+              f"(load {r['load_average_1m']:.1f})")
     k = min(10, len(nights) // 2) or 1
     totals = [n["total_s"] for n in nights]
     growth = {

@@ -36,6 +36,7 @@ REPORT_MACROS = {
     "report_expected": lambda night, start: [start, night],
     "report_positions": lambda night, start: [night],
     "report_transitions": lambda night, start: [start, night, 0.05],
+    "report_transition_fruit": lambda night, start: [start, night],
 }
 VIEW_QUERIES = {
     "row_day_summary(night)": ("SELECT * FROM row_day_summary WHERE date = ?::DATE ORDER BY row", "night"),
