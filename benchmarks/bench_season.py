@@ -58,7 +58,7 @@ START = dt.date(2026, 1, 1)
 #: Example queries of ``pepperq sql --help`` and the README, run through the CLI code path.
 CLI_QUERIES = {
     "pepperq sql: fruit per row (season)": ("SELECT row, sum(count) FROM counts GROUP BY row ORDER BY row", []),
-    "pepperq sql: failures": ("SELECT * FROM failures", []),
+    "pepperq sql: failures": ("SELECT * FROM failures ORDER BY date, row, sub_region", []),
     "pepperq sql: night per row x quality": (
         "SELECT row, quality_name, sum(count) FROM counts WHERE date = ?::DATE GROUP BY ALL ORDER BY ALL", ["night"]),
 }

@@ -114,3 +114,17 @@ def test_paths_are_made_absolute_unless_the_root_is_a_pattern(tmp_path: Path) ->
     assert rooted_sql(sql, tmp_path / "it's") == (
         f"FROM read_parquet('{tmp_path}/it''s/published/date=*/counts.parquet') -- the store's published/ files")
     assert rooted_sql(sql, tmp_path / "farm[1]") == sql
+
+
+def test_the_database_file_is_of_a_storage_version_duckdb_1_5_reads(store: TrackStore) -> None:
+    """A newer library writing a newer storage version (DuckDB 2.0 files) would lock out the 1.5 CLI."""
+    import duckdb
+
+    con = duckdb.connect(str(store.db_path), read_only=True)
+    try:
+        tags = con.execute("SELECT tags FROM duckdb_databases() WHERE path = ?", [str(store.db_path)]).fetchone()[0]
+    finally:
+        con.close()
+    assert tags["storage_version"] == "v1.0.0+"
+    out = run_cli(store.db_path, "SELECT library_version FROM pragma_version()", cwd=store.root)
+    assert out.returncode == 0 and out.stdout.split()[1].startswith("v1.5."), out
