@@ -67,16 +67,18 @@ CLI_QUERIES = {
 def write_night(store: TrackStore, rng: np.random.Generator, day: dt.date, rows: int, sub_regions: int,
                 n_tracks: int) -> dict:
     night_run = new_run_id()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for r in range(rows):
         for s in range(sub_regions):
             n = int(rng.integers(n_tracks // 2, n_tracks * 3 // 2))
             t = slice_tables(rng, new_run_id(), night_run, n, 12.5 * s)
             store.write_sub_region(day, f"row-{r + 1:02d}", f"sub-{s + 1:02d}", **t, publish=False)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     pipeline.refresh_store(store.root)
-    t2 = time.perf_counter()
-    return {"date": day.isoformat(), "write_s": t1 - t0, "refresh_s": t2 - t1, "total_s": t2 - t0}
+    t2, c2 = time.perf_counter(), time.process_time()
+    # CPU time too: on a shared machine the wall time follows the neighbours' load more than the season.
+    return {"date": day.isoformat(), "write_s": t1 - t0, "refresh_s": t2 - t1, "total_s": t2 - t0,
+            "write_cpu_s": c1 - c0, "refresh_cpu_s": c2 - c1, "load_average_1m": os.getloadavg()[0]}
 
 
 def slope_per_100_nights(values: list[float]) -> float:
@@ -225,6 +227,17 @@ def main(argv: list[str] | None = None) -> int:
         "write_slope_s_per_100_nights": slope_per_100_nights([n["write_s"] for n in nights]),
         "refresh_slope_s_per_100_nights": slope_per_100_nights([n["refresh_s"] for n in nights]),
     }
+    with_cpu = [n for n in nights if "write_cpu_s" in n]  # nights written by a build that measured CPU time
+    if len(with_cpu) >= 2:
+        kc = min(10, len(with_cpu) // 2)
+        cpu = [n["write_cpu_s"] + n["refresh_cpu_s"] for n in with_cpu]
+        growth.update({
+            "cpu_nights": [with_cpu[0]["date"], with_cpu[-1]["date"], len(with_cpu)],
+            "first_cpu_nights_mean_s": statistics.mean(cpu[:kc]), "last_cpu_nights_mean_s": statistics.mean(cpu[-kc:]),
+            "cpu_last_over_first": statistics.mean(cpu[-kc:]) / statistics.mean(cpu[:kc]),
+            "cpu_slope_s_per_100_nights": slope_per_100_nights(cpu),
+            "refresh_cpu_slope_s_per_100_nights": slope_per_100_nights([n["refresh_cpu_s"] for n in with_cpu]),
+        })
     worst = max(r["max_s"] for r in queries.values())
     worst_median = max(r["median_s"] for r in queries.values())
     doc = {
