@@ -82,7 +82,8 @@ def test_one_more_night_changes_only_that_night(season) -> None:
     before = _written_counts(store)
     day = bench.START + dt.timedelta(days=NIGHTS)
     timing = bench.write_night(store, np.random.default_rng(2), day, ROWS, SUB_REGIONS, 12)
-    assert set(timing) == {"date", "write_s", "refresh_s", "total_s"}
+    assert set(timing) == {"date", "write_s", "refresh_s", "total_s", "write_cpu_s", "refresh_cpu_s", "load_average_1m"}
+    assert 0 < timing["write_cpu_s"] and 0 < timing["refresh_cpu_s"]
     after = _written_counts(store)
     assert {k: v for k, v in after.items() if k[0] != day.isoformat()} == before
     shown = store.query("SELECT count(DISTINCT date)::INT AS n FROM counts").column("n").to_pylist()
