@@ -1,6 +1,5 @@
-"""``pepperq sql``: read-only SQL over the track store, printed as a table, Markdown, CSV or JSON; ``pepperq store verify``.
-
-The SQL comes from the command line, a file (``--file q.sql``) or stdin (``-``).
+"""``pepperq sql``: read-only SQL over the track store (argument, file or stdin), printed as a table, markdown,
+CSV or JSON; ``pepperq store verify`` and ``rehome``.
 
 The query runs only if DuckDB's parser shows it to be one read-only query, on an in-memory
 connection locked in DuckDB's sandbox (:mod:`pepperq.store.sandbox`). It may read only the store's
@@ -8,7 +7,8 @@ published files unless ``--allow-files`` is given: DuckDB's table functions (``r
 ``glob``, ...) would otherwise read any local file the user running it can read. It never writes.
 It is interrupted after ``--timeout`` seconds, and at most ``--max-rows`` rows are fetched and printed.
 
-``pepperq store verify`` checks every published night against its manifest (:meth:`TrackStore.verify`).
+``pepperq store verify`` checks every published night against its manifest (:meth:`TrackStore.verify`);
+``pepperq store rehome`` points a moved or copied store's database at its folder (:meth:`TrackStore.rehome`).
 """
 
 from __future__ import annotations
@@ -20,18 +20,21 @@ import decimal
 import io
 import json
 import sys
-from typing import Any
+from pathlib import Path
+from typing import Any, TextIO
 
 import pyarrow as pa
 
 from pepperq.store.track_store import FileAccessError, StoreError, TrackStore
 
-__all__ = ["register", "format_table"]
+__all__ = ["register", "format_table", "format_markdown", "quality_columns", "render", "sql_text"]
 
 #: Cells wider than this are cut in the text table (CSV and JSON are never cut).
 MAX_CELL = 60
-#: Default --max-rows: rows printed in table / markdown format, and in CSV / JSON (an export).
+#: Default --max-rows: rows printed in table format, and in CSV / JSON (an export).
 DEFAULT_MAX_ROWS = {"table": 200, "markdown": 200, "csv": 1_000_000, "json": 1_000_000}
+#: ``--format`` choices.
+FORMATS = ("table", "markdown", "csv", "json")
 #: Default --timeout, seconds.
 DEFAULT_TIMEOUT_S = 60.0
 #: Largest --timeout, seconds (a day).
@@ -44,7 +47,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _register_store(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("store", help="check the track store", description="Check the track store.")
+    p = subparsers.add_parser("store", help="check the track store, or point its database at a new folder",
+                              description="Check the track store, or point its database at the folder it was moved to.")
     sub = p.add_subparsers(dest="store_command", metavar="COMMAND", required=True)
     v = sub.add_parser(
         "verify",
@@ -59,36 +63,19 @@ def _register_store(subparsers: argparse._SubParsersAction) -> None:
     v.add_argument("--store", default="store", help="track store folder (default: ./store)")
     v.add_argument("--check-only", action="store_true", help="report problems, change nothing")
     v.set_defaults(func=_verify)
-    r = sub.add_parser(
+    h = sub.add_parser(
         "rehome",
-        help="point pepperq.duckdb's views at this folder (after moving or copying a store)",
+        help="point pepperq.duckdb's views at the store's folder (after moving or copying the store)",
         description=(
-            "Rewrite the views of <store>/pepperq.duckdb with this folder's absolute paths, so any DuckDB "
-            "client opens it from any folder. Needed after a store was moved or copied (a night's run does "
-            "it too); until then pepperq reads the store's own files and warns."
+            "pepperq.duckdb's views read the published files through absolute paths, so any DuckDB client can "
+            "open it from any folder. A store moved or copied elsewhere still names its old folder (a copy would "
+            "read the original's files) until its next refresh (a night run) or this command, which rewrites "
+            "the views over the store's own folder and changes nothing else. Exit 0: done; 2: not a store, or "
+            "the database is locked by a writer."
         ),
     )
-    r.add_argument("--store", default="store", help="track store folder (default: ./store)")
-    r.set_defaults(func=_rehome)
-
-
-def _rehome(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from pepperq.store.layout import PUBLISHED_DIR
-
-    store = TrackStore(args.store)
-    if not (store.root / PUBLISHED_DIR).is_dir():
-        print(f"pepperq store rehome: error: {store.root}: not a pepperq store (no {PUBLISHED_DIR}/ folder)",
-              file=sys.stderr)
-        return 2
-    try:
-        views = store.refresh_views()
-    except StoreError as exc:
-        print(f"pepperq store rehome: error: {exc}", file=sys.stderr)
-        return 2
-    print(f"{Path(store.db_path)}: {len(views)} views now read {store.root}")
-    return 0
+    h.add_argument("--store", default="store", help="track store folder (default: ./store)")
+    h.set_defaults(func=_rehome)
 
 
 def _verify(args: argparse.Namespace) -> int:
@@ -111,6 +98,19 @@ def _verify(args: argparse.Namespace) -> int:
     return 1
 
 
+def _rehome(args: argparse.Namespace) -> int:
+    store = TrackStore(args.store)
+    try:
+        before = store.database_root()
+        views = store.rehome()
+    except StoreError as exc:
+        print(f"pepperq store rehome: error: {exc}", file=sys.stderr)
+        return 2
+    was = "" if before is None or before == store.root else f" (they read {before} before)"
+    print(f"store {args.store}: {len(views)} views of {store.db_path} now read {store.root}{was}")
+    return 0
+
+
 def _register_sql(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "sql",
@@ -118,25 +118,27 @@ def _register_sql(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Run one read-only query (SELECT, WITH, DESCRIBE, SHOW, EXPLAIN) over the store's views: "
             "detections, tracks, counts, runs, attempts, quality_by_row_day, row_day_summary, "
-            "sub_region_summary, night_runs, failures. Anything else (COPY, EXPLAIN ANALYZE, SET, ATTACH, "
-            "INSTALL, more than one statement, a table function that acts) is refused with exit code 2; "
-            "files other than the store's published files cannot be read unless --allow-files is given."
+            "sub_region_summary, night_runs, failures. The SQL is the argument, a file (--file) or standard "
+            "input ('-'). Anything else (COPY, EXPLAIN ANALYZE, SET, ATTACH, INSTALL, more than one statement, "
+            "a table function that acts) is refused with exit code 2; files other than the store's published "
+            "files cannot be read unless --allow-files is given. In table and markdown output a list of "
+            "{quality, count} (the by_quality column of row_day_summary, sub_region_summary) is shown as one "
+            "column per quality."
         ),
     )
     p.add_argument("query", nargs="?", default=None,
                    help='the SQL, e.g. "SELECT row, sum(count) FROM counts GROUP BY row ORDER BY row"; '
-                        "'-' reads it from stdin (default: none, give it here or with --file)")
-    p.add_argument("-f", "--file", default=None, metavar="FILE",
-                   help="read the SQL from this file ('-': stdin) instead of the command line (default: none)")
+                        "'-' reads it from standard input")
+    p.add_argument("-f", "--file", default=None, metavar="PATH",
+                   help="read the SQL from this file instead ('-': standard input)")
     p.add_argument("--store", default="store", help="track store folder (default: ./store)")
-    p.add_argument("--format", choices=("table", "markdown", "csv", "json"), default="table",
-                   help="output format: an aligned table (lists of per-quality counts shown as one column per "
-                        "quality), a Markdown (GitHub) table, CSV, or JSON (default: table)")
+    p.add_argument("--format", choices=FORMATS, default="table",
+                   help="output format (default: table; markdown: a pipe table to paste into a document)")
     p.add_argument("--param", action="append", default=[], metavar="VALUE",
                    help="a value bound to the next '?' in the query (repeatable)")
     p.add_argument("--max-rows", type=_non_negative(int), default=None,
-                   help="rows fetched and printed, the rest cut with a note (default 200 in table format, "
-                        "1000000 in csv/json; 0: no cap)")
+                   help="rows fetched and printed, the rest cut with a note (default 200 in table and markdown "
+                        "format, 1000000 in csv/json; 0: no cap)")
     # At most a day: a timer beyond the platform's limit (1e308 s) makes its thread fail instead of waiting.
     p.add_argument("--timeout", type=_non_negative(float, most=MAX_TIMEOUT_S), default=DEFAULT_TIMEOUT_S,
                    metavar="SECONDS", help=f"interrupt the query after this many seconds (default "
@@ -158,37 +160,45 @@ def _non_negative(kind: type, most: float | None = None) -> Any:
     return parse
 
 
-def _read_query(args: argparse.Namespace) -> str:
-    """The SQL text: the argument, or ``--file`` / ``-`` (stdin).
+class _SqlSourceError(ValueError):
+    """The SQL could not be read (no query, both a query and --file, a missing or empty file)."""
+
+
+def sql_text(query: str | None, file: str | None, stdin: TextIO) -> str:
+    """The SQL to run: the argument, the ``--file`` or standard input (``-`` as either).
 
     Raises:
-        ValueError: neither or both given, an unreadable file, or empty SQL (the message names the source).
+        _SqlSourceError: none or both given, the file unreadable, or the SQL empty (the message names the source).
     """
-    if (args.query is None) == (args.file is None):
-        raise ValueError("give the SQL either as the argument or with --file (one of them; '-' reads stdin)")
-    source = args.file if args.file is not None else args.query
-    if args.file is None and source != "-":
-        text, where = source, "the query"
-    elif source == "-":
-        text, where = sys.stdin.read(), "stdin"
-    else:
+    if (query is None) == (file is None):
+        raise _SqlSourceError("give the SQL as the argument or with --file (one of them; '-' reads standard input)"
+                              if query is None else "give the SQL as the argument or with --file, not both")
+    source = file if file is not None else query
+    if file is not None or query == "-":
+        where = "standard input" if source == "-" else f"--file {source}"
         try:
-            with open(source, encoding="utf-8") as fh:
-                text = fh.read()
+            text = stdin.read() if source == "-" else Path(source).read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise _SqlSourceError(f"{where}: no such file") from None
         except (OSError, UnicodeDecodeError) as exc:
-            raise ValueError(f"{source}: cannot read the SQL file: {exc}") from None
-        where = source
+            raise _SqlSourceError(f"{where}: cannot read the SQL: {exc}") from None
+    else:
+        where, text = "the query argument", source
     if not text.strip():
-        raise ValueError(f"{where}: no SQL in it")
+        raise _SqlSourceError(f"{where}: no SQL in it (empty)")
     return text
 
 
 def _run(args: argparse.Namespace) -> int:
     max_rows = DEFAULT_MAX_ROWS[args.format] if args.max_rows is None else args.max_rows
-    query = _read_query(args)
+    try:
+        sql = sql_text(args.query, args.file, sys.stdin)
+    except _SqlSourceError as exc:
+        print(f"pepperq sql: error: {exc}", file=sys.stderr)
+        return 2
     try:
         result = TrackStore(args.store).run_query(
-            query, list(args.param) if args.param else None, allow_files=args.allow_files,
+            sql, list(args.param) if args.param else None, allow_files=args.allow_files,
             timeout_s=args.timeout or None, max_rows=max_rows or None)
     except FileAccessError as exc:
         print(f"pepperq sql: error: {exc}\n(--allow-files lets a query read local files)", file=sys.stderr)
@@ -197,7 +207,7 @@ def _run(args: argparse.Namespace) -> int:
         print(f"pepperq sql: error: {exc}", file=sys.stderr)
         return 2
     sys.stdout.write(render(result.table, args.format, max_rows, truncated=result.truncated))
-    if result.truncated and args.format not in ("table", "markdown"):
+    if result.truncated and args.format != "table":
         print(f"pepperq sql: note: {_cut_note(max_rows)}", file=sys.stderr)
     return 0
 
@@ -218,102 +228,73 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def _is_name_count_list(values: list) -> bool:
-    """A column of ``[{'quality': name, 'count': n}, ...]`` lists (the views' ``by_quality``), NULLs allowed."""
-    seen = False
-    for v in values:
-        if v is None:
-            continue
-        if not isinstance(v, list) or not all(isinstance(e, dict) and set(e) == {"quality", "count"} for e in v):
-            return False
-        seen = True
-    return seen
-
-
-def spread_quality_lists(columns: list[str], rows: list[tuple]) -> tuple[list[str], list[tuple]]:
-    """Each column of per-quality ``{quality, count}`` lists becomes one column per quality, in the lists' order.
-
-    A new column is named by the quality (``green``), or ``<column>.<quality>`` when that name is taken. A
-    quality missing from a row's list is 0 there; a NULL list stays NULL in every column.
-    """
-    out_cols: list[str] = []
-    plan: list[tuple[int, list[str] | None]] = []
-    taken = set(columns)
-    for i, name in enumerate(columns):
-        values = [r[i] for r in rows]
-        if not _is_name_count_list(values):
-            out_cols.append(name)
-            plan.append((i, None))
-            continue
-        qualities: list[str] = []
-        for v in values:
-            for e in v or []:
-                if str(e["quality"]) not in qualities:
-                    qualities.append(str(e["quality"]))
-        for q in qualities:
-            out_cols.append(q if q not in taken else f"{name}.{q}")
-            taken.add(out_cols[-1])
-        plan.append((i, qualities))
-    out_rows = []
-    for r in rows:
-        cells: list = []
-        for i, qualities in plan:
-            if qualities is None:
-                cells.append(r[i])
-            elif r[i] is None:
-                cells.extend([None] * len(qualities))
-            else:
-                got = {str(e["quality"]): e["count"] for e in r[i]}
-                cells.extend(got.get(q, 0) for q in qualities)
-        out_rows.append(tuple(cells))
-    return out_cols, out_rows
-
-
-def _md_cell(v: Any) -> str:
-    text = "NULL" if v is None else json.dumps(_plain(v)) if isinstance(v, (list, dict)) else str(_plain(v))
-    return text.replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ")
-
-
-def format_markdown(columns: list[str], rows: list[tuple], max_rows: int = 200, truncated: bool = False) -> str:
-    """A GitHub-flavoured Markdown table (cells never cut; ``|`` escaped), numbers right-aligned, then a count line."""
-    max_rows = max_rows or len(rows)
-    shown = rows[:max_rows]
-    numeric = [bool(shown) and all(isinstance(r[i], (int, float, decimal.Decimal)) and not isinstance(r[i], bool)
-                                   or r[i] is None for r in shown) for i in range(len(columns))]
-    out = ["| " + " | ".join(_md_cell(c) for c in columns) + " |",
-           "| " + " | ".join("---:" if n else "---" for n in numeric) + " |"]
-    out += ["| " + " | ".join(_md_cell(v) for v in r) + " |" for r in shown]
-    if truncated or len(rows) > max_rows:
-        out.append(f"\n(first {len(shown)} rows shown; {_cut_note(max_rows)})")
-    else:
-        out.append(f"\n({len(rows)} row{'s' if len(rows) != 1 else ''})")
-    return "\n".join(out) + "\n"
-
-
 def render(table: pa.Table, fmt: str, max_rows: int = 200, truncated: bool = False) -> str:
     """``table`` as text: ``"table"`` (aligned columns), ``"markdown"``, ``"csv"`` or ``"json"`` (a list of objects).
 
-    In the table and markdown formats a column of per-quality ``{quality, count}`` lists (``by_quality``) is
-    shown as one column per quality (:func:`spread_quality_lists`); CSV and JSON keep the list as it is.
     ``truncated`` says the query had more rows than ``table`` (the table format says so in its last line).
+    Table and markdown show a per-quality list as one column per quality (:func:`quality_columns`).
     """
-    rows = table.to_pylist()
     if fmt == "json":
-        return json.dumps([_plain(r) for r in rows], indent=2) + "\n"
+        return json.dumps([_plain(r) for r in table.to_pylist()], indent=2) + "\n"
     if fmt == "csv":
         buf = io.StringIO()
         w = csv.writer(buf)
         w.writerow(table.column_names)
-        for r in rows:
+        for r in table.to_pylist():
             w.writerow([json.dumps(_plain(v)) if isinstance(v, (list, dict)) else _plain(v) for v in r.values()])
         return buf.getvalue()
-    columns, cells = spread_quality_lists(table.column_names, [tuple(r.values()) for r in rows])
+    columns, rows = quality_columns(table)
     if fmt == "markdown":
-        return format_markdown(columns, cells, max_rows, truncated)
-    return format_table(columns, cells, max_rows, truncated)
+        return format_markdown(columns, rows, max_rows, numeric=_numeric_columns(table, columns))
+    return format_table(columns, rows, max_rows, truncated)
 
 
-def _cell(v: Any) -> str:
+def _is_per_quality(type_: pa.DataType) -> bool:
+    """A list of ``{quality, count}`` structs (as ``row_day_summary.by_quality``)."""
+    return (pa.types.is_list(type_) or pa.types.is_large_list(type_)) and pa.types.is_struct(type_.value_type) \
+        and {type_.value_type.field(i).name for i in range(type_.value_type.num_fields)} == {"quality", "count"}
+
+
+def quality_columns(table: pa.Table) -> tuple[list[str], list[tuple]]:
+    """Column names and rows of ``table`` with every per-quality list spread into one column per quality.
+
+    The qualities are taken in the order the lists give them (the views order them by quality index);
+    a quality a row's list lacks is ``NULL`` there. The new columns are named after the qualities, or
+    ``<column>.<quality>`` when that name is taken or the table has several such lists.
+    """
+    spread = [name for name, field in zip(table.column_names, table.schema) if _is_per_quality(field.type)]
+    rows = table.to_pylist()
+    if not spread:
+        return table.column_names, [tuple(r.values()) for r in rows]
+    qualities = {name: list(dict.fromkeys(q["quality"] for r in rows for q in (r[name] or []) if q)) for name in spread}
+    taken = set(table.column_names)
+    bare = len(spread) == 1 and not (set(qualities[spread[0]]) & taken)
+    columns: list[str] = []
+    for name in table.column_names:
+        if name in qualities:
+            columns += [q if bare else f"{name}.{q}" for q in qualities[name]]
+        else:
+            columns.append(name)
+    out = []
+    for r in rows:
+        cells: list[Any] = []
+        for name in table.column_names:
+            if name in qualities:
+                have = {q["quality"]: q["count"] for q in (r[name] or []) if q}
+                cells += [have.get(q) for q in qualities[name]]
+            else:
+                cells.append(r[name])
+        out.append(tuple(cells))
+    return columns, out
+
+
+def _numeric_columns(table: pa.Table, columns: list[str]) -> list[bool]:
+    numeric = {name: pa.types.is_integer(f.type) or pa.types.is_floating(f.type) or pa.types.is_decimal(f.type)
+               for name, f in zip(table.column_names, table.schema)}
+    return [numeric.get(c, True) for c in columns]  # a spread quality column holds counts
+
+
+def _cell(v: Any, cut: bool = True) -> str:
     if v is None:
         return "NULL"
     if isinstance(v, float):
@@ -322,7 +303,7 @@ def _cell(v: Any) -> str:
         text = json.dumps(_plain(v))
     else:
         text = str(_plain(v))
-    return text if len(text) <= MAX_CELL else text[: MAX_CELL - 1] + "…"
+    return text if not cut or len(text) <= MAX_CELL else text[: MAX_CELL - 1] + "…"
 
 
 def format_table(columns: list[str], rows: list[tuple], max_rows: int = 200, truncated: bool = False) -> str:
@@ -337,4 +318,19 @@ def format_table(columns: list[str], rows: list[tuple], max_rows: int = 200, tru
     else:
         more = f" (showing {max_rows})" if len(rows) > max_rows else ""
         out.append(f"({len(rows)} row{'s' if len(rows) != 1 else ''}{more})")
+    return "\n".join(out) + "\n"
+
+
+def _markdown_cell(v: Any) -> str:
+    return _cell(v, cut=False).replace("\\", "\\\\").replace("|", "\\|").replace("\r", " ").replace("\n", " ")
+
+
+def format_markdown(columns: list[str], rows: list[tuple], max_rows: int = 200,
+                    numeric: list[bool] | None = None) -> str:
+    """A markdown (GitHub) pipe table: cells never cut, ``|`` escaped, numeric columns right-aligned."""
+    max_rows = max_rows or len(rows)
+    numeric = numeric or [False] * len(columns)
+    line = lambda cells: "| " + " | ".join(cells) + " |"  # noqa: E731
+    out = [line([_markdown_cell(c) for c in columns]), line(["---:" if n else "---" for n in numeric])]
+    out += [line([_markdown_cell(v) for v in r]) for r in rows[:max_rows]]
     return "\n".join(out) + "\n"

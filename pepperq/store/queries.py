@@ -9,6 +9,7 @@ from __future__ import annotations
 import datetime as dt
 import logging
 import os
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -94,15 +95,33 @@ class StoreQueries(NightPublisher):
     def refresh_views(self, retries: int = 20, delay_s: float = 0.25) -> list[str]:
         """Publish changed nights, then (re)create the SQL views from ``sql/*.sql``; returns the view names.
 
-        Also copies the SQL applied into ``<root>/sql/`` so the store is self-describing. A
-        ``pepperq.duckdb`` that is not a DuckDB database any more (overwritten) holds nothing but
-        views: it is moved aside to ``pepperq.duckdb.broken-<id>`` (logged) and made again.
+        The views written into ``pepperq.duckdb`` read the published files through absolute paths
+        (:func:`rooted_sql`), so any DuckDB client opens the database from any folder; a store moved
+        or copied elsewhere is pointed at its new folder by the next refresh or by :meth:`rehome`.
+        Also copies the SQL applied into ``<root>/sql/`` (as written, with relative paths) so the store
+        is self-describing. A ``pepperq.duckdb`` that is not a DuckDB database any more (overwritten)
+        holds nothing but views: it is moved aside to ``pepperq.duckdb.broken-<id>`` (logged) and made again.
 
         Raises:
             StoreError: the database stays locked by another process, or a view fails to bind.
         """
         self.init()
         self.publish_all()
+        return self.rehome(retries=retries, delay_s=delay_s)
+
+    def rehome(self, retries: int = 20, delay_s: float = 0.25) -> list[str]:
+        """(Re)create the views of ``pepperq.duckdb`` over this folder's published files; returns the view names.
+
+        :meth:`refresh_views` without publishing: after a store was moved or copied (``mv``, ``rsync``,
+        a backup restored elsewhere) its database's views still name the old folder (a copy would even
+        read the original's files); this points them here. Changes nothing but the database and
+        ``<root>/sql/``.
+
+        Raises:
+            StoreError: not a store, the database stays locked by another process, or a view fails to bind.
+        """
+        if not (self.root / PUBLISHED_DIR).is_dir():
+            raise StoreError(f"{self.root}: not a pepperq store (no {PUBLISHED_DIR}/ folder); run a night first")
         files = self.sql_files()
         problem = self._database_problem()
         if problem:
@@ -129,6 +148,17 @@ class StoreQueries(NightPublisher):
         log.info("store %s: %d views refreshed", self.root, len(views))
         return views
 
+    def database_root(self) -> Path | None:
+        """The folder whose published files ``pepperq.duckdb``'s views read (``None``: no database, or
+        views with relative paths, as a store refreshed before pepperq wrote absolute ones)."""
+        if not self.db_path.is_file() or self._database_problem():
+            return None
+        con = _connect_with_retry(self.db_path, read_only=True, retries=20, delay_s=0.25)
+        try:
+            return _views_root(con)
+        finally:
+            con.close()
+
     def connect(
         self, retries: int = 20, delay_s: float = 0.25, snapshot: bool = False, allow_files: bool = True,
         nights: tuple[dt.date | str, dt.date | str] | None = None,
@@ -153,18 +183,17 @@ class StoreQueries(NightPublisher):
         """
         if not allow_files:
             return self.sandboxed(allow_files=False)
-        con = None
         if self.db_path.is_file() and not snapshot:
             con = _connect_with_retry(self.db_path, read_only=True, retries=retries, delay_s=delay_s)
             con.execute("SET file_search_path = ?", [str(self.root)])
-            elsewhere = _views_root_elsewhere(con, self.root)
-            if elsewhere:  # a copied or moved store: its database's views still read the old folder
-                log.warning("%s: its views read %s (the store was moved or copied); reading this store's files "
-                            "instead. `pepperq store rehome --store %s` points the database here",
-                            self.db_path, elsewhere, self.root)
-                con.close()
-                con = None
-        if con is None:
+            elsewhere = _views_root(con)
+            if elsewhere is not None and elsewhere != Path(os.path.abspath(self.root)):
+                con.close()  # a moved or copied store: its database reads the old folder's files
+                log.warning("%s: its views read %s, not this store (moved or copied?); reading this store's files "
+                            "instead. `pepperq store rehome --store %s` points the database here", self.db_path,
+                            elsewhere / PUBLISHED_DIR, self.root)
+                con = self._memory_views()
+        else:
             con = self._memory_views()
             self._pin_published(con, nights if snapshot else None)
         con.execute("SET lock_configuration = true")
@@ -277,6 +306,37 @@ class StoreQueries(NightPublisher):
             con.close()
 
 
+#: A path in the view SQL relative to the store root: a quoted string literal starting ``published/``.
+_RELATIVE_PATH = re.compile(r"'(" + PUBLISHED_DIR + r"/[^']*)'")
+#: Characters DuckDB's file globbing gives a meaning to: a store path holding one cannot be named in a view.
+_GLOB_CHARACTERS = frozenset("*?[]{}")
+
+
+def rooted_sql(sql: str, root: Path) -> str:
+    """``sql`` with every ``'published/...'`` path literal made absolute under ``root``.
+
+    DuckDB keeps no setting in a database file (``file_search_path`` included, checked with 1.5.6), so
+    views over relative paths only work from the store folder; with absolute paths any client opens
+    ``pepperq.duckdb`` from anywhere. ``sql/`` keeps the relative form, runnable from the store folder.
+    A store path holding a character DuckDB reads as a file pattern (``*?[]{}``) keeps the relative
+    paths (logged): such a path cannot be named in a pattern.
+    """
+    prefix = os.path.abspath(root)
+    if set(prefix) & _GLOB_CHARACTERS:
+        log.warning("%s: the store's path holds one of %s, which DuckDB reads as a file pattern: pepperq.duckdb's "
+                    "views keep relative paths (open it from the store folder)", prefix, "".join(sorted(_GLOB_CHARACTERS)))
+        return sql
+    quoted = prefix.replace("'", "''")
+    return _RELATIVE_PATH.sub(lambda m: f"'{quoted}/{m.group(1)}'", sql)
+
+
+def _views_root(con: duckdb.DuckDBPyConnection) -> Path | None:
+    """The store folder the ``counts`` view of ``con``'s database reads (``None``: relative paths, or no view)."""
+    row = con.execute("SELECT sql FROM duckdb_views() WHERE view_name = 'counts' AND NOT internal").fetchone()
+    found = re.search(r"'((?:[^']|'')*)/" + PUBLISHED_DIR + r"/date=\*/counts\.parquet'", row[0]) if row else None
+    return Path(found.group(1).replace("''", "'")) if found else None
+
+
 def _connect_with_retry(path: Path, read_only: bool, retries: int, delay_s: float) -> duckdb.DuckDBPyConnection:
     """Open the DuckDB file, waiting while another process holds its write lock."""
     last: Exception | None = None
@@ -289,37 +349,3 @@ def _connect_with_retry(path: Path, read_only: bool, retries: int, delay_s: floa
             last = exc
             time.sleep(delay_s)
     raise StoreError(f"{path}: the store database stays locked by another process: {last}")
-
-
-def rooted_sql(sql: str, root: Path) -> str:
-    """View SQL with the store-relative ``'published/...`` paths made absolute under ``root``.
-
-    ``pepperq.duckdb`` gets its views this way, so any DuckDB client opens it from any folder (DuckDB does
-    not keep ``file_search_path`` in a database file). A moved or copied store is pointed at its new folder
-    by :meth:`refresh_views` (``pepperq store rehome``). A root holding glob characters (``*?[{``) would
-    make the paths patterns: such a store keeps relative paths (open it from its folder), logged.
-    """
-    posix = Path(root).as_posix().rstrip("/")
-    if any(c in posix for c in "*?[]{}"):
-        log.warning("%s: glob characters in the store path; its database views keep relative paths (open it "
-                    "from inside the store folder)", root)
-        return sql
-    return sql.replace("'published/", "'" + posix.replace("'", "''") + "/published/")
-
-
-def _views_root_elsewhere(con: duckdb.DuckDBPyConnection, root: Path) -> str | None:
-    """The other folder the database's ``counts`` view reads (a moved / copied store), or ``None``."""
-    try:
-        row = con.execute("SELECT sql FROM duckdb_views() WHERE view_name = 'counts' AND NOT internal").fetchone()
-    except duckdb.Error:
-        return None
-    if not row or "'published/" in row[0]:
-        return None  # no view yet, or relative paths (a database of before): resolved by file_search_path
-    here = "'" + Path(root).as_posix().rstrip("/").replace("'", "''") + "/published/"
-    if here in row[0]:
-        return None
-    start = row[0].find("read_parquet('")
-    if start < 0:
-        return None
-    path = row[0][start + len("read_parquet('"):].split("/published/")[0]
-    return path.replace("''", "'")

@@ -10,7 +10,6 @@ import pytest
 
 from pepperq.cli import main
 from pepperq.store import TrackStore
-from pepperq.store.cli import spread_quality_lists
 from tests.store.test_track_store import write
 
 SUMMARY = "SELECT row, fruit, by_quality FROM row_day_summary ORDER BY row"
@@ -50,7 +49,7 @@ def test_markdown_output(store: Path, capsys) -> None:
     assert header[:2] == ["row", "fruit"] and len(header) == 2 + len(doc[0]["by_quality"])
     assert lines[1].startswith("| --- | ---: |")  # text left, numbers right
     assert [c.strip() for c in lines[2].strip("|").split("|")][:2] == ["r01", str(doc[0]["fruit"])]
-    assert lines[-1] == "(2 rows)"
+    assert len(lines) == 4  # header, rule, two rows
     # A '|' inside a value is escaped, so the table keeps its columns.
     assert main(["sql", "SELECT 'a|b' AS x, 1 AS n", "--store", str(store), "--format", "markdown"]) == 0
     assert "| a\\|b | 1 |" in capsys.readouterr().out
@@ -71,9 +70,9 @@ def test_sql_from_a_file_and_from_stdin(store: Path, tmp_path: Path, capsys, mon
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["sql"], "either as the argument or with --file"),
-    (["sql", "SELECT 1", "--file", "q.sql"], "either as the argument or with --file"),
-    (["sql", "--file", "missing.sql"], "missing.sql: cannot read the SQL file"),
+    (["sql"], "give the SQL as the argument or with --file (one of them"),
+    (["sql", "SELECT 1", "--file", "q.sql"], "give the SQL as the argument or with --file, not both"),
+    (["sql", "--file", "missing.sql"], "--file missing.sql: no such file"),
     (["sql", "   "], "no SQL in it"),
 ])
 def test_bad_sql_sources_exit_2_with_the_reason(store: Path, capsys, argv, message, monkeypatch, tmp_path) -> None:
@@ -81,12 +80,3 @@ def test_bad_sql_sources_exit_2_with_the_reason(store: Path, capsys, argv, messa
     assert main(argv + ["--store", str(store)]) == 2
     assert message in capsys.readouterr().err
 
-
-def test_spread_keeps_other_columns_and_handles_null_and_missing_qualities() -> None:
-    cols, rows = spread_quality_lists(
-        ["green", "q"], [("x", [{"quality": "green", "count": 2}]), ("y", None),
-                         ("z", [{"quality": "red", "count": 1}])])
-    assert cols == ["green", "q.green", "red"]  # 'green' was taken by a column of the query
-    assert rows == [("x", 2, 0), ("y", None, None), ("z", 0, 1)]
-    # A list of other structs is left alone.
-    assert spread_quality_lists(["l"], [([{"a": 1}],)]) == (["l"], [([{"a": 1}],)])

@@ -68,7 +68,7 @@ def test_a_copied_store_reads_its_own_files_and_rehome_points_the_database_at_it
         con = copy.connect()  # the database file's views, unless they read another folder
         assert con.execute("SELECT sum(count)::INT FROM counts").fetchone()[0] == 8
         con.close()
-    assert "the store was moved or copied" in caplog.text and "pepperq store rehome" in caplog.text
+    assert "not this store (moved or copied?)" in caplog.text and "pepperq store rehome" in caplog.text
     assert _stock_count(copy.db_path, tmp_path) == "3"  # the database still reads the original store
     assert main(["store", "rehome", "--store", str(copy_root)]) == 0
     assert str(copy_root) in capsys.readouterr().out
