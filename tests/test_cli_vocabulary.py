@@ -102,3 +102,12 @@ def test_argument_types(fn, good, bad):
     for text in bad:
         with pytest.raises(argparse.ArgumentTypeError):
             fn(text)
+
+
+def test_python_dash_m_pepperq_is_the_pepperq_command():
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "pepperq", "sql"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2
+    assert "pepperq sql: error: give the SQL" in done.stderr
