@@ -51,7 +51,7 @@ from pepperq.config import load_farm_config
 from pepperq.store.track_store import new_run_id
 
 __all__ = ["nightly", "backfill", "process_sub_regions", "make_task_runner", "default_night", "tracker_settings_of",
-           "detector_threads_here", "NightParameters", "build_parser", "main"]
+           "detector_threads_here", "NightParameters", "build_parser", "main", "with_promoted_model"]
 
 #: The farm's timezone when none is given (the paper's farm is in Queensland).
 DEFAULT_TIMEZONE = "Australia/Brisbane"
@@ -76,8 +76,24 @@ def tracker_settings_of(params: NightParameters | Mapping[str, Any]) -> pipeline
     """
     if not isinstance(params, NightParameters):
         params = NightParameters.model_validate(params["params"] if "params" in params else params)
+    params = with_promoted_model(params)
     return pipeline.resolve_tracker_settings(params.model, params.farm_config, params.tracker,
                                              params.tracker_settings, require_tuned=True)
+
+
+def with_promoted_model(params: NightParameters) -> NightParameters:
+    """The parameters with the store's promoted model (``pepperq models promote``) when none is given.
+
+    An explicit ``model`` wins. The promoted model's copy in the store has its tuned tracker settings beside
+    it (``<store>/models/<sha>/model.json``), so they become the model's tuned settings (the usual precedence
+    then applies: ``tracker`` > the farm config's ``[tracker]`` > the model's).
+    """
+    if params.model is not None:
+        return params
+    from pepperq.store.models_registry import ModelRegistry
+
+    path = ModelRegistry(params.store).current_model_path()
+    return params if path is None else params.model_copy(update={"model": str(path)})
 
 
 def _is_io_error(task, task_run, state) -> bool:
@@ -241,7 +257,7 @@ def nightly(*, date: str | None = None, params: NightParameters = NightParameter
         or a ``Failed`` state named ``Partial`` (some sub-regions failed) carrying the same summary.
     """
     logger = get_run_logger()
-    params = params.absolute()
+    params = with_promoted_model(params.absolute())
     farm = load_farm_config(params.farm_config)
     settings = tracker_settings_of(params)
     date = date or default_night(params.timezone or farm.timezone)

@@ -17,6 +17,7 @@ STAGE_MODULES = (
     "pepperq.simulate.cli",
     "pepperq.detect.cli",
     "pepperq.evaluate.cli",
+    "pepperq.evaluate.farm_cli",
     "pepperq.store.cli",
     "pepperq.report.cli",
 )

@@ -278,10 +278,17 @@ def _query_night(store, date: dt.date, start: dt.date, tolerance_m: float) -> _N
             unusable=_unusable_notes(run_report_query(con, "report_unusable", [date])),
             refused=tuple(RefusedFolder(r["folder"], r["reason"])
                           for r in run_report_query(con, "report_refused", [date])),
-            tracker_sources=tuple(r["source"] for r in run_report_query(con, "report_tracker", [date])),
+            tracker_sources=tuple(_counted_by(r) for r in run_report_query(con, "report_tracker", [date])),
         )
     finally:
         con.close()
+
+
+def _counted_by(r: dict[str, Any]) -> str:
+    """One ``report_tracker`` line in words: the settings' source, their hash, and the models that counted."""
+    models = r["models"] or []
+    named = ", ".join(models) if len(models) <= 3 else f"{len(models)} model versions"
+    return f"{r['source']} (settings {', '.join(r['settings'] or []) or 'not recorded'}; model {named or 'unknown'})"
 
 
 def _quality_index(qualities: QualityClasses) -> Callable[[str, str], int]:
