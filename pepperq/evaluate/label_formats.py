@@ -8,13 +8,15 @@ check a written file, and to read a tool's file back) converts back:
   Roboflow and Label Studio's converters. :func:`pepperq.detect.data.load_coco` reads it.
 - **CVAT for images 1.1 XML** (``cvat_annotations.xml``): ``<annotations><version>1.1</version><meta>``
   with the task's labels, then one ``<image id name width height>`` per frame holding
-  ``<box label xtl ytl xbr ybr occluded z_order source>`` (pixels, top-left / bottom-right). ``name`` is
-  the image's file name as uploaded to the task.
+  ``<box label xtl ytl xbr ybr occluded z_order source>`` (pixels, top-left / bottom-right), as
+  https://docs.cvat.ai/docs/other/xml_format documents it (labels of ``<type>bbox</type>``, image ids in
+  lexical order of the names). ``name`` is the image's file name as uploaded to the task.
 - **Label Studio JSON tasks** (``label_studio_tasks.json``): a list of ``{"data": {"image": URL},
   "predictions": [{"model_version", "score", "result": [...]}]}``; each result is a ``rectanglelabels``
   region whose ``value`` has ``x, y, width, height`` in **percent** of ``original_width`` /
   ``original_height`` and ``rectanglelabels: [quality]``, with ``from_name`` / ``to_name`` matching the
-  labelling config written beside it (``label_studio_config.xml``).
+  labelling config written beside it (``label_studio_config.xml``), as https://labelstud.io/guide/predictions
+  documents pre-annotations.
 """
 
 from __future__ import annotations
@@ -76,9 +78,10 @@ def cvat_xml(images: Sequence[LabelledImage], qualities: Sequence[str], task_nam
     for q in qualities:
         label = ET.SubElement(labels, "label")
         ET.SubElement(label, "name").text = q
-        ET.SubElement(label, "type").text = "rectangle"
+        ET.SubElement(label, "type").text = "bbox"  # the documented label types: any, bbox, polygon, ...
         ET.SubElement(label, "attributes")
-    for i, im in enumerate(images):
+    # The documented image id is "the index in lexical order of images" (CVAT matches by name, then by id).
+    for i, im in enumerate(sorted(images, key=lambda im: Path(im.file_name).name)):
         node = ET.SubElement(root, "image", id=str(i), name=Path(im.file_name).name, width=str(im.width),
                              height=str(im.height))
         for (x1, y1, x2, y2), q in zip(im.xyxy.tolist(), im.quality.tolist()):

@@ -200,3 +200,91 @@ def test_cli_refuses_a_model_file_that_does_not_load_and_a_full_out_folder(farm,
     assert main(["select-frames", "--captures", str(farm), "--date", DATE, "--out", str(full)]) == 2
     assert "holds files already" in capsys.readouterr().err
     assert (full / "keep.txt").read_text() == "earlier work"
+
+
+# The three import formats, each checked against the structure its tool documents:
+# COCO (cocodataset.org #format-data), CVAT for images 1.1 (docs.cvat.ai/docs/other/xml_format, "Annotation"),
+# Label Studio pre-annotations (labelstud.io/guide/predictions, rectanglelabels in percent).
+def _check_coco(doc: dict, n_images: int) -> None:
+    assert {"images", "annotations", "categories"} <= set(doc)
+    cats = {c["id"]: c["name"] for c in doc["categories"]}
+    assert len(cats) == len(doc["categories"]) and all(isinstance(i, int) for i in cats)
+    ids = [im["id"] for im in doc["images"]]
+    assert len(set(ids)) == len(ids) == n_images
+    sizes = {im["id"]: (im["width"], im["height"]) for im in doc["images"]}
+    assert all(isinstance(im["file_name"], str) for im in doc["images"])
+    assert len({a["id"] for a in doc["annotations"]}) == len(doc["annotations"])
+    for a in doc["annotations"]:
+        assert a["image_id"] in sizes and a["category_id"] in cats and a["iscrowd"] == 0
+        x, y, w, h = a["bbox"]
+        iw, ih = sizes[a["image_id"]]
+        assert 0 <= x and 0 <= y and w > 0 and h > 0 and x + w <= iw + 0.01 and y + h <= ih + 0.01
+        assert a["area"] == pytest.approx(w * h, rel=1e-3)
+
+
+def _check_cvat(text: str, qualities) -> None:
+    assert text.startswith('<?xml version="1.0" encoding="utf-8"?>')
+    root = ET.fromstring(text)
+    assert root.tag == "annotations" and root.findtext("version") == "1.1"
+    task = root.find("meta/task")
+    assert task.findtext("mode") == "annotation"
+    labels = task.findall("labels/label")
+    assert [lb.findtext("name") for lb in labels] == list(qualities)
+    assert all(lb.findtext("type") in ("any", "bbox") for lb in labels)
+    images = root.findall("image")
+    assert int(task.findtext("size")) == len(images)
+    assert [int(im.get("id")) for im in images] == list(range(len(images)))
+    assert [im.get("name") for im in images] == sorted(im.get("name") for im in images)  # ids in lexical order
+    for im in images:
+        w, h = int(im.get("width")), int(im.get("height"))
+        for b in im:
+            assert b.tag == "box" and b.get("label") in qualities
+            assert b.get("occluded") in ("0", "1") and int(b.get("z_order")) == 0 and b.get("source") in ("manual", "auto")
+            xtl, ytl, xbr, ybr = (float(b.get(k)) for k in ("xtl", "ytl", "xbr", "ybr"))
+            assert 0 <= xtl < xbr <= w + 0.01 and 0 <= ytl < ybr <= h + 0.01
+
+
+def _check_label_studio(tasks: list, config_text: str, qualities) -> None:
+    config = ET.fromstring(config_text)
+    image_tag, rect = config.find("Image"), config.find("RectangleLabels")
+    assert image_tag.get("value") == "$image" and rect.get("toName") == image_tag.get("name")
+    assert [lb.get("value") for lb in rect.findall("Label")] == list(qualities)
+    assert isinstance(tasks, list) and tasks
+    for t in tasks:
+        assert isinstance(t["data"]["image"], str)
+        (pred,) = t["predictions"]
+        assert isinstance(pred["model_version"], str) and 0 <= pred["score"] <= 1
+        for r in pred["result"]:
+            assert r["type"] == "rectanglelabels" and isinstance(r["id"], str)
+            assert r["from_name"] == rect.get("name") and r["to_name"] == image_tag.get("name")
+            assert isinstance(r["original_width"], int) and isinstance(r["original_height"], int)
+            v = r["value"]
+            assert len(v["rectanglelabels"]) == 1 and v["rectanglelabels"][0] in qualities
+            assert 0 <= v["x"] and 0 <= v["y"] and v["width"] > 0 and v["height"] > 0
+            assert v["x"] + v["width"] <= 100.001 and v["y"] + v["height"] <= 100.001
+        assert len({r["id"] for r in pred["result"]}) == len(pred["result"])
+
+
+def test_written_files_follow_each_tools_documented_import_format(farm, tmp_path):
+    qualities = ("green", "mixed", "red")
+    s = SelectionSettings(n=6)
+    picks, seen = select_frames(farm, DATE, ScoreByFrame(), s)
+    files = write_selection(picks, tmp_path / "sel", qualities, s, "stub@0", seen)
+    _check_coco(json.loads(files["coco"].read_text()), len(picks))
+    _check_cvat(files["cvat"].read_text(), qualities)
+    _check_label_studio(json.loads(files["label_studio"].read_text()), files["label_studio_config"].read_text(),
+                        qualities)
+    # The checks catch a wrong file: pixel boxes where Label Studio wants percent.
+    tasks = json.loads(files["label_studio"].read_text())
+    r = next(r for t in tasks for r in t["predictions"][0]["result"])
+    r["value"]["x"], r["value"]["width"] = 600.0, 40.0
+    with pytest.raises(AssertionError):
+        _check_label_studio(tasks, files["label_studio_config"].read_text(), qualities)
+
+
+def test_an_empty_night_frame_set_writes_valid_empty_files(tmp_path):
+    qualities = ("green", "mixed", "red")
+    files = write_selection([], tmp_path / "sel", qualities, SelectionSettings(), "stub@0", 0)
+    _check_coco(json.loads(files["coco"].read_text()), 0)
+    _check_cvat(files["cvat"].read_text(), qualities)
+    assert json.loads(files["label_studio"].read_text()) == []
