@@ -38,7 +38,8 @@ from pepperq.capture.manifest import CaptureError, SubRegionRef, find_sub_region
 from pepperq.capture.sources import batched, open_frames
 from pepperq.types import Detections, FrameDetector
 
-__all__ = ["Candidate", "SelectionSettings", "describe_frame", "frame_uncertainty", "pick_frames", "select_frames"]
+__all__ = ["Candidate", "SelectionSettings", "describe_frame", "frame_uncertainty", "night_candidates", "pick_frames",
+           "select_frames", "write_selection"]
 
 log = logging.getLogger(__name__)
 
@@ -205,19 +206,9 @@ def pick_frames(cands: Sequence[Candidate], s: SelectionSettings) -> list[Candid
     return [cands[i] for i in picked]
 
 
-def select_frames(captures: str | Path, date: str | dt.date, detector: FrameDetector, settings: SelectionSettings,
-                  rows: Sequence[str] | None = None) -> tuple[list[Candidate], int]:
-    """Pick frames worth labelling from one night (see the module doc).
-
-    Args:
-        captures: the capture root (``<captures>/<date>/<row>/<sub_region>/``).
-        date: the night, ``YYYY-MM-DD``.
-        detector: the current model (its boxes become the pre-labels).
-        settings: how to pick.
-        rows: only these rows (default all).
-
-    Returns:
-        (the picks, the number of candidates looked at).
+def night_candidates(captures: str | Path, date: str | dt.date, detector: FrameDetector, settings: SelectionSettings,
+                     rows: Sequence[str] | None = None) -> list[Candidate]:
+    """Every candidate frame of one night (every ``stride``-th frame), scored by ``detector``, foliage binned.
 
     Raises:
         CaptureError: no captures for that night, an unknown row, or no readable frame in the night.
@@ -242,8 +233,29 @@ def select_frames(captures: str | Path, date: str | dt.date, detector: FrameDete
     if not cands:
         raise CaptureError(f"{captures / day.isoformat()}: no readable frame in {len(found.found)} sub-region(s)")
     _bin_foliage(cands)
+    return cands
+
+
+def select_frames(captures: str | Path, date: str | dt.date, detector: FrameDetector, settings: SelectionSettings,
+                  rows: Sequence[str] | None = None) -> tuple[list[Candidate], int]:
+    """Pick frames worth labelling from one night (see the module doc).
+
+    Args:
+        captures: the capture root (``<captures>/<date>/<row>/<sub_region>/``).
+        date: the night, ``YYYY-MM-DD``.
+        detector: the current model (its boxes become the pre-labels).
+        settings: how to pick.
+        rows: only these rows (default all).
+
+    Returns:
+        (the picks, the number of candidates looked at).
+
+    Raises:
+        CaptureError: no captures for that night, an unknown row, or no readable frame in the night.
+    """
+    cands = night_candidates(captures, date, detector, settings, rows)
     picks = pick_frames(cands, settings)
-    log.info("night %s: %d of %d candidate frames picked", day, len(picks), len(cands))
+    log.info("night %s: %d of %d candidate frames picked", date, len(picks), len(cands))
     return picks, len(cands)
 
 
