@@ -9,10 +9,11 @@ export PREFECT_LOGGING_LEVEL ?= WARNING
 # Prefect gives its ephemeral server 20 s to start; on a loaded 2-core machine that is not always enough.
 export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS ?= 120
 
-.PHONY: install demo test test-fast bench browser clean help
+.PHONY: install demo demo-farm test test-fast bench browser clean help
 
 help:
 	@echo "make demo   - simulate a small farm for a few nights and run the nightly flow on it"
+	@echo "make demo-farm - the farm's truth loop: hand counts, select-frames, fine-tune, promote, rerun"
 	@echo "make test   - run the test suite"
 	@echo "make bench  - run the benchmarks (results in benchmarks/results/)"
 
@@ -43,6 +44,11 @@ demo: $(STAMP)
 	@# Prefect creates its home folder but not the parents: on a fresh clone work/ does not exist yet.
 	@mkdir -p "$${PREFECT_HOME:-$(CURDIR)/work/prefect-home}"
 	PREFECT_HOME=$${PREFECT_HOME:-$(CURDIR)/work/prefect-home} $(PY) -m flows.demo
+
+# The farm's own truth loop on a simulated farm in another look (flows/demo_farm.py; about 20 min on 2 cores).
+demo-farm: $(STAMP)
+	@mkdir -p "$${PREFECT_HOME:-$(CURDIR)/work/prefect-home}"
+	PREFECT_HOME=$${PREFECT_HOME:-$(CURDIR)/work/prefect-home} $(PY) -m flows.demo_farm
 
 test: $(STAMP) browser
 	PREFECT_HOME=$$(mktemp -d) $(PY) -m pytest -q --timeout=900

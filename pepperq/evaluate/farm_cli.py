@@ -277,8 +277,8 @@ def _promote(args: argparse.Namespace) -> int:
                                   "quality_accuracy": baseline["quality_accuracy"]}
         if evaluation["f1"] < baseline["f1"] and not args.force:
             return _fail(f"refused: {args.model} evaluates worse than the current model on the farm's held-out "
-                         f"frames (F1@0.4 {100 * evaluation['f1']:.1f} < {100 * baseline['f1']:.1f}); nothing "
-                         "changed (--force to promote it anyway)")
+                         f"frames (F1@0.4 {100 * evaluation['f1']:.1f} < {100 * baseline['f1']:.1f}); not "
+                         "promoted, the current model stays (--force to promote it anyway)")
     elif not args.force:
         return _fail("no held-out frames to compare the model with the current one on: give --coco and --images "
                      "(the farm's labelled frames), or --force")
