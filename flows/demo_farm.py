@@ -1,6 +1,6 @@
 """``make demo-farm``: the farm's own truth loop on a simulated farm that looks unlike the training farms.
 
-1. simulate two nights of a farm in another look (:data:`pepperq.simulate.look.NEW_FARM_LOOK`: other foliage,
+1. simulate a night of a farm in another look (:data:`pepperq.simulate.look.NEW_FARM_LOOK`: other foliage,
    lamp, fruit skin and camera) and run night 1 through the nightly flow with the shipped model;
 2. a scout counts ``--hand-counted`` sub-regions by hand (the simulator's truth with a scout's noise:
    each fruit missed with 3 % and counted twice with 1 % probability) -> ``pepperq hand-counts import``;
@@ -8,7 +8,7 @@
    "corrected" from the simulator's truth (a person would correct the pre-labels in CVAT / Label Studio);
 4. fine-tune the shipped model on them (``pepperq train --init`` recipe), tune its tracker on the hand counts
    (``pepperq tune-tracker --hand-counts``), and ``pepperq models promote`` it, checked on the farm's
-   held-out labelled frames (night 2, never trained on);
+   held-out labelled frames (two other rows of the farm, never trained on);
 5. rerun night 1 through the same flow with its default parameters: it counts with the promoted model and
    its tuned settings; print the count error before and after on the sub-regions nobody counted by hand.
 
@@ -113,14 +113,19 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(out)
     captures, store, work = out / "captures", out / "store", out / "work"
     work.mkdir(parents=True)
-    start = min(dt.date(2026, 12, 1), dt.date.today() - dt.timedelta(days=2))
-    night, heldout_night = start.isoformat(), (start + dt.timedelta(days=1)).isoformat()
-    spec = FarmSpec(seed=args.seed, start_date=start, days=2, rows=tuple(f"row-{i + 1:02d}" for i in range(args.rows)),
+    start = min(dt.date(2026, 12, 1), dt.date.today() - dt.timedelta(days=1))
+    night = start.isoformat()
+    spec = FarmSpec(seed=args.seed, start_date=start, days=1, rows=tuple(f"row-{i + 1:02d}" for i in range(args.rows)),
                     sub_regions_per_row=args.sub_regions, frames_per_sub_region=args.frames, foliage=("dense",))
-    print(f"1. simulating a farm in another look: 2 nights x {args.rows} rows x {args.sub_regions} sub-regions x "
-          f"{args.frames} frames -> {captures}", flush=True)
+    # The farm's held-out labelled frames: two other rows of the same farm (same look), never trained on.
+    held_spec = FarmSpec(seed=args.seed + 1000, start_date=start, days=1, rows=("row-91", "row-92"),
+                         sub_regions_per_row=2, frames_per_sub_region=args.frames, foliage=("dense",))
+    print(f"1. simulating a farm in another look: {args.rows} rows x {args.sub_regions} sub-regions x {args.frames} "
+          f"frames -> {captures} (+ 2 held-out rows)", flush=True)
     simulate_farm(captures, spec)
     restyle_captures(captures, NEW_FARM_LOOK)
+    simulate_farm(out / "heldout_captures", held_spec)
+    restyle_captures(out / "heldout_captures", NEW_FARM_LOOK)
     params = NightParameters(captures=str(captures), store=str(store), reports_dir=str(out / "reports"),
                              max_parallel=1)
     print(f"   tracker settings: {tracker_settings_of(params).source}", flush=True)
@@ -181,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         _cli(["tune-tracker", "--hand-counts", "--captures", str(captures), "--store", str(store), "--detections",
               "model", "--model", str(model), "--tracker-json", str(base), "--threads", str(args.threads),
               "--json", str(tuned)])
-    held = export_coco(captures, work / "heldout", every_nth_frame=10, dates=[heldout_night])
+    held = export_coco(out / "heldout_captures", work / "heldout", every_nth_frame=10)
     refused = _cli(["models", "promote", str(model), "--store", str(store), "--coco", str(held), "--images",
                     str(held.parent), "--tracker-json", str(tuned), "--reason",
                     f"fine-tuned on {args.label} selected frames of this farm", "--threads", str(args.threads)],
