@@ -18,6 +18,7 @@ STAGE_MODULES = (
     "pepperq.detect.cli",
     "pepperq.evaluate.cli",
     "pepperq.store.cli",
+    "pepperq.store.hand_counts_cli",
     "pepperq.report.cli",
 )
 

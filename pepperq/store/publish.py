@@ -23,6 +23,7 @@ from pepperq.store.layout import (
     ATTEMPTS_DIR, DATA_DIR, NIGHT_FILES, PUBLISHED_DIR, SEED_DATE, SOURCES_NAME, STALE_TMP_AGE_S, StoreLayout,
     _date_text, _file_metadata, _fsync_path, _is_date, _read_json, _remove_entry, _with_keys, new_run_id,
 )
+from pepperq.store.hand_counts_files import HAND_COUNTS_DIR, current_hand_counts, read_hand_counts_file
 from pepperq.store.manifest import empty_file_problems, manifest_problems, write_manifest
 from pepperq.store.schema import PUBLISHED, RUNS, SLICE_TABLES, TABLES
 
@@ -46,7 +47,7 @@ class NightPublisher(StoreLayout):
         adir = self.root / ATTEMPTS_DIR / f"date={date}"
         if adir.is_dir():
             attempts = sorted(str(p.relative_to(adir)) for p in adir.glob("row=*/sub_region=*/*.parquet"))
-        return {"slices": slices, "attempts": attempts}
+        return {"slices": slices, "attempts": attempts, "hand_counts": current_hand_counts(self.root, date)}
 
     def publish_night(self, date: dt.date | str, force: bool = False, retries: int = 3, deep: bool = False) -> bool:
         """Rebuild a night's published files (what the views read) if its slices or attempts changed,
@@ -80,7 +81,7 @@ class NightPublisher(StoreLayout):
                     return False
                 log.warning("night %s: published files changed behind the store's back (%s); republishing the "
                             "night from its slices", day, "; ".join(problems))
-            if not sources["slices"] and not sources["attempts"]:
+            if not sources["slices"] and not sources["attempts"] and not sources["hand_counts"]:
                 existed = link.is_symlink()
                 if existed:
                     os.unlink(link)
@@ -114,6 +115,8 @@ class NightPublisher(StoreLayout):
                 row_part, sr_part, _ = rel.split("/", 2)
                 t = pq.read_table(adir / rel, schema=RUNS)
                 parts["attempts"].append(_with_keys(t, row_part[4:], sr_part[len("sub_region="):]))
+            if sources["hand_counts"]:
+                parts["hand_counts"].append(read_hand_counts_file(self.root, day, sources["hand_counts"]))
             for name, schema in PUBLISHED.items():
                 table = pa.concat_tables(parts[name]) if parts[name] else schema.empty_table()
                 pq.write_table(table.cast(schema).replace_schema_metadata(_file_metadata()),
@@ -165,7 +168,7 @@ class NightPublisher(StoreLayout):
     def _days(self) -> list[str]:
         """Every night (YYYY-MM-DD) with slices, attempts or a published entry, sorted; the seed excluded."""
         days: set[str] = set()
-        for sub in (DATA_DIR, ATTEMPTS_DIR, PUBLISHED_DIR):
+        for sub in (DATA_DIR, ATTEMPTS_DIR, PUBLISHED_DIR, HAND_COUNTS_DIR):
             base = self.root / sub
             if base.is_dir():
                 days |= {p.name[5:] for p in base.glob("date=*") if _is_date(p.name[5:])}
@@ -222,7 +225,7 @@ class NightPublisher(StoreLayout):
         if foreign:
             return [foreign]
         sources = self._night_sources(day)
-        has_data = bool(sources["slices"] or sources["attempts"])
+        has_data = bool(sources["slices"] or sources["attempts"] or sources["hand_counts"])
         if not link.is_symlink():
             return [f"{shown}: not published, though the night has slices or attempts"] if has_data else []
         if not has_data:

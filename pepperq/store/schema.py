@@ -22,6 +22,7 @@ __all__ = [
     "SLICE_TABLES",
     "RUN_STATUSES",
     "PUBLISHED",
+    "HAND_COUNTS",
 ]
 
 #: Version of the schemas below; stored in ``store.json``, in every run record and in file metadata.
@@ -124,6 +125,24 @@ RUNS = pa.schema(
     ]
 )
 
+#: One row per quality class per hand-counted sub-region of a night (``pepperq hand-counts import``): what a scout
+#: counted by hand, to validate and tune the estimates on (:mod:`pepperq.store.hand_counts`). Stored per night
+#: under ``hand_counts/date=<date>/`` and published with the night, so it is pinned, sandboxed and verified alike.
+HAND_COUNTS = pa.schema(
+    [
+        ("row", pa.string()),
+        ("sub_region", pa.string()),
+        ("quality", pa.int16()),  # index in the night's quality classes (runs.qualities)
+        ("quality_name", pa.string()),
+        ("count", pa.int64()),
+        ("who", pa.string()),  # the scout
+        ("note", pa.string()),
+        ("source_file", pa.string()),  # the CSV's file name and line of this count
+        ("source_line", pa.int32()),
+        ("imported_at", _TS),
+    ]
+)
+
 #: Table name -> schema, for the tables the store writes.
 TABLES: dict[str, pa.Schema] = {"detections": DETECTIONS, "tracks": TRACKS, "counts": COUNTS, "runs": RUNS}
 
@@ -137,4 +156,5 @@ _KEYS = [pa.field("row", pa.string()), pa.field("sub_region", pa.string())]
 PUBLISHED: dict[str, pa.Schema] = {
     **{name: pa.schema(_KEYS + list(TABLES[name])) for name in SLICE_TABLES},
     "attempts": pa.schema(_KEYS + list(RUNS)),
+    "hand_counts": HAND_COUNTS,
 }

@@ -13,10 +13,12 @@ Layout under the store root (hive-partitioned by date and row)::
     attempts/date=YYYY-MM-DD/row=<row>/sub_region=<sr>/<run_id>.parquet
                                                  every processing attempt, ok or failed
     published/date=YYYY-MM-DD -> .night~<date>~<id>   symlink: the night as the views read it
-        .night~<date>~<id>/{detections,tracks,counts,runs,attempts}.parquet + sources.json
+        .night~<date>~<id>/{detections,tracks,counts,runs,attempts,hand_counts}.parquet + sources.json
                                                  + manifest.json (size, mtime, sha256 of each file)
     published/date=1970-01-01/                   zero-row files so the views bind on an empty store
     locks/date=YYYY-MM-DD.lock                   held (flock) by the nightly run writing that night
+    hand_counts/date=YYYY-MM-DD/<import id>.parquet   counts made by hand (pepperq hand-counts import);
+                                                 published with the night (pepperq.store.hand_counts_files)
 
 Atomicity: a slice's four files are written into a hidden directory, then one ``os.replace`` of
 the ``sub_region=<sr>`` symlink publishes them together. A crash at any point leaves the previous
@@ -71,6 +73,7 @@ from pepperq.store.layout import (
     STORE_META, SliceKey, _conform, _date_text, _file_metadata, _fsync_path, _remove_entry,
     default_sql_dir, host_name, new_run_id,
 )
+from pepperq.store.hand_counts_files import hand_counts_dir
 from pepperq.store.locking import flock_within
 from pepperq.store.queries import QueryResult, StoreQueries
 from pepperq.store.schema import RUNS, SLICE_TABLES, TABLES
@@ -370,6 +373,7 @@ class TrackStore(StoreQueries):
             found += [p for p in adir.glob("row=*/sub_region=*/.*.tmp")]
         pdir = self.root / PUBLISHED_DIR
         found += list(pdir.glob(f".night~{day}~*.tmp")) + list(pdir.glob(f".lnk~{day}~*"))
+        found += list(hand_counts_dir(self.root, day).glob(".*.tmp"))  # a killed hand-counts import
         removed = []
         for p in found:
             try:
