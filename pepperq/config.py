@@ -7,6 +7,8 @@ Unknown keys and out-of-range values are refused with a message naming the file 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -26,6 +28,8 @@ __all__ = [
     "farm_tracker",
     "from_mapping",
     "load_farm_config",
+    "settings_hash",
+    "settings_hash_of_record",
 ]
 
 T = TypeVar("T")
@@ -353,3 +357,43 @@ def _read_toml(p: Path) -> dict[str, Any]:
         raise ConfigError(f"{p}: config file not found") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+
+
+# --------------------------------------------------------------------------------------------- settings hash
+#: Keys of a run's ``tracker_params`` record that describe the settings rather than being them.
+_NOT_SETTINGS = ("settings_source",)
+
+
+def settings_hash(cfg: TrackerConfig, tracker_name: str = "paper") -> str:
+    """The id of one tracker configuration: 12 hex digits of a sha256 of its values and the tracker's name.
+
+    The one function every part of pepperq ties a measured error, a tuned setting or a run to its tracker
+    settings with. It hashes the values as :class:`TrackerConfig` holds them (so a record made before a
+    setting existed and one with that setting's default get the same id), never where they came from.
+    """
+    doc = {"tracker_name": tracker_name, **dataclasses.asdict(cfg)}
+    text = json.dumps(doc, sort_keys=True, separators=(",", ":"), default=list)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def settings_hash_of_record(tracker_params: str | Mapping[str, Any] | None) -> str:
+    """:func:`settings_hash` of the settings a run recorded (``runs.tracker_params``: JSON); ``""`` when none were.
+
+    ``settings_source`` is left out; ``tracker_name`` (absent: the paper's) is hashed with the values.
+    A record a :class:`TrackerConfig` cannot hold (written by another pepperq) is hashed as recorded.
+    """
+    if tracker_params is None or tracker_params == "":
+        return ""
+    try:
+        doc = json.loads(tracker_params) if isinstance(tracker_params, str) else dict(tracker_params)
+    except (TypeError, ValueError):
+        doc = None
+    if not isinstance(doc, dict):
+        return hashlib.sha256(str(tracker_params).encode()).hexdigest()[:12]
+    doc = {k: v for k, v in doc.items() if k not in _NOT_SETTINGS}
+    name = str(doc.pop("tracker_name", "paper"))
+    try:
+        return settings_hash(from_mapping(TrackerConfig, doc, "tracker_params"), name)
+    except (ConfigError, TypeError, ValueError):
+        text = json.dumps({"tracker_name": name, **doc}, sort_keys=True, separators=(",", ":"), default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:12]

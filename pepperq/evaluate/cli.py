@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from pepperq.config import ConfigError, TrackerConfig, from_mapping, load_farm_config
+from pepperq.evaluate import hand_counts_cli
 from pepperq.evaluate.grids import TUNING_GRIDS
 from pepperq.track.registry import tracker_names
 from pepperq.types import QualityClasses
@@ -252,6 +253,9 @@ def _sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+_HAND_COUNTS_PARTS = hand_counts_cli.CliParts(_tracker_config, _detector, _qualities, _write_json)
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("evaluate-counts", help="estimated vs ground-truth fruit counts (the paper's table)",
                               description="Track every sub-region and tabulate estimated vs ground-truth counts per "
@@ -264,6 +268,7 @@ def register(subparsers) -> None:
                    help="with --mot: write MOTChallenge gt / tracker files (TrackEval layout) under DIR")
     p.add_argument("--per-sub-region", action="store_true", help="print every sub-region, not only days")
     p.set_defaults(func=_evaluate_counts)
+    hand_counts_cli.add_evaluate_options(p, _HAND_COUNTS_PARTS)
 
     p = subparsers.add_parser("tune-tracker", help="grid-search tracker thresholds on a train split",
                               description="Grid search of gamma_dt, gamma_merge, gamma_bndry and the zones on the "
@@ -278,6 +283,7 @@ def register(subparsers) -> None:
                    "sub-region, or over the whole split")
     p.add_argument("--workers", type=int, default=1, help="processes evaluating grid points in parallel")
     p.set_defaults(func=_tune)
+    hand_counts_cli.add_tune_options(p, _HAND_COUNTS_PARTS)
 
     p = subparsers.add_parser("compare-trackers", help="paper tracker vs SORT / ByteTrack / OC-SORT",
                               description="Run the paper's tracker and the `trackers` package baselines on the same "

@@ -69,6 +69,15 @@ TUNING_GRIDS: dict[str, dict[str, tuple[float, ...]]] = {
         # A second box taking over a fruit overlapped the old track by 3-5 frames on farm 2.
         "relink_max_overlap_frames": (0, 6),
     },
+    # Tuning on a farm's hand counts (tune-tracker --hand-counts): a few dozen counted sub-regions supervise only
+    # totals, so few settings are searched, those a new look of the crop shifts most: the detection score limit
+    # and the track confirmation limits (a farm whose fruit score lower loses partly hidden ones first).
+    "hand_counts": {
+        "min_score": (0.3, 0.4, 0.5, 0.6, 0.7),
+        "min_track_detections": (5, 10, 15),
+        "min_track_mean_score": (0.5, 0.6, 0.7, 0.8),
+        "merge_iou": (0.3, 0.4),
+    },
     # A second pass from a tuned config (--tracker-json): the offline re-linking's reach. The visible box of a
     # half-hidden fruit is off its centre, so the predicted position misses by more than one box size.
     "relink": {
