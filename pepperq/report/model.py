@@ -162,13 +162,24 @@ class ModelInfo:
         version: model version ('' if unknown).
         count_error_pct: mean absolute count error in percent of the true count, measured on validation
             data; ``None`` when not measured (the report then says so, never invents a band).
-        source: where the number was read (a model-card path), '' if none.
+        source: where the number was read (a model-card path, or this farm's hand counts), '' if none.
+        basis: ``"farm"`` (this farm's hand counts, for the model version and tracker settings that ran),
+            ``"simulated"`` (the model card's figure, measured on simulated farms), ``""`` (not measured).
+        validated_sub_regions: hand-counted sub-regions compared for it and tonight's tracker settings.
+        interval_pct: with ``basis="farm"``, the 95 % bootstrap interval of the mean error, percent.
+        mean_error_pct: with ``basis="farm"``, the mean signed error (> 0: counts too many), percent.
+        settings: tonight's tracker settings hashes (:func:`pepperq.config.settings_hash_of_record`).
     """
 
     name: str
     version: str = ""
     count_error_pct: float | None = None
     source: str = ""
+    basis: str = ""
+    validated_sub_regions: int = 0
+    interval_pct: tuple[float, float] | None = None
+    mean_error_pct: float | None = None
+    settings: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.count_error_pct is not None and not 0 <= self.count_error_pct < 1000:

@@ -239,7 +239,7 @@ def load_night_data(
                        days=float((t["date"] - t["prev_date"]).days))
             for t in rows.transitions
         ),
-        models=_models_of(rows.runs, models_dir),
+        models=_with_farm_validation(store, date, _models_of(rows.runs, models_dir)),
         labour=farm.labour,
         generated_at=now or dt.datetime.now(dt.timezone.utc),
         history_days=history_days,
@@ -340,6 +340,21 @@ def _missing_sub_regions(capture_info: dict[tuple[str, str], dict], expected: li
                                        status=STATUS_MISSING,
                                        message=f"no capture tonight (last seen {e['last_seen'].isoformat()})"))
     return subs
+
+
+def _with_farm_validation(store, date: dt.date, models: tuple) -> tuple:
+    """The models' count error from this farm's hand counts where it has enough (:mod:`.farm_validation`).
+
+    On its own connection: the hand counts of every night count, not only the report's window.
+    """
+    from pepperq.report.farm_validation import farm_validation, with_farm_validation
+
+    con = store.connect()
+    try:
+        found = farm_validation(con, date)
+    finally:
+        con.close()
+    return tuple(with_farm_validation(m, found.get(m.name)) for m in models)
 
 
 def _models_of(runs: list[dict[str, Any]], models_dir: str | Path | None) -> tuple:

@@ -21,6 +21,7 @@ import jinja2
 
 from pepperq.report import charts
 from pepperq.report.model import STATUS_OK, NightReportData, natural_key
+from pepperq.store.validation import MIN_VALIDATED_SUB_REGIONS
 from pepperq.report.plan import (
     FarmTotals,
     RipeningEstimate,
@@ -282,6 +283,7 @@ def _common(ctx: ReportContext, link_mode: str) -> dict[str, Any]:
         fmt_time=_fmt_time_factory(d.timezone),
         band_text=_band_text,
         count_band=count_band,
+        min_validated=MIN_VALIDATED_SUB_REGIONS,
         charts=_charts(ctx),
         forecast_dates=[d.date + dt.timedelta(days=i) for i in range(1, d.labour.forecast_days + 1)],
         parameters=parameters(d),
@@ -468,8 +470,9 @@ def render_csv_tables(ctx: ReportContext) -> dict[str, str]:
             gt_lines.append([x["label"], "percent error", *x["err_pct"]])
         out["ground_truth.csv"] = _csv(["row", "kind", *q, "total"], gt_lines)
     out["models.csv"] = _csv(
-        ["model", "version", "count_error_pct", "source"],
-        [[m.name, m.version, m.count_error_pct, m.source] for m in d.models],
+        ["model", "version", "count_error_pct", "source", "basis", "validated_sub_regions", "tracker_settings"],
+        [[m.name, m.version, m.count_error_pct, m.source, m.basis, m.validated_sub_regions, " ".join(m.settings)]
+         for m in d.models],
     )
     return out
 
@@ -516,6 +519,15 @@ def status_sentences(ctx: ReportContext) -> list[str]:
     for m in d.models:
         if m.count_error_pct is None:
             out.append(f"Count error of model {m.name}: not measured — treat the counts as approximate.")
+        elif m.basis == "farm":
+            lo, hi = m.interval_pct or (m.count_error_pct, m.count_error_pct)
+            out.append(f"Count error of model {m.name} (tracker settings {', '.join(m.settings)}) on this farm's hand "
+                       f"counts of {m.validated_sub_regions} sub-regions: {m.count_error_pct:.1f} % on average "
+                       f"(95 % interval {lo:.1f}–{hi:.1f} %).")
+        elif m.basis == "simulated":
+            out.append(f"Count error of model {m.name}: {m.count_error_pct:.1f} % on simulated validation farms "
+                       f"(simulated; {m.validated_sub_regions} of {MIN_VALIDATED_SUB_REGIONS} hand-counted "
+                       "sub-regions needed to check it on this farm).")
     if d.tracker_settings:
         out.append("Tracker settings: " + "; ".join(d.tracker_settings) + ".")
     return out

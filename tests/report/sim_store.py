@@ -84,12 +84,13 @@ class SimFarm:
 
 
 def _run_table(run_id: str, status: str, qualities, num_tracks: int, *, frames_read=120, frames_skipped=0,
-               frames_missing=0, error=None, model="sim-model", version="v1", started=None) -> pa.Table:
+               frames_missing=0, error=None, model="sim-model", version="v1", started=None,
+               tracker_params="{}") -> pa.Table:
     started = started or dt.datetime(2026, 12, 1, 12, 0, tzinfo=dt.timezone.utc)
     values = {
         "run_id": run_id, "night_run_id": "night-" + run_id[:8], "status": status,
         "error_type": "RuntimeError" if error else None, "error": error,
-        "model_name": model, "model_version": version, "tracker_params": "{}",
+        "model_name": model, "model_version": version, "tracker_params": tracker_params,
         "qualities": list(qualities), "batch_size": 4, "frames_expected": frames_read + frames_skipped + frames_missing,
         "frames_read": frames_read, "frames_skipped": frames_skipped, "frames_missing": frames_missing,
         "skip_reasons": json.dumps({"corrupt": frames_skipped} if frames_skipped else {}),
@@ -102,7 +103,8 @@ def _run_table(run_id: str, status: str, qualities, num_tracks: int, *, frames_r
 
 
 def write_night(store: TrackStore, farm: SimFarm, date: dt.date, *, failed=(), skip=(), frames_skipped=None,
-                model="sim-model", version="v1", extra_uncounted: int = 1, positions=None) -> dict:
+                model="sim-model", version="v1", extra_uncounted: int = 1, positions=None,
+                tracker_params: str = "{}") -> dict:
     """Write one night of ``farm`` into ``store``.
 
     Args:
@@ -112,6 +114,7 @@ def write_night(store: TrackStore, farm: SimFarm, date: dt.date, *, failed=(), s
         extra_uncounted: tracks per sub-region stored with ``counted = false`` (must not be counted).
         positions: {(row, sub_region): value} stored as every track's ``position_m`` of that slice instead
             of the fruit's place (``None``: unknown; NaN or Infinity: a poisoned manifest written as is).
+        tracker_params: the run records' tracker settings (JSON).
 
     Returns:
         {(row, sub_region): counts tuple} of what was published.
@@ -156,7 +159,7 @@ def write_night(store: TrackStore, farm: SimFarm, date: dt.date, *, failed=(), s
             counts = pa.table({"run_id": [run_id] * len(q), "quality": list(range(len(q))),
                                "quality_name": list(q), "count": list(c)}, schema=COUNTS)
             run = _run_table(run_id, "ok", q, len(fruit), frames_skipped=frames_skipped.get(key, 0),
-                             model=model, version=version, started=started)
+                             model=model, version=version, started=started, tracker_params=tracker_params)
             store.write_sub_region(date, row, sr, detections=DETECTIONS.empty_table(), tracks=tracks,
                                    counts=counts, run=run)
             published[key] = c
