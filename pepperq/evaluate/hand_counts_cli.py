@@ -37,12 +37,21 @@ def _store(args: argparse.Namespace):
     return TrackStore(args.store)
 
 
+def _date(text: str) -> str:
+    import datetime as dt
+
+    try:
+        return dt.date.fromisoformat(text).isoformat()
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a date (YYYY-MM-DD)") from None
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hand-counts", action="store_true",
                    help="use the hand counts in --store as the truth (pepperq hand-counts import), not the "
                    "captures' ground truth")
     p.add_argument("--store", type=Path, default=None, help="with --hand-counts: the track store")
-    p.add_argument("--dates", nargs="+", default=None, metavar="YYYY-MM-DD",
+    p.add_argument("--dates", nargs="+", default=None, metavar="YYYY-MM-DD", type=_date,
                    help="with --hand-counts: only these nights' hand counts")
     action = p._option_string_actions["--captures"]  # noqa: SLF001 - required only without --hand-counts
     action.required = False

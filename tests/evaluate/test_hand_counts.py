@@ -84,6 +84,8 @@ def test_table_from_hand_counts_per_quality_sub_region_and_totals(farm, tmp_path
     assert f"{D1}/r01/s01" in out and "combined" in out and "1 sub-region(s) compared" in out
     doc = json.loads(out_json.read_text())
     assert sum(g["summary"]["n"] for g in doc["groups"]) == 2 and doc["without_estimate"] == []
+    assert main(["evaluate-counts", "--hand-counts", "--store", str(store), "--dates", D2]) == 2
+    assert f"no hand counts for {D2}" in capsys.readouterr().err
 
 
 def test_no_hand_counts_is_a_clear_error(farm, tmp_path: Path, capsys) -> None:
@@ -93,6 +95,9 @@ def test_no_hand_counts_is_a_clear_error(farm, tmp_path: Path, capsys) -> None:
     assert "not a pepperq store" in capsys.readouterr().err
     assert main(["evaluate-counts", "--hand-counts"]) == 2
     assert "needs --store" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["evaluate-counts", "--hand-counts", "--store", str(farm[1]), "--dates", "2026-13-01"])
+    assert "'2026-13-01' is not a date" in capsys.readouterr().err
 
 
 def test_bad_rows_unknown_rows_and_dates_are_named_and_nothing_is_written(farm, tmp_path: Path) -> None:
