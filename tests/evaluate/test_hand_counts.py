@@ -221,3 +221,21 @@ def test_summarise_validation_figures() -> None:
     assert s.abs_interval_pct[0] <= s.mean_abs_error_pct <= s.abs_interval_pct[1]
     assert s.mean_interval_pct[0] < 0 < s.mean_interval_pct[1]
     assert summarise_validation([(3, 0)]) is None
+
+
+def test_a_hand_counted_sub_region_whose_run_failed_is_listed_without_estimate(tmp_path: Path, capsys) -> None:
+    import datetime as dt
+
+    from tests.report.sim_store import SimFarm, write_night
+
+    store = TrackStore(tmp_path / "store")
+    day = dt.date(2026, 12, 1)
+    published = write_night(store, SimFarm(), day, failed=[("row-02", "sub-01")])
+    g, m, r = published[("row-01", "sub-01")]
+    _csv(tmp_path / "hc.csv", [f"{day},row-01,sub-01,{g},{m},{r + 1},a,", f"{day},row-02,sub-01,3,0,4,a,"])
+    import_hand_counts(tmp_path / "hc.csv", store)
+    table, groups, unmatched = validation_table(store)
+    assert unmatched == [f"{day}/row-02/sub-01"]
+    assert [r.key for r in table.rows if r.level == "sub_region"] == [f"{day}/row-01/sub-01"]
+    assert main(["evaluate-counts", "--hand-counts", "--store", str(store.root)]) == 0
+    assert "1 hand-counted sub-region(s) without a published estimate" in capsys.readouterr().out
