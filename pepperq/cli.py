@@ -19,6 +19,7 @@ STAGE_MODULES = (
     "pepperq.evaluate.cli",
     "pepperq.evaluate.farm_cli",
     "pepperq.store.cli",
+    "pepperq.store.hand_counts_cli",
     "pepperq.report.cli",
 )
 
