@@ -191,7 +191,7 @@ def _list(args: argparse.Namespace) -> int:
         f1 = m.evaluation.get("f1")
         print(f"{'*' if cur and m.sha256 == cur.sha256 else ' ':2}{m.version:<14}{m.name[:27]:<28}"
               f"{','.join(m.qualities)[:19]:<20}{'' if f1 is None else f'{100 * f1:.1f}':>8}  "
-              f"{(m.tracker_sha256 or 'none')[:12]:<14}{m.registered_at}")
+              f"{(m.tracker_settings_id or 'none')[:12]:<14}{m.registered_at}")
     print(f"current: {cur.version + ' ' + cur.name if cur else 'none (the flows default model)'}")
     for e in history:
         forced = " (forced)" if e.get("forced") else ""
@@ -290,7 +290,7 @@ def _promote(args: argparse.Namespace) -> int:
     forced = bool(args.force and (not evaluation or evaluation["f1"] < evaluation["baseline"]["f1"]))
     reg.promote(sha, forced=forced, reason=args.reason)
     print(f"promoted {rec.name}@{rec.version} ({rec.file} in {args.store}){' (forced)' if forced else ''}; tracker "
-          f"settings: {'tuned for it, ' + rec.tracker_sha256[:12] if rec.tracker else 'none recorded (the flows then need a farm config [tracker] or --tracker-settings paper)'}")
+          f"settings: {'tuned for it, id ' + rec.tracker_settings_id if rec.tracker else 'none recorded (the flows then need a farm config [tracker] or --tracker-settings paper)'}")
     return 0
 
 

@@ -285,10 +285,13 @@ def _query_night(store, date: dt.date, start: dt.date, tolerance_m: float) -> _N
 
 
 def _counted_by(r: dict[str, Any]) -> str:
-    """One ``report_tracker`` line in words: the settings' source, their hash, and the models that counted."""
+    """One ``report_tracker`` line in words: the settings' source, their id (settings_hash_of_record), the models."""
+    from pepperq.config import settings_hash_of_record
+
     models = r["models"] or []
     named = ", ".join(models) if len(models) <= 3 else f"{len(models)} model versions"
-    return f"{r['source']} (settings {', '.join(r['settings'] or []) or 'not recorded'}; model {named or 'unknown'})"
+    ids = sorted({settings_hash_of_record(p) for p in (r["settings"] or []) if p})
+    return f"{r['source']} (settings {', '.join(ids) or 'not recorded'}; model {named or 'unknown'})"
 
 
 def _quality_index(qualities: QualityClasses) -> Callable[[str, str], int]:

@@ -11,7 +11,7 @@ Layout under the store root::
 A model's record holds its version (sha256[:12], what ``runs.model_version`` records), the full sha256,
 name, classes, variant and backbone, the training data stored in the file, its evaluation results on the
 farm's held-out labelled frames, and the tracker settings tuned for it (values and their hash,
-:func:`settings_sha256`, the one ``counted_by`` shows per run). ``history`` is the promotions and
+:func:`settings_id`, the one the report and ``evaluate-counts`` show per run). ``history`` is the promotions and
 rollbacks in order; the current model is the last one promoted that was not rolled back (a stack), so
 ``rollback`` returns to the previous one and, past the first, to none (the flows' default model).
 
@@ -35,49 +35,28 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
-import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pepperq.config import TrackerConfig, from_mapping
-from pepperq.resources import sql_dir
+from pepperq.config import TrackerConfig, from_mapping, settings_hash_of_record
 from pepperq.store.errors import StoreError
 from pepperq.store.layout import LOCKS_DIR, _fsync_path
 from pepperq.store.locking import flock_within
 
-__all__ = ["MODELS_DIR", "ModelRecord", "ModelRegistry", "settings_sha256"]
+__all__ = ["MODELS_DIR", "ModelRecord", "ModelRegistry", "settings_id"]
 
 MODELS_DIR = "models"
 REGISTRY = "registry.json"
 TABLE = "models.parquet"
-#: The SQL file defining the ``settings_sha256`` macro (and the ``counted_by`` view) the store's SQL uses.
-SETTINGS_SQL = "03_models.sql"
 
 
-def settings_sha256(values: dict[str, Any] | str) -> str:
-    """sha256 of tracker settings as ``runs.tracker_params`` records them, without their ``settings_source``.
+def settings_id(values: dict[str, Any] | str) -> str:
+    """The id of tracker settings (values, or a run record's ``tracker_params`` JSON), without their source.
 
-    Computed by the store's own SQL macro (``sql/03_models.sql``), so this and the ``counted_by`` view give
-    the same hash for the same settings. ``values``: TrackerConfig values (normalised through
-    :class:`~pepperq.config.TrackerConfig` first, so ``3`` and ``3.0`` hash alike), or a run record's JSON.
+    :func:`pepperq.config.settings_hash_of_record`, the one id pepperq ties runs, tuned settings and measured
+    errors to (``settings_source`` is left out, so the same values from another source get the same id).
     """
-    if isinstance(values, dict):
-        extra = {k: values[k] for k in ("tracker_name",) if k in values}
-        rest = {k: v for k, v in values.items() if k not in ("tracker_name", "settings_source")}
-        values = json.dumps({**extra, **dataclasses.asdict(from_mapping(TrackerConfig, rest, "tracker settings"))},
-                            sort_keys=True)
-    con = duckdb.connect(":memory:")
-    try:
-        con.execute(_macro_sql())
-        return con.execute("SELECT settings_sha256(?)", [values]).fetchone()[0]
-    finally:
-        con.close()
-
-
-def _macro_sql() -> str:
-    text = (sql_dir() / SETTINGS_SQL).read_text(encoding="utf-8")
-    start = text.index("CREATE OR REPLACE MACRO settings_sha256")
-    return text[start:text.index(";", start) + 1]
+    return settings_hash_of_record(values)
 
 
 @dataclass(frozen=True)
@@ -97,7 +76,7 @@ class ModelRecord:
     #: the latest evaluation on the farm's held-out frames: {"coco", "coco_sha256", "f1", ...}
     evaluation: dict = field(default_factory=dict)
     tracker: dict | None = None
-    tracker_sha256: str | None = None
+    tracker_settings_id: str | None = None
 
     @classmethod
     def from_json(cls, doc: dict) -> "ModelRecord":
@@ -115,7 +94,7 @@ _TABLE_SCHEMA = pa.schema([
     ("sha256", pa.string()), ("version", pa.string()), ("name", pa.string()), ("qualities", pa.list_(pa.string())),
     ("variant", pa.string()), ("backbone", pa.string()), ("file", pa.string()), ("source_path", pa.string()),
     ("registered_at", pa.string()), ("training_data", pa.string()), ("evaluation", pa.string()),
-    ("tracker", pa.string()), ("tracker_sha256", pa.string()), ("current", pa.bool_()),
+    ("tracker", pa.string()), ("tracker_settings_id", pa.string()), ("current", pa.bool_()),
     ("promoted_at", pa.string()),
 ])
 
@@ -235,7 +214,7 @@ class ModelRegistry:
         rows = []
         for m in doc["models"]:
             rows.append({**{k: m.get(k) for k in ("sha256", "version", "name", "variant", "backbone", "file",
-                                                   "source_path", "registered_at", "tracker_sha256")},
+                                                   "source_path", "registered_at", "tracker_settings_id")},
                          "qualities": list(m.get("qualities", [])),
                          "training_data": json.dumps(m.get("training_data") or {}, sort_keys=True),
                          "evaluation": json.dumps(m.get("evaluation") or {}, sort_keys=True),
@@ -272,7 +251,7 @@ class ModelRegistry:
                 evaluation=evaluation if evaluation is not None else (old or {}).get("evaluation", {}),
                 tracker=tracker if tracker is not None else (old or {}).get("tracker"),
             )
-            rec = dataclasses.replace(rec, tracker_sha256=None if rec.tracker is None else settings_sha256(rec.tracker))
+            rec = dataclasses.replace(rec, tracker_settings_id=None if rec.tracker is None else settings_id(rec.tracker))
             folder.mkdir(parents=True, exist_ok=True)
             if not (folder / "model.safetensors").is_file():
                 _atomic_copy(src, folder / "model.safetensors")

@@ -24,7 +24,8 @@ from pepperq.report import load_night_data
 from pepperq.simulate import FarmSpec, simulate_farm
 from pepperq.simulate.coco import export_coco
 from pepperq.store import TrackStore
-from pepperq.store.models_registry import ModelRegistry, settings_sha256
+from pepperq.config import settings_hash, settings_hash_of_record
+from pepperq.store.models_registry import ModelRegistry
 
 DATE = "2026-12-01"
 TUNED = {"min_score": 0.6, "max_unseen_frames": 4, "min_track_detections": 2}
@@ -87,7 +88,7 @@ def test_promote_refuses_a_worse_model_unless_forced_takes_a_better_one_and_roll
     assert "promoted" in capsys.readouterr().out
     cur = ModelRegistry(store).current()
     assert cur.sha256 == shipped_sha and cur.evaluation["f1"] > cur.evaluation["baseline"]["f1"]
-    assert cur.tracker["min_score"] == 0.6 and cur.tracker_sha256 == settings_sha256(TUNED)
+    assert cur.tracker["min_score"] == 0.6 and cur.tracker_settings_id == settings_hash(TrackerConfig(**TUNED))
     card = json.loads((store / cur.file).with_suffix(".json").read_text())
     assert card["tracker"]["max_unseen_frames"] == 4 and card["version"] == shipped_sha[:12]
     # The tuned settings are the model's own: the pipeline resolves them from the store's copy.
@@ -162,12 +163,12 @@ def test_runs_record_the_model_and_settings_and_the_report_says_which_counted(fa
     pipeline.process_sub_region(ref, pipeline.make_detector_factory("oracle"), cfg, store, batch_size=8,
                                 night_run_id="night-1", tracker_source="tuned for model test")
     store.refresh_views()
-    row = store.query("SELECT model_name, model_version, settings_sha256, settings_source FROM counted_by").to_pylist()
+    row = store.query("SELECT model_name, model_version, tracker_params, settings_source FROM counted_by").to_pylist()
     assert len(row) == 1
-    assert row[0]["settings_sha256"] == settings_sha256(dataclasses.asdict(cfg))
-    assert row[0]["settings_sha256"] != settings_sha256(dataclasses.asdict(TrackerConfig()))
+    sid = settings_hash_of_record(row[0]["tracker_params"])
+    assert sid == settings_hash(cfg) and sid != settings_hash(TrackerConfig())
     assert row[0]["settings_source"] == "tuned for model test" and row[0]["model_name"] == "ground-truth-oracle"
     data = load_night_data(store, dt.date.fromisoformat(DATE))
     line = " ".join(data.tracker_settings)
-    assert "tuned for model test" in line and row[0]["settings_sha256"][:12] in line
+    assert "tuned for model test" in line and sid in line
     assert f"ground-truth-oracle {row[0]['model_version']}" in line
