@@ -19,7 +19,9 @@ STAGE_MODULES = (
     "pepperq.simulate.cli",
     "pepperq.detect.cli",
     "pepperq.evaluate.cli",
+    "pepperq.evaluate.farm_cli",
     "pepperq.store.cli",
+    "pepperq.store.hand_counts_cli",
     "pepperq.report.cli",
 )
 

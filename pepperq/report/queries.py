@@ -252,7 +252,7 @@ def load_night_data(
                        to_quality=qi(t["to_quality"], "tracks"), fruit=int(t["fruit"]), days=float(t["days"]))
             for t in rows.transitions
         ),
-        models=_models_of(rows.runs, models_dir),
+        models=_with_farm_validation(store, date, _models_of(rows.runs, models_dir)),
         labour=farm.labour,
         generated_at=now or dt.datetime.now(dt.timezone.utc),
         history_days=history_days,
@@ -292,10 +292,20 @@ def _query_night(store, date: dt.date, start: dt.date, tolerance_m: float) -> _N
             unusable=_unusable_notes(run_report_query(con, "report_unusable", [date])),
             refused=tuple(RefusedFolder(r["folder"], r["reason"])
                           for r in run_report_query(con, "report_refused", [date])),
-            tracker_sources=tuple(r["source"] for r in run_report_query(con, "report_tracker", [date])),
+            tracker_sources=tuple(_counted_by(r) for r in run_report_query(con, "report_tracker", [date])),
         )
     finally:
         con.close()
+
+
+def _counted_by(r: dict[str, Any]) -> str:
+    """One ``report_tracker`` line in words: the settings' source, their id (settings_hash_of_record), the models."""
+    from pepperq.config import settings_hash_of_record
+
+    models = r["models"] or []
+    named = ", ".join(models) if len(models) <= 3 else f"{len(models)} model versions"
+    ids = sorted({settings_hash_of_record(p) for p in (r["settings"] or []) if p})
+    return f"{r['source']} (settings {', '.join(ids) or 'not recorded'}; model {named or 'unknown'})"
 
 
 def _quality_index(qualities: QualityClasses) -> Callable[[str, str], int]:
@@ -354,6 +364,21 @@ def _missing_sub_regions(capture_info: dict[tuple[str, str], dict], expected: li
                                        status=STATUS_MISSING,
                                        message=f"no capture tonight (last seen {e['last_seen'].isoformat()})"))
     return subs
+
+
+def _with_farm_validation(store, date: dt.date, models: tuple) -> tuple:
+    """The models' count error from this farm's hand counts where it has enough (:mod:`.farm_validation`).
+
+    On its own connection: the hand counts of every night count, not only the report's window.
+    """
+    from pepperq.report.farm_validation import farm_validation, with_farm_validation
+
+    con = store.connect()
+    try:
+        found = farm_validation(con, date)
+    finally:
+        con.close()
+    return tuple(with_farm_validation(m, found.get(m.name)) for m in models)
 
 
 def _models_of(runs: list[dict[str, Any]], models_dir: str | Path | None) -> tuple:
