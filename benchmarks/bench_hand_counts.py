@@ -53,6 +53,11 @@ class Look:
     saturation: float = 0.8  # paler fruit and leaves
 
 
+#: ``--look``: the default grade, and a harsher one (dim, orange light, washed-out colours).
+LOOKS = {"regraded": Look(),
+         "harsh": Look(gain=0.6, gamma=1.3, white_balance_bgr=(0.72, 1.0, 1.15), hue_shift=-10, saturation=0.6)}
+
+
 def regrade(img: np.ndarray, look: Look) -> np.ndarray:
     """``img`` (BGR uint8) under ``look``."""
     x = img.astype(np.float32) / 255.0
@@ -128,6 +133,7 @@ def main() -> int:
     ap.add_argument("--scout-confuse", type=float, default=0.05)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--look", choices=sorted(LOOKS), default="regraded", help="the re-grade of the frames")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
 
@@ -145,7 +151,7 @@ def main() -> int:
     t0 = time.time()
     work = args.work or Path(tempfile.mkdtemp(prefix="bench-hand-counts-"))
     captures, cache = work / "captures", work / "detections"
-    look = Look()
+    look = LOOKS[args.look]
     spec = FarmSpec(seed=args.seed, start_date=dt.date(2026, 11, 14), days=args.days,
                     rows=tuple(f"row-{k + 1:02d}" for k in range(args.rows)), sub_regions_per_row=args.sub_regions,
                     frames_per_sub_region=args.frames, foliage=("medium",))
