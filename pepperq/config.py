@@ -17,6 +17,7 @@ __all__ = [
     "ConfigError",
     "CountRule",
     "DetectorVariant",
+    "MotionSource",
     "QualityFusion",
     "TrackerConfig",
     "DetectorConfig",
@@ -34,6 +35,8 @@ T = TypeVar("T")
 CountRule = Literal["centre_line", "all_tracks"]
 #: How a track's per-frame qualities become its quality (see :attr:`TrackerConfig.quality_fusion`).
 QualityFusion = Literal["majority", "mean_probs"]
+#: Where the tracker's motion prediction comes from (see :attr:`TrackerConfig.motion`).
+MotionSource = Literal["none", "phase", "detections", "flow", "odometry", "auto"]
 #: The paper's two networks (see :attr:`DetectorConfig.variant`).
 DetectorVariant = Literal["parallel", "multiclass"]
 
@@ -76,7 +79,22 @@ class TrackerConfig:
     #: Detections below this fruit score are ignored by the tracker.
     min_score: float = 0.5
     #: Predict track positions from the image shift between frames before association (beyond the paper).
+    #: Kept for old configs: ``true`` means ``motion = "phase"`` unless ``motion`` names a source; it is
+    #: then read as ``motion`` and stored as false (``motion`` alone says what runs; :attr:`motion_on`).
     motion_compensation: bool = False
+    #: Where each track's shift since the last frame comes from (beyond the paper; pepperq.track.motion):
+    #: "none" (the paper: tracks hold their box), "phase" (whole-image phase correlation, then each
+    #: track's own velocity), "detections" (the shift that best overlaps this frame's boxes with the last
+    #: frame's, with outlier rejection, scaled per track by its measured parallax), "flow" (sparse
+    #: Lucas-Kanade flow of points inside each track's box), "odometry" (f * camera travel / depth at the
+    #: track's box, from the capture's odometry and depth frames), "auto" (odometry when the frame has it,
+    #: else flow when there is an image, else detections).
+    motion: MotionSource = "none"
+    #: Second-chance association (beyond the paper): a track left unmatched by the IoU stage takes the
+    #: nearest unmatched detection whose centre lies within this many box sizes of its predicted centre
+    #: (similar height, same row band), instead of that detection starting a new track: the visible part
+    #: of a fruit a leaf splits is off its centre and fails the IoU test. 0 disables it (paper).
+    gate_distance: float = 0.0
     #: Quality fusion over a track: "majority" (paper) or "mean_probs".
     quality_fusion: QualityFusion = "majority"
     #: Tracks matched in fewer frames than this are dropped at the end of the run as spurious
@@ -116,6 +134,30 @@ class TrackerConfig:
     #: least this many detections (a fruit the forward pass split in two is usually one backward
     #: track, and the other way round); 0 disables it (paper).
     backward_min_shared: int = 0
+    #: Speed-free track confirmation (beyond the paper): a track must be detected in at least this
+    #: fraction of the frames a fruit moving at its measured speed stays in the counting region
+    #: (width minus the zones); replaces ``min_track_detections`` when > 0, so one value holds from a
+    #: slow to a fast robot and from 30 to 5 fps. 0: use ``min_track_detections`` (frames).
+    min_track_visible_frac: float = 0.0
+    #: Speed-free re-linking gap: ``relink_max_gap_frames`` as this fraction of the expected visible frames
+    #: at the run's measured speed (when > 0; at least 1 frame).
+    relink_max_gap_visible_frac: float = 0.0
+    #: Speed-free re-linking overlap: ``relink_max_overlap_frames`` as this fraction of them (when > 0).
+    relink_max_overlap_visible_frac: float = 0.0
+    #: Speed-free track death: a track dies after ``max(max_unseen_frames, this fraction of the expected
+    #: visible frames)`` misses, the frames from the motion estimate's running speed (when > 0), so a
+    #: fruit behind a leaf survives as long in travel at 0.2 as at 1.5 fruit widths per frame.
+    max_unseen_visible_frac: float = 0.0
+
+    @property
+    def motion_on(self) -> bool:
+        """Does the tracker predict track positions (any motion source)?"""
+        return self.motion != "none"
+
+    @property
+    def motion_needs_images(self) -> bool:
+        """Does the motion source read the frames' images (phase correlation, optical flow, auto)?"""
+        return self.motion in ("phase", "flow", "auto")
 
     def mean_score_limits(self, num_qualities: int) -> float | tuple[float, ...]:
         """The track mean-score limit: one number, or one per quality index.
@@ -152,6 +194,15 @@ class TrackerConfig:
         _check_range(src, "count_line_frac", self.count_line_frac, 0.0, 1.0)
         _check_choice(src, "count_rule", self.count_rule, CountRule)
         _check_choice(src, "quality_fusion", self.quality_fusion, QualityFusion)
+        _check_choice(src, "motion", self.motion, MotionSource)
+        if self.motion_compensation:  # the old switch: phase correlation, unless a source is named
+            if self.motion == "none":
+                object.__setattr__(self, "motion", "phase")
+            object.__setattr__(self, "motion_compensation", False)  # normalised: `motion` alone says it
+        _check_range(src, "gate_distance", self.gate_distance, 0.0, 10.0)
+        for key in ("min_track_visible_frac", "relink_max_gap_visible_frac", "relink_max_overlap_visible_frac",
+                    "max_unseen_visible_frac"):
+            _check_range(src, key, getattr(self, key), 0.0, 10.0)
 
 
 @dataclass(frozen=True)

@@ -468,7 +468,7 @@ def process_sub_region(
             )
         tracker = make_tracker(tracker_name, tracker_cfg, manifest.frame_size, manifest.direction, len(qualities),
                                frame_rate_hz=manifest.frame_rate_hz)
-        run = SequenceRun(tracker, len(qualities), use_images=tracker_cfg.motion_compensation)
+        run = SequenceRun(tracker, len(qualities), use_images=tracker_cfg.motion_needs_images)
         source = open_frames(ref.path, manifest, config=capture, root=ref.captures)
         frames_iter = iter(source)
         pending: list[dict[str, np.ndarray]] = []

@@ -49,6 +49,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import logging
+import math
 
 import numpy as np
 
@@ -57,7 +58,7 @@ from pepperq.track.boxes import centres_2d
 from pepperq.track.building import filter_tracks, tracks_from_log
 from pepperq.track.count_rule import count_by_quality, mark_centre_line_crossings, track_velocities_x
 from pepperq.track.kernel import associate
-from pepperq.track.motion import ImageShiftEstimator
+from pepperq.track.motion import CameraMotion, ImageShiftEstimator, TrackMotion
 from pepperq.track.relink import merge_forward_backward, relink_tracks
 from pepperq.track.tracks import Track, fuse_quality
 from pepperq.types import Detections
@@ -171,6 +172,11 @@ class PaperTracker:
         self._act_last_f = np.zeros(0, np.int64)  # frame of the last matched detection
         self._scene_velocity = np.zeros(2, np.float64)  # median track velocity, for young tracks
         self._shift_estimator = ImageShiftEstimator()
+        self._track_motion = (TrackMotion(self.cfg.motion, self._sign, self.frame_size[0])
+                              if self.cfg.motion in TrackMotion.SOURCES else None)
+        self._act_k = np.zeros(0, np.float64)  # parallax factor: own x motion / scene x motion
+        self._act_has_k = np.zeros(0, bool)
+        self._act_acc = np.zeros(0, np.float64)  # scene x travel since the last match, px
         # Per frame: (frame, active ids, their boxes, detection row per track or -1, the Detections).
         self._log: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, Detections]] = []
 
@@ -201,11 +207,14 @@ class PaperTracker:
         self._act_boxes = self._act_boxes[keep]
         self._act_area = self._act_area[keep]
         self._act_unseen = self._act_unseen[keep]
-        if self.cfg.motion_compensation:
+        if self.cfg.motion_on:
             self._act_vel = self._act_vel[keep]
             self._act_has_vel = self._act_has_vel[keep]
             self._act_last_c = self._act_last_c[keep]
             self._act_last_f = self._act_last_f[keep]
+            self._act_k = self._act_k[keep]
+            self._act_has_k = self._act_has_k[keep]
+            self._act_acc = self._act_acc[keep]
 
     def _add_tracks(self, frame: int, boxes: np.ndarray, areas: np.ndarray) -> np.ndarray:
         n = boxes.shape[0]
@@ -214,11 +223,14 @@ class PaperTracker:
         self._act_boxes = np.concatenate([self._act_boxes, boxes])
         self._act_area = np.concatenate([self._act_area, areas])
         self._act_unseen = np.concatenate([self._act_unseen, np.zeros(n, np.int64)])
-        if self.cfg.motion_compensation:
+        if self.cfg.motion_on:
             self._act_vel = np.concatenate([self._act_vel, np.zeros((n, 2))])
             self._act_has_vel = np.concatenate([self._act_has_vel, np.zeros(n, bool)])
             self._act_last_c = np.concatenate([self._act_last_c, centres_2d(boxes).astype(np.float64)])
             self._act_last_f = np.concatenate([self._act_last_f, np.full(n, frame, np.int64)])
+            self._act_k = np.concatenate([self._act_k, np.ones(n)])
+            self._act_has_k = np.concatenate([self._act_has_k, np.zeros(n, bool)])
+            self._act_acc = np.concatenate([self._act_acc, np.zeros(n)])
         return new_ids
 
     def _predict(self, image: np.ndarray | None) -> None:
@@ -247,13 +259,88 @@ class PaperTracker:
         self._act_last_f[rows] = frame
         self._scene_velocity = np.median(self._act_vel[self._act_has_vel], axis=0)
 
+    def _predict_tracks(self, xyxy: np.ndarray, scores: np.ndarray, image: np.ndarray | None,
+                        camera: CameraMotion | None) -> None:
+        """Move every active track by its predicted shift (the sources of :class:`TrackMotion`)."""
+        cand = xyxy[scores >= self.cfg.min_score]
+        shifts = self._track_motion.predict(self._act_boxes.astype(np.float64), self._act_k, self._act_has_k, cand,
+                                            image, camera)
+        if self._act_ids.size == 0:
+            return
+        scene = self._track_motion.scene
+        if scene is not None:
+            self._act_acc = self._act_acc + scene[0]
+        self._act_boxes = (self._act_boxes + np.concatenate([shifts, shifts], axis=1)).astype(np.float32)
+
+    def _measure_parallax(self, frame: int, rows: np.ndarray, boxes: np.ndarray) -> None:
+        """Update matched tracks' parallax factors: their x travel since the last match over the scene's."""
+        c = centres_2d(boxes).astype(np.float64)
+        acc = self._act_acc[rows]
+        moved = c[:, 0] - self._act_last_c[rows, 0]
+        ok = np.abs(acc) >= 1.0
+        ratio = np.clip(np.divide(moved, acc, out=np.ones_like(acc), where=ok), 0.2, 5.0)
+        had = self._act_has_k[rows]
+        self._act_k[rows] = np.where(ok, np.where(had, 0.5 * self._act_k[rows] + 0.5 * ratio, ratio), self._act_k[rows])
+        self._act_has_k[rows] = had | ok
+        self._act_acc[rows] = 0.0
+        self._act_last_c[rows] = c
+        self._act_last_f[rows] = frame
+
+    def _second_chance(self, det_of_track: np.ndarray, track_row: np.ndarray, born: np.ndarray,
+                       xyxy: np.ndarray, scores: np.ndarray) -> None:
+        """Predicted-position gating: unmatched tracks take the nearest unmatched detection within
+        ``gate_distance`` box sizes (similar height, centres within half a height vertically). In place."""
+        free_t = np.flatnonzero(det_of_track < 0)
+        u = self._travel(xyxy)
+        free_d = np.flatnonzero((track_row < 0) & (scores >= self.cfg.min_score) & (u < self._stop_u))
+        if free_t.size == 0 or free_d.size == 0:
+            return
+        tb = self._act_boxes[free_t].astype(np.float64)
+        db = xyxy[free_d].astype(np.float64)
+        tc, dc = centres_2d(tb), centres_2d(db)
+        th = tb[:, 3] - tb[:, 1]
+        tsize = np.maximum(tb[:, 2] - tb[:, 0], th)
+        dh = db[:, 3] - db[:, 1]
+        dist = np.hypot(tc[:, None, 0] - dc[None, :, 0], tc[:, None, 1] - dc[None, :, 1]) / tsize[:, None]
+        ok = (dist < self.cfg.gate_distance) & (np.abs(tc[:, None, 1] - dc[None, :, 1]) < 0.5 * th[:, None])
+        ok &= (dh[None, :] < 2.0 * th[:, None]) & (dh[None, :] > 0.5 * th[:, None])
+        dist = np.where(ok, dist, np.inf)
+        for flat in np.argsort(dist, axis=None):
+            r, c = divmod(int(flat), free_d.size)
+            if not np.isfinite(dist[r, c]):
+                break
+            i, j = free_t[r], free_d[c]
+            if det_of_track[i] >= 0 or track_row[j] >= 0:
+                continue
+            det_of_track[i], track_row[j], born[j] = j, i, False
+            self._act_boxes[i] = xyxy[j]
+            self._act_area[i] = float((xyxy[j, 2] - xyxy[j, 0]) * (xyxy[j, 3] - xyxy[j, 1]))
+            self._act_unseen[i] = 0
+
+    def _max_unseen(self) -> int:
+        """Misses before a track dies: ``max_unseen_frames``, or more with ``max_unseen_visible_frac``
+        at the motion estimate's running speed."""
+        cfg = self.cfg
+        speed = self._track_motion.speed_px if self._track_motion is not None else None
+        if cfg.max_unseen_visible_frac <= 0 or not speed:
+            return cfg.max_unseen_frames
+        return max(cfg.max_unseen_frames, int(math.ceil(cfg.max_unseen_visible_frac * self.expected_visible_frames(speed))))
+
+    def expected_visible_frames(self, speed_px: float) -> float:
+        """Frames a fruit moving ``speed_px`` per frame stays in the counting region (width minus zones)."""
+        region = self.frame_size[0] * (1.0 - self.cfg.start_zone_frac - self.cfg.stop_zone_frac)
+        return region / max(abs(speed_px), 0.5)
+
     # ------------------------------------------------------------------ update
-    def update(self, dets: Detections, image: np.ndarray | None = None) -> np.ndarray:
+    def update(self, dets: Detections, image: np.ndarray | None = None,
+               camera: CameraMotion | None = None) -> np.ndarray:
         """Process the next frame.
 
         Args:
             dets: the frame's detections (N may be 0); quality_probs must have K columns.
-            image: the frame (H, W, 3) BGR uint8; used only when ``cfg.motion_compensation``.
+            image: the frame (H, W, 3) BGR uint8; used only by the image motion sources
+                (``cfg.motion`` "phase", "flow", "auto").
+            camera: the frame's odometry and depth; used only by ``cfg.motion`` "odometry" / "auto".
 
         Returns:
             (N,) int64 track id per detection, row-aligned with ``dets``; -1 when the detection
@@ -278,17 +365,21 @@ class PaperTracker:
             cand = np.flatnonzero(dets.scores >= cfg.min_score)
             boxes = xyxy[cand]
             wh = boxes[:, 2:] - boxes[:, :2]
+            if self._track_motion is not None:
+                self._track_motion.predict(np.zeros((0, 4)), np.zeros(0), np.zeros(0, bool), boxes, image, camera)
             out[cand] = self._add_tracks(frame, boxes, wh[:, 0] * wh[:, 1])
             self._log.append((frame, self._act_ids, self._act_boxes.copy(), cand, dets))
-            if cfg.motion_compensation and image is not None:
+            if cfg.motion == "phase" and image is not None:
                 self._shift_estimator.update(image)
             return out
 
-        if cfg.motion_compensation:
+        if self._track_motion is not None:
+            self._predict_tracks(xyxy, dets.scores, image, camera)
+        elif cfg.motion == "phase":
             self._predict(image)
         # Tracks in Z_stop close. Without motion prediction only frame-0 tracks can be there (a
         # matched box is a detection outside Z_stop and a held box does not move).
-        if self._act_ids.size and (cfg.motion_compensation or frame == 1):
+        if self._act_ids.size and (cfg.motion_on or frame == 1):
             gone = self._travel(self._act_boxes) >= self._stop_u
             if gone.any():
                 self._keep(~gone)
@@ -299,12 +390,17 @@ class PaperTracker:
         track_row, det_row, born = associate(
             self._act_boxes, self._act_area, self._act_unseen, xyxy, dets.scores, cfg.min_score,
             self._sign, self._start_u, self._stop_u, cfg.min_match_iou, cfg.merge_iou, cfg.boundary_containment)
+        if cfg.gate_distance > 0 and self._act_ids.size:
+            self._second_chance(det_row, track_row, born, xyxy, dets.scores)
         matched = track_row >= 0
         out = np.where(matched, self._act_ids[track_row], -1) if self._act_ids.size else track_row
-        if cfg.motion_compensation and matched.any():
-            self._measure_velocity(frame, track_row[matched], xyxy[matched])
+        if matched.any():
+            if self._track_motion is not None:
+                self._measure_parallax(frame, track_row[matched], xyxy[matched])
+            elif cfg.motion == "phase":
+                self._measure_velocity(frame, track_row[matched], xyxy[matched])
         # Death after max_unseen_frames consecutive misses.
-        dead = self._act_unseen >= cfg.max_unseen_frames
+        dead = self._act_unseen >= self._max_unseen()
         if dead.any():
             keep = ~dead
             det_row = det_row[keep]
@@ -344,6 +440,43 @@ class PaperTracker:
         probs = np.where(detected[:, None], all_probs[flat], 0.0).astype(np.float32)
         return frame, ids, boxes, scores, probs, detected, row
 
+    @property
+    def _speed_free(self) -> bool:
+        cfg = self.cfg
+        return (cfg.min_track_visible_frac > 0 or cfg.relink_max_gap_visible_frac > 0
+                or cfg.relink_max_overlap_visible_frac > 0)
+
+    def run_speed_px(self, tracks: list[Track]) -> float | None:
+        """The run's measured speed along the travel, px / frame: the median |velocity| of tracks detected
+        at least 3 times, else the motion estimate's; ``None`` when neither is known."""
+        v = track_velocities_x([t for t in tracks if t.num_detections >= 3])
+        if v.size:
+            return float(np.median(np.abs(v)))
+        return self._track_motion.speed_px if self._track_motion is not None else None
+
+    def _speed_free_finish(self, tracks: list[Track], limits) -> list[Track]:
+        """Re-linking and confirmation with the limits given as fractions of the expected visible frames."""
+        cfg = self.cfg
+        speed = self.run_speed_px(tracks)
+        expected = self.expected_visible_frames(speed) if speed else None
+        relink_cfg = cfg
+        if expected is not None and cfg.relink_max_gap_visible_frac > 0:
+            relink_cfg = dataclasses.replace(
+                relink_cfg, relink_max_gap_frames=max(1, math.ceil(cfg.relink_max_gap_visible_frac * expected)))
+        if expected is not None and cfg.relink_max_overlap_visible_frac > 0:
+            relink_cfg = dataclasses.replace(
+                relink_cfg, relink_max_overlap_frames=math.ceil(cfg.relink_max_overlap_visible_frac * expected))
+        if relink_cfg.relink_max_gap_frames > 0 or relink_cfg.relink_max_overlap_frames > 0:
+            tracks = relink_tracks(tracks, relink_cfg, direction=self.direction)
+        if cfg.min_track_visible_frac > 0 and tracks:
+            # Each track against the frames a fruit at *its* speed is visible (near fruit pass faster).
+            v = np.abs(track_velocities_x(tracks))
+            need = np.ceil(cfg.min_track_visible_frac * np.array([self.expected_visible_frames(x) for x in v]))
+            need = np.maximum(need, 1)
+            tracks = [t for t, k in zip(tracks, need) if t.num_detections >= k]
+            return filter_tracks(tracks, 1, limits)
+        return filter_tracks(tracks, cfg.min_track_detections, limits)
+
     def finish(self) -> list[Track]:
         """Close every track and return all tracks of the run, sorted by ``track_id``.
 
@@ -364,7 +497,8 @@ class PaperTracker:
             back = PaperTracker(
                 dataclasses.replace(cfg, backward_min_shared=0, relink_max_gap_frames=0, min_track_detections=1,
                                     min_track_mean_score=0.0, min_track_mean_score_per_quality=(),
-                                    count_rule="all_tracks"),
+                                    count_rule="all_tracks", min_track_visible_frac=0.0,
+                                    relink_max_gap_visible_frac=0.0, relink_max_overlap_visible_frac=0.0),
                 self.frame_size, "left_to_right" if self.direction == "right_to_left" else "right_to_left",
                 self.num_qualities)
             for entry in reversed(self._log):
@@ -376,7 +510,12 @@ class PaperTracker:
         self._log = []
         line_x = self.frame_size[0] * cfg.count_line_frac if cfg.count_rule == "centre_line" else None
         limits = cfg.mean_score_limits(self.num_qualities)
-        if cfg.relink_max_gap_frames > 0 or cfg.relink_max_overlap_frames > 0:
+        if self._speed_free:
+            tracks = tracks_from_log(frame, ids, boxes, scores, probs, detected, fusion=cfg.quality_fusion)
+            tracks = self._speed_free_finish(tracks, limits)
+            if line_x is not None:
+                tracks = mark_centre_line_crossings(tracks, self._frame, line_x)
+        elif cfg.relink_max_gap_frames > 0 or cfg.relink_max_overlap_frames > 0:
             tracks = tracks_from_log(frame, ids, boxes, scores, probs, detected, fusion=cfg.quality_fusion)
             tracks = relink_tracks(tracks, cfg, direction=self.direction)
             tracks = filter_tracks(tracks, cfg.min_track_detections, limits)
