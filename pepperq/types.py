@@ -7,6 +7,7 @@ Frozen dataclasses validated at construction; no torch import. One box format ev
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from typing import Iterable, Protocol, Sequence, runtime_checkable
@@ -14,6 +15,7 @@ from typing import Iterable, Protocol, Sequence, runtime_checkable
 import numpy as np
 
 __all__ = [
+    "CameraMotion",
     "DEFAULT_QUALITIES",
     "NAME_PATTERN",
     "QualityClasses",
@@ -212,6 +214,31 @@ class FrameDetector(Protocol):
     def detect_batch(self, images: Sequence[np.ndarray], frame_indices: Sequence[int]) -> list[Detections]: ...
 
 
+
+@dataclass(frozen=True)
+class CameraMotion:
+    """One frame's camera pose along the row and depth, for ``motion = "odometry"``.
+
+    Attributes:
+        position_m: camera position along the row, metres, growing in the direction of travel (the
+            capture's odometry file, interpolated at the frame's timestamp).
+        focal_px: the horizontal focal length f_x of the camera, px (the manifest's intrinsics).
+        depth_m: (H, W) depth frame in metres (0 or non-finite = no depth there), or ``None``.
+    """
+
+    position_m: float
+    focal_px: float
+    depth_m: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.position_m):
+            raise ValueError(f"CameraMotion: position_m must be finite, got {self.position_m!r}")
+        if not (math.isfinite(self.focal_px) and self.focal_px > 0):
+            raise ValueError(f"CameraMotion: focal_px must be > 0, got {self.focal_px!r}")
+        if self.depth_m is not None and np.asarray(self.depth_m).ndim != 2:
+            raise ValueError(f"CameraMotion: depth_m must be (H, W), got shape {np.shape(self.depth_m)}")
+
+
 @runtime_checkable
 class Tracker(Protocol):
     """What counting needs of a tracker (the paper's, or a baseline), one instance per sub-region run.
@@ -222,8 +249,10 @@ class Tracker(Protocol):
     through :mod:`pepperq.track.registry`.
     """
 
-    def update(self, dets: Detections, image: np.ndarray | None = None) -> np.ndarray:
-        """Feed one frame; returns (N,) int64 track id per detection row, -1 when unassigned."""
+    def update(self, dets: Detections, image: np.ndarray | None = None,
+               camera: CameraMotion | None = None) -> np.ndarray:
+        """Feed one frame (its image and odometry + depth when the capture has them, for motion
+        estimation); returns (N,) int64 track id per detection row, -1 when unassigned."""
         ...
 
     def finish(self) -> list:

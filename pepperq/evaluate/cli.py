@@ -224,8 +224,8 @@ def _sweep(args: argparse.Namespace) -> int:
 
     cfg = _tracker_config(args)
     variants = {
-        "plain": dataclasses.replace(cfg, motion_compensation=False),
-        "compensated": dataclasses.replace(cfg, motion_compensation=True),
+        "plain": dataclasses.replace(cfg, motion="none"),
+        "compensated": dataclasses.replace(cfg, motion=cfg.motion if cfg.motion_on else "phase"),
     }
     seqs, q = _sequences(args, with_images=not args.no_images)
     out = []

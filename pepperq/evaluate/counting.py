@@ -299,7 +299,7 @@ def run_tracker(
         raise ValueError(f"frame_step must be >= 1, got {frame_step}")
     t = make_tracker(tracker, cfg, seq.manifest.frame_size, seq.manifest.direction, len(qualities),
                      frame_rate_hz=seq.manifest.frame_rate_hz / frame_step)
-    use_images = cfg.motion_needs_images and seq.images is not None
+    use_images = (cfg.motion_needs_images or getattr(t, "wants_images", False)) and seq.images is not None
     kept = range(0, len(seq.detections), frame_step)
     return track_sequence(_kept_frames(seq, kept, use_images), t, len(qualities), use_images=use_images,
                           num_frames=len(kept))

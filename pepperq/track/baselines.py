@@ -1,11 +1,13 @@
-"""Baseline trackers from the ``trackers`` package (SORT, ByteTrack, OC-SORT) behind our API.
+"""Baseline trackers from the ``trackers`` package (SORT, ByteTrack, OC-SORT, BoT-SORT) behind our API.
 
 :class:`BaselineTracker` has the same ``update`` / ``finish`` interface as
 :class:`pepperq.track.PaperTracker`, so counting and MOT evaluation run on it unchanged. The
 baselines are used as shipped (their own Kalman filters, thresholds and births); they have no start
 / stop zones, which are the paper's own device. Their tracks are counted with the same rule as the
 paper tracker's (``TrackerConfig.count_rule``), so the comparison is of tracking, not of counting.
-They are made by name through :mod:`pepperq.track.registry`.
+They are made by name through :mod:`pepperq.track.registry`. BoT-SORT runs with its camera-motion
+compensation (``trackers``' CMC: sparse optical flow on the background, the detections masked out)
+when it is given the frames (``wants_images``), as a standard CMC baseline.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from pepperq.track.count_rule import mark_centre_line_crossings
 from pepperq.track.tracks import Track
 from pepperq.types import Detections
 
-__all__ = ["BASELINES", "BaselineTracker"]
+__all__ = ["BASELINES", "IMAGE_BASELINES", "BaselineTracker"]
 
 
 def _sort(frame_rate: float):
@@ -40,8 +42,17 @@ def _ocsort(frame_rate: float):
     return OCSORTTracker(frame_rate=frame_rate)
 
 
+def _botsort(frame_rate: float):
+    from trackers import BoTSORTTracker
+
+    return BoTSORTTracker(frame_rate=frame_rate, enable_cmc=True)
+
+
 #: Baseline name -> factory(frame_rate_hz) of the ``trackers`` object.
-BASELINES: dict[str, Callable[[float], object]] = {"sort": _sort, "bytetrack": _bytetrack, "ocsort": _ocsort}
+BASELINES: dict[str, Callable[[float], object]] = {"sort": _sort, "bytetrack": _bytetrack, "ocsort": _ocsort,
+                                                    "botsort": _botsort}
+#: Baselines that use the frames (camera-motion compensation).
+IMAGE_BASELINES = frozenset({"botsort"})
 
 
 class BaselineTracker:
@@ -71,6 +82,7 @@ class BaselineTracker:
         self.num_qualities = int(num_qualities)
         self.quality_fusion = quality_fusion
         self.count_line_x = count_line_x
+        self.wants_images = name in IMAGE_BASELINES
         self.reset()
 
     def reset(self) -> None:
@@ -79,9 +91,10 @@ class BaselineTracker:
         self._rows: list[tuple[np.ndarray, ...]] = []
         self._finished: list[Track] | None = None
 
-    def update(self, dets: Detections, image: np.ndarray | None = None) -> np.ndarray:
-        """Feed one frame; returns (N,) int64 track id per detection row, -1 when unassigned."""
-        del image  # the baselines' own CMC is not used
+    def update(self, dets: Detections, image: np.ndarray | None = None, camera=None) -> np.ndarray:
+        """Feed one frame (the image only reaches BoT-SORT's CMC; odometry is not used); returns (N,)
+        int64 track id per detection row, -1 when unassigned."""
+        del camera
         if self._finished is not None:
             raise RuntimeError(f"{self.name}: update() called after finish()")
         frame = self._frame
@@ -93,7 +106,7 @@ class BaselineTracker:
             confidence=dets.scores.astype(np.float32),
             data={"row": np.arange(n)},
         )
-        res = self._tracker.update(sv_dets)
+        res = self._tracker.update(sv_dets, image) if self.wants_images else self._tracker.update(sv_dets)
         if len(res) == 0:
             return out
         rows = np.asarray(res.data["row"], np.int64)

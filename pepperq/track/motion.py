@@ -19,13 +19,12 @@ robot is fast, the frame rate low, or a fruit was missed for a few frames. The s
 from __future__ import annotations
 
 import logging
-import math
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from pepperq.track.shift import shift_modes
+from pepperq.types import CameraMotion
 
 __all__ = ["CameraMotion", "ImageShiftEstimator", "TrackMotion", "box_flow", "depth_at_boxes", "estimate_shift",
            "odometry_shifts"]
@@ -103,30 +102,6 @@ class ImageShiftEstimator:
 
 
 # ---------------------------------------------------------------------------------------------- odometry
-@dataclass(frozen=True)
-class CameraMotion:
-    """One frame's camera pose along the row and depth, for ``motion = "odometry"``.
-
-    Attributes:
-        position_m: camera position along the row, metres, growing in the direction of travel (the
-            capture's odometry file, interpolated at the frame's timestamp).
-        focal_px: the horizontal focal length f_x of the camera, px (the manifest's intrinsics).
-        depth_m: (H, W) depth frame in metres (0 or non-finite = no depth there), or ``None``.
-    """
-
-    position_m: float
-    focal_px: float
-    depth_m: np.ndarray | None = None
-
-    def __post_init__(self) -> None:
-        if not math.isfinite(self.position_m):
-            raise ValueError(f"CameraMotion: position_m must be finite, got {self.position_m!r}")
-        if not (math.isfinite(self.focal_px) and self.focal_px > 0):
-            raise ValueError(f"CameraMotion: focal_px must be > 0, got {self.focal_px!r}")
-        if self.depth_m is not None and np.asarray(self.depth_m).ndim != 2:
-            raise ValueError(f"CameraMotion: depth_m must be (H, W), got shape {np.shape(self.depth_m)}")
-
-
 def depth_at_boxes(depth: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """(M,) median valid depth (m) over a 5 x 5 grid inside the middle half of each box; NaN where none.
 
@@ -353,12 +328,6 @@ class TrackMotion:
             ok = np.isfinite(measured).all(axis=1)
             out[ok] = measured[ok]
         return out
-
-    def skip(self) -> None:
-        """A frame without detections, image or odometry: the gaps grow, the scene shift is held."""
-        self._dets_gap += 1
-        self._image_gap += 1
-        self._camera_gap += 1
 
     def _remember(self, xyxy: np.ndarray, image: np.ndarray | None, camera: CameraMotion | None) -> None:
         if xyxy.shape[0]:

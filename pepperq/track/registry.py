@@ -39,7 +39,7 @@ def _baseline(name: str) -> TrackerFactory:
 
 
 #: Tracker name -> factory. ``paper`` is the paper's tracking-via-detection; the others are the
-#: ``trackers`` package's SORT, ByteTrack and OC-SORT (:mod:`pepperq.track.baselines`).
+#: ``trackers`` package's SORT, ByteTrack, OC-SORT and BoT-SORT with CMC (:mod:`pepperq.track.baselines`).
 TRACKERS: dict[str, TrackerFactory] = {"paper": _paper, **{name: _baseline(name) for name in BASELINES}}
 
 

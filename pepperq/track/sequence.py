@@ -11,7 +11,7 @@ from typing import Iterable
 
 import numpy as np
 
-from pepperq.types import Detections, Tracker
+from pepperq.types import CameraMotion, Detections, Tracker
 
 __all__ = ["SequenceRun", "track_sequence"]
 
@@ -39,8 +39,10 @@ class SequenceRun:
             self.tracker.update(Detections.empty(self.num_qualities))
         self.frames_fed = max(self.frames_fed, index)
 
-    def step(self, index: int, dets: Detections, image: np.ndarray | None = None) -> np.ndarray:
-        """Feed frame ``index``; returns (N,) int64 track id per detection row, -1 when unassigned.
+    def step(self, index: int, dets: Detections, image: np.ndarray | None = None,
+             camera: CameraMotion | None = None) -> np.ndarray:
+        """Feed frame ``index`` (with its odometry + depth ``camera`` when the capture has them); returns
+        (N,) int64 track id per detection row, -1 when unassigned.
 
         Raises:
             ValueError: ``index`` is not after the previous frame's.
@@ -48,7 +50,8 @@ class SequenceRun:
         if index < self.frames_fed:
             raise ValueError(f"frame {index} comes after frame {self.frames_fed - 1}: frames must be in order")
         self._fill_to(index)
-        ids = self.tracker.update(dets, image if self.use_images else None)
+        image = image if self.use_images else None
+        ids = self.tracker.update(dets, image) if camera is None else self.tracker.update(dets, image, camera)
         self.frames_fed = index + 1
         return ids
 
@@ -60,7 +63,7 @@ class SequenceRun:
 
 
 def track_sequence(
-    frames: Iterable[tuple[int, Detections, np.ndarray | None]],
+    frames: Iterable[tuple],
     tracker: Tracker,
     num_qualities: int,
     use_images: bool = False,
@@ -69,7 +72,9 @@ def track_sequence(
     """Track a whole sequence: ``(frame index, detections, image or None)`` in order -> the tracks.
 
     Args:
-        frames: the sequence's frames in capture order (indices may skip: those frames are empty).
+        frames: the sequence's frames in capture order (indices may skip: those frames are empty):
+            ``(index, detections, image or None)``, or with a fourth item, the frame's
+            :class:`~pepperq.types.CameraMotion` (or ``None``).
         tracker: a new tracker.
         num_qualities: K.
         use_images: pass the images to the tracker (motion compensation).
@@ -79,6 +84,6 @@ def track_sequence(
         ``tracker.finish()``: the tracks, sorted by id.
     """
     run = SequenceRun(tracker, num_qualities, use_images)
-    for index, dets, image in frames:
-        run.step(index, dets, image)
+    for item in frames:
+        run.step(*item)
     return run.finish(num_frames)

@@ -67,7 +67,7 @@ def test_compare_trackers_and_sweep(captures, tmp_path, capsys):
     out = tmp_path / "cmp.json"
     assert main(["compare-trackers", "--captures", str(captures), "--detections", "gt-noisy", "--json", str(out)]) == 0
     rows = json.loads(out.read_text())["trackers"]
-    assert [r["tracker"] for r in rows] == ["paper", "sort", "bytetrack", "ocsort"]
+    assert [r["tracker"] for r in rows] == ["paper", "sort", "bytetrack", "ocsort", "botsort"]
     seqs = load_sequences(captures, QualityClasses(), "gt-noisy")
     for r in rows:  # each row is that tracker's own count on the same detections
         lib = evaluate_counts(seqs, TrackerConfig(), QualityClasses(), tracker=r["tracker"])
@@ -82,7 +82,9 @@ def test_compare_trackers_and_sweep(captures, tmp_path, capsys):
     quarter = runs[2]["table"]["settings"]
     assert quarter["frames"] == 4 * 15 and quarter["frame_step"] == 4
     assert quarter["tracker_config"]["motion_compensation"] is False
-    assert runs[3]["table"]["settings"]["tracker_config"]["motion_compensation"] is True
+    assert quarter["tracker_config"]["motion"] == "none"
+    # The old switch is read as motion = "phase" (and stored normalised: `motion` alone says what runs).
+    assert runs[3]["table"]["settings"]["tracker_config"]["motion"] == "phase"
 
 
 def test_bad_split_and_bad_override_are_reported(captures, capsys):
