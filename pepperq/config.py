@@ -95,6 +95,11 @@ class TrackerConfig:
     #: (similar height, same row band), instead of that detection starting a new track: the visible part
     #: of a fruit a leaf splits is off its centre and fails the IoU test. 0 disables it (paper).
     gate_distance: float = 0.0
+    #: Fragment absorption (beyond the paper): a detection that would start a track but lies (this
+    #: fraction of its area) inside the *predicted* box of a track matched in this frame is a part of
+    #: that fruit a leaf split off: it starts no track and the track's box becomes the union of its
+    #: parts. The paper's gamma_bndry tests only the matched track's new (fragment) box. 0 disables it.
+    absorb_fragments: float = 0.0
     #: Quality fusion over a track: "majority" (paper) or "mean_probs".
     quality_fusion: QualityFusion = "majority"
     #: Tracks matched in fewer frames than this are dropped at the end of the run as spurious
@@ -200,6 +205,7 @@ class TrackerConfig:
                 object.__setattr__(self, "motion", "phase")
             object.__setattr__(self, "motion_compensation", False)  # normalised: `motion` alone says it
         _check_range(src, "gate_distance", self.gate_distance, 0.0, 10.0)
+        _check_range(src, "absorb_fragments", self.absorb_fragments, 0.0, 1.0)
         for key in ("min_track_visible_frac", "relink_max_gap_visible_frac", "relink_max_overlap_visible_frac",
                     "max_unseen_visible_frac"):
             _check_range(src, key, getattr(self, key), 0.0, 10.0)

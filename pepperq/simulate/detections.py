@@ -310,11 +310,13 @@ def _textures(seq: ParallaxSequence):
 
 
 def _camera_path(num_frames: int, step_m: float, speed_variation: float, stop_fraction: float,
-                 rng: np.random.Generator) -> np.ndarray:
-    """(T,) camera positions: a nominal step per frame, varied sinusoidally, with one stop."""
+                 rng: np.random.Generator, period_frames: float | None = None) -> np.ndarray:
+    """(T,) camera positions: a nominal step per frame, varied sinusoidally (period ``period_frames``,
+    default half the run), with one stop."""
     t = np.arange(num_frames)
     phase = rng.uniform(0, 2 * np.pi)
-    steps = step_m * (1.0 + speed_variation * np.sin(2 * np.pi * t / max(num_frames / 2.0, 1.0) + phase))
+    period = period_frames if period_frames else max(num_frames / 2.0, 1.0)
+    steps = step_m * (1.0 + speed_variation * np.sin(2 * np.pi * t / period + phase))
     n_stop = int(round(stop_fraction * num_frames))
     if n_stop:
         start = int(rng.integers(num_frames // 4, max(num_frames // 4 + 1, num_frames - n_stop - num_frames // 4)))
@@ -350,6 +352,7 @@ def parallax_sequence(
     direction: str = "right_to_left",
     frame_rate_hz: float = 15.0,
     speed_variation: float = 0.3,
+    speed_period_s: float | None = None,
     stop_fraction: float = 0.1,
     shake_px: float = 2.0,
     drop_prob: float = 0.0,
@@ -380,6 +383,7 @@ def parallax_sequence(
         direction: "right_to_left" (the camera moves so that the scene moves left) or "left_to_right".
         frame_rate_hz: recorded (the baselines' buffers are in seconds).
         speed_variation, stop_fraction: see above.
+        speed_period_s: the speed variation's period, s (at ``frame_rate_hz``); default half the run.
         shake_px: std-dev of the per-frame vertical camera shake, px (uncorrelated between frames).
         drop_prob: chance a frame is lost (no detections, image or odometry).
         miss_prob: chance a visible fruit is not detected in a frame.
@@ -400,7 +404,8 @@ def parallax_sequence(
     w, h = frame_size
     z_ref = float(np.median(depths_m))
     step_m = speed_fruit_widths * fruit_width_px * z_ref / focal_px
-    pos = _camera_path(num_frames, step_m, speed_variation, stop_fraction, rng)
+    pos = _camera_path(num_frames, step_m, speed_variation, stop_fraction, rng,
+                       speed_period_s * frame_rate_hz if speed_period_s else None)
     fruit_m = fruit_width_px * z_ref / focal_px
     # Fruit spread along the row so that ~fruit_per_frame are in view at the reference depth.
     view_m = w * z_ref / focal_px

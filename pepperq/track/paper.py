@@ -317,6 +317,53 @@ class PaperTracker:
             self._act_area[i] = float((xyxy[j, 2] - xyxy[j, 0]) * (xyxy[j, 3] - xyxy[j, 1]))
             self._act_unseen[i] = 0
 
+    def _absorb(self, predicted: np.ndarray, det_of_track: np.ndarray, born: np.ndarray, xyxy: np.ndarray) -> None:
+        """Fragments (``absorb_fragments``), in place.
+
+        A matched track whose detection is a part of its predicted box (same height, at most 80 % of
+        the width, overlapping it) keeps the predicted box's width, aligned on the part's nearer
+        vertical edge (a leaf hides the other side), so it does not shrink to the part. A would-be
+        new track lying inside a matched track's box (more than ``absorb_fragments`` of its area) is
+        another part of that fruit: it starts no track and the track's box becomes the union.
+        """
+        rows = np.flatnonzero(det_of_track >= 0)
+        if rows.size == 0:
+            return
+        p = predicted[rows].astype(np.float64)
+        d = xyxy[det_of_track[rows]].astype(np.float64)
+        pw, ph = p[:, 2] - p[:, 0], p[:, 3] - p[:, 1]
+        dw, dh = d[:, 2] - d[:, 0], d[:, 3] - d[:, 1]
+        ov = np.clip(np.minimum(p[:, 2], d[:, 2]) - np.maximum(p[:, 0], d[:, 0]), 0, None)
+        part = (dw < 0.8 * pw) & (np.abs(dh - ph) < 0.2 * ph) & (ov > 0.7 * dw)
+        if part.any():
+            left, right = d[:, 0] - p[:, 0], d[:, 2] - p[:, 2]
+            dx = np.where(np.abs(left) < np.abs(right), left, right)
+            kept = np.column_stack([p[:, 0] + dx, d[:, 1], p[:, 2] + dx, d[:, 3]])
+            i = rows[part]
+            self._act_boxes[i] = kept[part].astype(np.float32)
+            self._act_area[i] = (pw[part] * dh[part]).astype(np.float32)
+        cand = np.flatnonzero(born)
+        if cand.size == 0:
+            return
+        t = self._act_boxes[rows].astype(np.float64)
+        c = xyxy[cand].astype(np.float64)
+        w = np.clip(np.minimum(t[:, None, 2], c[None, :, 2]) - np.maximum(t[:, None, 0], c[None, :, 0]), 0, None)
+        h = np.clip(np.minimum(t[:, None, 3], c[None, :, 3]) - np.maximum(t[:, None, 1], c[None, :, 1]), 0, None)
+        area = np.maximum((c[:, 2] - c[:, 0]) * (c[:, 3] - c[:, 1]), 1e-9)
+        inside = w * h / area[None, :]
+        best = inside.argmax(axis=0)
+        for k, j in enumerate(cand):
+            r = best[k]
+            if inside[r, k] <= self.cfg.absorb_fragments:
+                continue
+            i = rows[r]
+            b = self._act_boxes[i]
+            u = np.array([min(b[0], xyxy[j, 0]), min(b[1], xyxy[j, 1]), max(b[2], xyxy[j, 2]), max(b[3], xyxy[j, 3])],
+                         np.float32)
+            self._act_boxes[i] = u
+            self._act_area[i] = float((u[2] - u[0]) * (u[3] - u[1]))
+            born[j] = False
+
     def _max_unseen(self) -> int:
         """Misses before a track dies: ``max_unseen_frames``, or more with ``max_unseen_visible_frac``
         at the motion estimate's running speed."""
@@ -387,16 +434,19 @@ class PaperTracker:
         # Score and stop-zone filtering, stage 1 (greedy IoU association) and stage 2 (new-track
         # suppression by gamma_merge and gamma_bndry against every active track at its updated
         # box), compiled: see track/kernel.py.
+        predicted = self._act_boxes.copy() if cfg.absorb_fragments > 0 else None
         track_row, det_row, born = associate(
             self._act_boxes, self._act_area, self._act_unseen, xyxy, dets.scores, cfg.min_score,
             self._sign, self._start_u, self._stop_u, cfg.min_match_iou, cfg.merge_iou, cfg.boundary_containment)
         if cfg.gate_distance > 0 and self._act_ids.size:
             self._second_chance(det_row, track_row, born, xyxy, dets.scores)
+        if predicted is not None:
+            self._absorb(predicted, det_row, born, xyxy)
         matched = track_row >= 0
         out = np.where(matched, self._act_ids[track_row], -1) if self._act_ids.size else track_row
         if matched.any():
             if self._track_motion is not None:
-                self._measure_parallax(frame, track_row[matched], xyxy[matched])
+                self._measure_parallax(frame, track_row[matched], self._act_boxes[track_row[matched]])
             elif cfg.motion == "phase":
                 self._measure_velocity(frame, track_row[matched], xyxy[matched])
         # Death after max_unseen_frames consecutive misses.
