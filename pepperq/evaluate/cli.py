@@ -4,6 +4,7 @@
 ``pepperq tune-tracker``      grid search of the tracker thresholds on a train split
 ``pepperq compare-trackers``  the paper's tracker beside SORT, ByteTrack and OC-SORT
 ``pepperq frame-rate-sweep``  plain vs motion-compensated tracker at 1, 1/2, 1/4, 1/8 of the frame rate
+``pepperq motion-sweep``      synthetic parallax rows: each motion source and ByteTrack / BoT-SORT, speeds x fps
 
 Detections come from the ground truth (``gt``) or a degraded copy standing in for a detector
 (``gt-noisy``). Tracker settings: ``--config farm.toml`` ([tracker] table), ``--tracker-json`` (the
@@ -252,6 +253,45 @@ def _sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _motion_sweep(args: argparse.Namespace) -> int:
+    import warnings
+
+    from pepperq.evaluate.motion_sweep import SWEEP_TRACKER, sweep, variants
+
+    base = SWEEP_TRACKER
+    if args.config or args.tracker_json or args.set:
+        base = _tracker_config(args)
+    names = tuple(args.variants) if args.variants else tuple(variants(base))
+    unknown = sorted(set(names) - set(variants(base)))
+    if unknown:
+        raise ConfigError(f"--variants: unknown {unknown}; choose from {list(variants(base))}")
+    print(f"parallax rows: depths {args.depths} m, fragments {args.fragment_prob:g}, misses {args.miss_prob:g}, "
+          f"seeds {args.seeds}; ground-truth boxes; count error % (summed over seeds)")
+    head = f"{'speed':>6}{'fps':>5}{'truth':>6}" + "".join(f"{n:>11}" for n in names)
+    print(head)
+    print("-" * len(head))
+
+    def show(row) -> None:
+        print(f"{row.speed:>6.2f}{row.fps:>5.0f}{row.truth:>6d}" + "".join(f"{row.error_pct(n):>+11.1f}" for n in names),
+              flush=True)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the baselines' deprecation chatter
+        rows = sweep(args.speeds, args.fps, seeds=tuple(args.seeds), names=names, base=base, progress=show,
+                     fragment_prob=args.fragment_prob, miss_prob=args.miss_prob, depths_m=tuple(args.depths))
+    print("-" * len(head))
+    worst = {n: max(abs(r.error_pct(n)) for r in rows) for n in names}
+    print(f"{'max |err| %':<17}" + "".join(f"{worst[n]:>11.1f}" for n in names))
+    secs = {n: sum(r.seconds[n] for r in rows) for n in names}
+    print(f"{'tracker s':<17}" + "".join(f"{secs[n]:>11.2f}" for n in names))
+    _write_json(args.json, {"benchmark": "motion_sweep", "depths_m": args.depths, "fragment_prob": args.fragment_prob,
+                            "miss_prob": args.miss_prob, "seeds": args.seeds,
+                            "tracker_config": dataclasses.asdict(base), "variants": list(names),
+                            "max_abs_error_pct": worst, "tracker_seconds": secs,
+                            "rows": [r.to_json() for r in rows]})
+    return 0
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("evaluate-counts", help="estimated vs ground-truth fruit counts (the paper's table)",
                               description="Track every sub-region and tabulate estimated vs ground-truth counts per "
@@ -294,3 +334,21 @@ def register(subparsers) -> None:
     p.add_argument("--no-images", action="store_true",
                    help="estimate motion from the detections only (no image decoding)")
     p.set_defaults(func=_sweep)
+
+    p = subparsers.add_parser("motion-sweep", help="motion sources vs ByteTrack / BoT-SORT on synthetic parallax rows",
+                              description="Ground-truth boxes of synthetic rows with parallax (two depths), shake, "
+                              "varying speed, a stop and leaf-split fragments; the paper tracker plain and with each "
+                              "motion source, and trackers' ByteTrack and BoT-SORT (CMC), at every speed x fps.")
+    p.add_argument("--speeds", type=float, nargs="+", default=[0.2, 0.5, 1.0, 1.5],
+                   help="fruit widths per frame at the reference depth")
+    p.add_argument("--fps", type=float, nargs="+", default=[30.0, 15.0, 10.0, 5.0])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--variants", nargs="+", default=None, help="columns (default: all)")
+    p.add_argument("--depths", type=float, nargs="+", default=[0.45, 0.6], help="fruit depth layers, m")
+    p.add_argument("--fragment-prob", type=float, default=0.1, help="chance a fruit's box is split by a leaf")
+    p.add_argument("--miss-prob", type=float, default=0.05)
+    p.add_argument("--config", type=Path, help="farm TOML whose [tracker] table replaces the sweep's settings")
+    p.add_argument("--tracker-json", type=Path)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE")
+    p.add_argument("--json", type=Path)
+    p.set_defaults(func=_motion_sweep)

@@ -30,8 +30,8 @@ __all__ = ["SWEEP_TRACKER", "SweepRow", "count_run", "sweep", "sweep_sequences",
 #: Seconds per cycle of the speed variation (+/- 30 %), and of the robot's stop in each run.
 SPEED_PERIOD_S = 8.0
 STOP_S = 1.0
-#: Travel of each run along the row, px at the reference depth (about 5 frame widths).
-TRAVEL_PX = 3200.0
+#: Travel of each run along the row, px at the reference depth (about 4 frame widths).
+TRAVEL_PX = 2400.0
 
 #: The speed-free settings the sweep runs the paper tracker with (no farm tuned them; see the README).
 SWEEP_TRACKER = TrackerConfig(

@@ -221,12 +221,36 @@ class ParallaxSequence:
     def num_frames(self) -> int:
         return len(self.detections)
 
-    def counted_truth(self, line_frac: float = 0.5) -> np.ndarray:
-        """(F,) bool: the fruit whose true centre crosses the counting line during the run (the
-        simulator's rule and the tracker's ``centre_line`` rule)."""
+    def crossing_frames(self, line_frac: float = 0.5) -> np.ndarray:
+        """(F,) the (fractional) frame at which each fruit's true centre crosses the counting line,
+        interpolated between frames and extrapolated past the run's ends at the end frames' speed;
+        NaN for a fruit that never reaches it (or does not move at the end)."""
         line = self.frame_size[0] * line_frac
-        cx = 0.5 * (self.true_boxes[:, :, 0] + self.true_boxes[:, :, 2])
-        return (cx.max(axis=0) >= line) & (cx.min(axis=0) < line)
+        sign = -1.0 if self.direction == "right_to_left" else 1.0
+        u = sign * (0.5 * (self.true_boxes[:, :, 0] + self.true_boxes[:, :, 2]) - line)  # grows along the travel
+        t_n, f_n = u.shape
+        out = np.full(f_n, np.nan)
+        before = u[:-1] < 0
+        after = u[1:] >= 0
+        k = np.argmax(before & after, axis=0)
+        hit = (before & after)[k, np.arange(f_n)]
+        a, b = u[k, np.arange(f_n)], u[k + 1, np.arange(f_n)]
+        out[hit] = k[hit] + (-a[hit]) / np.maximum(b[hit] - a[hit], 1e-12)
+        # Not crossed inside the run: extrapolate from the end nearer the line.
+        v0 = u[1] - u[0]
+        v1 = u[-1] - u[-2]
+        early = ~hit & (u[0] >= 0) & (v0 > 0)
+        out[early] = -u[0, early] / v0[early]
+        late = ~hit & (u[-1] < 0) & (v1 > 0)
+        out[late] = (t_n - 1) - u[-1, late] / v1[late]
+        return out
+
+    def counted_truth(self, line_frac: float = 0.5) -> np.ndarray:
+        """(F,) bool: the fruit whose true centre crosses the counting line in frames [-0.5, T - 0.5)
+        (:meth:`crossing_frames`): consecutive runs of a row partition it, as the tracker's
+        ``centre_line`` rule does."""
+        t = self.crossing_frames(line_frac)
+        return np.isfinite(t) & (t >= -0.5) & (t < self.num_frames - 0.5)
 
     def truth_count(self, line_frac: float = 0.5) -> int:
         return int(self.counted_truth(line_frac).sum())

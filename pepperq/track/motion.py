@@ -137,6 +137,8 @@ def odometry_shifts(travel_m: float, focal_px: float, depth_m: np.ndarray, sign:
 _LK = dict(winSize=(21, 21), maxLevel=4, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
 #: Points whose forward-backward track disagrees by more than this (px) are dropped.
 _FB_MAX_PX = 1.5
+#: A detection mode is a candidate scene shift when it has this fraction of the best mode's boxes.
+STRONG = 0.4
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
@@ -197,9 +199,12 @@ def box_flow(previous: np.ndarray, current: np.ndarray, boxes: np.ndarray, guess
         g = np.nan_to_num(np.asarray(guess, np.float64)[owner])
         nxt = (pts + g).astype(np.float32)
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
-    nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, pts.reshape(-1, 1, 2), nxt.reshape(-1, 1, 2), flags=flags, **_LK)
+    # From a prediction, a shallow pyramid: at coarse levels the window is far larger than a fruit and
+    # the (slower) background around it would pull the flow to its own shift.
+    lk = _LK if guess is None else {**_LK, "maxLevel": 1}
+    nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, pts.reshape(-1, 1, 2), nxt.reshape(-1, 1, 2), flags=flags, **lk)
     back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, pts.reshape(-1, 1, 2).copy(),
-                                            flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **_LK)
+                                            flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
     nxt, back = nxt.reshape(-1, 2), back.reshape(-1, 2)
     ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(back - pts, axis=1) < _FB_MAX_PX)
     flow = (nxt - pts).astype(np.float64)
@@ -265,6 +270,16 @@ class TrackMotion:
         modes[:, :2] /= gap
         return modes
 
+    def _scene_mode(self, modes: np.ndarray) -> np.ndarray:
+        """The scene shift among the detection modes: the best-supported at first, then, among the
+        well-supported ones (at least 40 % of the best's boxes), the one nearest the last scene shift,
+        so that the scene follows one depth layer instead of flipping between layers (which would
+        make every track's parallax factor wrong by the ratio of the depths)."""
+        if self.scene is None or modes.shape[0] == 1:
+            return modes[0, :2].copy()
+        strong = modes[modes[:, 3] >= max(2.0, STRONG * modes[0, 3])]
+        return strong[int(np.argmin(np.abs(strong[:, 0] - self.scene[0])))][:2].copy()
+
     def _measured(self, boxes: np.ndarray, k: np.ndarray, image: np.ndarray | None,
                   camera: CameraMotion | None) -> tuple[np.ndarray | None, str]:
         """(M, 2) per-track shifts the source measures directly (NaN rows: not measured), and the source."""
@@ -309,7 +324,7 @@ class TrackMotion:
                 ratio = np.where(has_k[ok], k[ok], 1.0)
                 scene = np.array([np.median(measured[ok, 0] / ratio), np.median(measured[ok, 1])])
         if scene is None and modes.shape[0]:
-            scene, used = modes[0, :2].copy(), "detections"
+            scene, used = self._scene_mode(modes), "detections"
         if scene is None:
             used = "held"
         else:
@@ -321,9 +336,11 @@ class TrackMotion:
             return np.zeros((m, 2)) if measured is None else np.nan_to_num(measured)
         g = self.scene
         out = np.column_stack([np.where(has_k, k, 1.0) * g[0], np.full(m, g[1])])
-        young = ~has_k
-        if young.any() and modes.shape[0] > 1 and xyxy.shape[0]:
-            out[young] = _best_mode(boxes[young], modes[:, :2], xyxy, out[young])
+        if modes.shape[0] > 1 and xyxy.shape[0]:
+            # Each track takes the depth layer's shift that lands it on a detection; a track with a
+            # measured factor keeps its own prediction unless a layer's is clearly better (the scene
+            # may have moved to another layer, or the robot braked).
+            out = _best_mode(boxes, modes[:, :2], xyxy, out, np.where(has_k, np.inf, 0.0))
         if measured is not None:
             ok = np.isfinite(measured).all(axis=1)
             out[ok] = measured[ok]
@@ -344,13 +361,15 @@ class TrackMotion:
             self._camera_gap += 1
 
 
-def _best_mode(boxes: np.ndarray, modes: np.ndarray, xyxy: np.ndarray, default: np.ndarray) -> np.ndarray:
-    """For each box, the mode (shift) that moves it onto a detection with the highest IoU (``default``
-    rows where no mode reaches IoU 0.3)."""
+def _best_mode(boxes: np.ndarray, modes: np.ndarray, xyxy: np.ndarray, default: np.ndarray,
+               margin: np.ndarray) -> np.ndarray:
+    """For each box, the mode (shift) that moves it onto a detection with the highest IoU; the
+    ``default`` row is kept unless a mode beats its own IoU by ``margin`` (per box) and reaches 0.3."""
     from pepperq.track.boxes import iou_matrix
 
     best = default.copy()
-    best_iou = np.full(boxes.shape[0], 0.3)
+    own = iou_matrix(boxes + np.concatenate([default, default], axis=1), xyxy).max(axis=1)
+    best_iou = np.maximum(own + margin, 0.3)
     for d in modes:
         moved = boxes + np.array([d[0], d[1], d[0], d[1]])
         iou = iou_matrix(moved, xyxy).max(axis=1)

@@ -111,6 +111,40 @@ def greedy_match(similarity: np.ndarray, threshold: float) -> tuple[np.ndarray, 
     return np.asarray(rows, np.int64), np.asarray(cols, np.int64)
 
 
+def merge_parts(rows: np.ndarray, boxes: np.ndarray, fruit_width: float) -> tuple[np.ndarray, np.ndarray]:
+    """New tracks of one frame that are parts of one fruit (side by side, the same vertical extent,
+    each narrower than 0.75 ``fruit_width`` and together at most 1.3 of it: a leaf across the fruit)
+    start one track, with the union box; the wider part stays its detection.
+
+    Returns:
+        (rows kept, their boxes, float32).
+    """
+    boxes = np.asarray(boxes, np.float32).copy()
+    keep = np.ones(rows.size, bool)
+    w = boxes[:, 2] - boxes[:, 0]
+    h = boxes[:, 3] - boxes[:, 1]
+    small = np.flatnonzero(w < 0.75 * fruit_width)
+    for a in small:
+        if not keep[a]:
+            continue
+        for b in small:
+            if b == a or not keep[b]:
+                continue
+            hh = max(h[a], h[b])
+            if abs(boxes[a, 1] - boxes[b, 1]) > 0.15 * hh or abs(boxes[a, 3] - boxes[b, 3]) > 0.15 * hh:
+                continue
+            x1, x2 = min(boxes[a, 0], boxes[b, 0]), max(boxes[a, 2], boxes[b, 2])
+            if x2 - x1 > 1.3 * fruit_width:
+                continue
+            big, other = (a, b) if w[a] >= w[b] else (b, a)
+            boxes[big] = [x1, min(boxes[a, 1], boxes[b, 1]), x2, max(boxes[a, 3], boxes[b, 3])]
+            w[big] = x2 - x1
+            keep[other] = False
+            if big != a:
+                break
+    return rows[keep], boxes[keep]
+
+
 class PaperTracker:
     """The paper's two-stage tracking-via-detection, one instance per sub-region run.
 
@@ -277,14 +311,17 @@ class PaperTracker:
         c = centres_2d(boxes).astype(np.float64)
         acc = self._act_acc[rows]
         moved = c[:, 0] - self._act_last_c[rows, 0]
-        ok = np.abs(acc) >= 1.0
+        # A ratio only over enough scene travel (a quarter of the box): while the robot stops, box
+        # jitter over a near-zero travel would set any factor; the travel then keeps accumulating.
+        ok = np.abs(acc) >= np.maximum(1.0, 0.25 * (boxes[:, 2] - boxes[:, 0]))
         ratio = np.clip(np.divide(moved, acc, out=np.ones_like(acc), where=ok), 0.2, 5.0)
         had = self._act_has_k[rows]
         self._act_k[rows] = np.where(ok, np.where(had, 0.5 * self._act_k[rows] + 0.5 * ratio, ratio), self._act_k[rows])
         self._act_has_k[rows] = had | ok
-        self._act_acc[rows] = 0.0
-        self._act_last_c[rows] = c
-        self._act_last_f[rows] = frame
+        r = rows[ok]
+        self._act_acc[r] = 0.0
+        self._act_last_c[r] = c[ok]
+        self._act_last_f[r] = frame
 
     def _second_chance(self, det_of_track: np.ndarray, track_row: np.ndarray, born: np.ndarray,
                        xyxy: np.ndarray, scores: np.ndarray) -> None:
@@ -351,6 +388,14 @@ class PaperTracker:
         h = np.clip(np.minimum(t[:, None, 3], c[None, :, 3]) - np.maximum(t[:, None, 1], c[None, :, 1]), 0, None)
         area = np.maximum((c[:, 2] - c[:, 0]) * (c[:, 3] - c[:, 1]), 1e-9)
         inside = w * h / area[None, :]
+        # A part beside the kept box (a few px of prediction error cut a narrow part's overlap): the
+        # same top and bottom within 15 % of the height and the union at most 1.25 x the box's width.
+        th = t[:, 3] - t[:, 1]
+        same_rows = ((np.abs(t[:, None, 1] - c[None, :, 1]) < 0.15 * th[:, None])
+                     & (np.abs(t[:, None, 3] - c[None, :, 3]) < 0.15 * th[:, None]))
+        union_w = np.maximum(t[:, None, 2], c[None, :, 2]) - np.minimum(t[:, None, 0], c[None, :, 0])
+        beside = same_rows & (union_w <= 1.25 * (t[:, 2] - t[:, 0])[:, None]) & (inside > 0.2)
+        inside = np.where(beside, np.maximum(inside, 1.0), inside)
         best = inside.argmax(axis=0)
         for k, j in enumerate(cand):
             r = best[k]
@@ -411,6 +456,8 @@ class PaperTracker:
             out = np.full(n, -1, np.int64)
             cand = np.flatnonzero(dets.scores >= cfg.min_score)
             boxes = xyxy[cand]
+            if cfg.absorb_fragments > 0 and cand.size > 1:
+                cand, boxes = merge_parts(cand, boxes, float(np.median(xyxy[:, 2] - xyxy[:, 0])))
             wh = boxes[:, 2:] - boxes[:, :2]
             if self._track_motion is not None:
                 self._track_motion.predict(np.zeros((0, 4)), np.zeros(0), np.zeros(0, bool), boxes, image, camera)
@@ -458,6 +505,8 @@ class PaperTracker:
         if born.any():
             rest = np.flatnonzero(born)
             boxes = xyxy[rest]
+            if cfg.absorb_fragments > 0 and rest.size > 1:
+                rest, boxes = merge_parts(rest, boxes, float(np.median(xyxy[:, 2] - xyxy[:, 0])))
             wh = boxes[:, 2:] - boxes[:, :2]
             out[rest] = self._add_tracks(frame, boxes, wh[:, 0] * wh[:, 1])
             det_row = np.concatenate([det_row, rest])
@@ -519,8 +568,11 @@ class PaperTracker:
         if relink_cfg.relink_max_gap_frames > 0 or relink_cfg.relink_max_overlap_frames > 0:
             tracks = relink_tracks(tracks, relink_cfg, direction=self.direction)
         if cfg.min_track_visible_frac > 0 and tracks:
-            # Each track against the frames a fruit at *its* speed is visible (near fruit pass faster).
+            # Each track against the frames a fruit at *its* speed is visible (near fruit pass faster),
+            # its speed held within [1/2, 2] x the run's (a short fragment track's own is noise).
             v = np.abs(track_velocities_x(tracks))
+            if speed:
+                v = np.clip(v, 0.5 * speed, 2.0 * speed)
             need = np.ceil(cfg.min_track_visible_frac * np.array([self.expected_visible_frames(x) for x in v]))
             need = np.maximum(need, 1)
             tracks = [t for t, k in zip(tracks, need) if t.num_detections >= k]
