@@ -253,42 +253,66 @@ def _sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _motion_sweep_table(rows: list[dict], names: list[str]) -> tuple[dict, dict]:
+    """Print the sweep's table from its JSON rows; returns (max |error| %, tracker seconds) per column."""
+    head = f"{'speed':>6}{'fps':>5}{'truth':>6}" + "".join(f"{n:>11}" for n in names)
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        print(f"{r['speed_fruit_widths_per_frame']:>6.2f}{r['fps']:>5.0f}{r['truth']:>6d}"
+              + "".join(f"{r['error_pct'][n]:>+11.1f}" for n in names))
+    print("-" * len(head))
+    worst = {n: max(abs(r["error_pct"][n]) for r in rows) for n in names}
+    secs = {n: round(sum(r["tracker_seconds"][n] for r in rows), 2) for n in names}
+    print(f"{'max |err| %':<17}" + "".join(f"{worst[n]:>11.1f}" for n in names))
+    print(f"{'tracker s':<17}" + "".join(f"{secs[n]:>11.2f}" for n in names))
+    return worst, secs
+
+
 def _motion_sweep(args: argparse.Namespace) -> int:
     import warnings
 
     from pepperq.evaluate.motion_sweep import SWEEP_TRACKER, sweep, variants
 
+    if args.from_json:  # the table of earlier runs (e.g. one per frame rate), joined
+        docs = []
+        for path in args.from_json:
+            try:
+                docs.append(json.loads(Path(path).read_text(encoding="utf-8")))
+            except (OSError, json.JSONDecodeError) as exc:
+                raise ConfigError(f"{path}: cannot read a motion-sweep JSON: {exc}") from None
+        names = docs[0]["variants"]
+        rows = sorted((r for d in docs for r in d["rows"]),
+                      key=lambda r: (r["speed_fruit_widths_per_frame"], -r["fps"]))
+        worst, secs = _motion_sweep_table(rows, names)
+        _write_json(args.json, {**docs[0], "rows": rows, "max_abs_error_pct": worst, "tracker_seconds": secs,
+                                "joined_from": [str(p) for p in args.from_json]})
+        return 0
     base = SWEEP_TRACKER
     if args.config or args.tracker_json or args.set:
         base = _tracker_config(args)
-    names = tuple(args.variants) if args.variants else tuple(variants(base))
+    names = list(args.variants) if args.variants else list(variants(base))
     unknown = sorted(set(names) - set(variants(base)))
     if unknown:
         raise ConfigError(f"--variants: unknown {unknown}; choose from {list(variants(base))}")
     print(f"parallax rows: depths {args.depths} m, fragments {args.fragment_prob:g}, misses {args.miss_prob:g}, "
           f"seeds {args.seeds}; ground-truth boxes; count error % (summed over seeds)")
-    head = f"{'speed':>6}{'fps':>5}{'truth':>6}" + "".join(f"{n:>11}" for n in names)
-    print(head)
-    print("-" * len(head))
+    doc = {"benchmark": "motion_sweep", "depths_m": args.depths, "fragment_prob": args.fragment_prob,
+           "miss_prob": args.miss_prob, "seeds": args.seeds, "tracker_config": dataclasses.asdict(base),
+           "variants": names, "rows": []}
 
-    def show(row) -> None:
+    def done(row) -> None:  # each cell is written as soon as it is measured
+        doc["rows"].append(row.to_json())
         print(f"{row.speed:>6.2f}{row.fps:>5.0f}{row.truth:>6d}" + "".join(f"{row.error_pct(n):>+11.1f}" for n in names),
               flush=True)
+        _write_json(args.json, doc)
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the baselines' deprecation chatter
-        rows = sweep(args.speeds, args.fps, seeds=tuple(args.seeds), names=names, base=base, progress=show,
-                     fragment_prob=args.fragment_prob, miss_prob=args.miss_prob, depths_m=tuple(args.depths))
-    print("-" * len(head))
-    worst = {n: max(abs(r.error_pct(n)) for r in rows) for n in names}
-    print(f"{'max |err| %':<17}" + "".join(f"{worst[n]:>11.1f}" for n in names))
-    secs = {n: sum(r.seconds[n] for r in rows) for n in names}
-    print(f"{'tracker s':<17}" + "".join(f"{secs[n]:>11.2f}" for n in names))
-    _write_json(args.json, {"benchmark": "motion_sweep", "depths_m": args.depths, "fragment_prob": args.fragment_prob,
-                            "miss_prob": args.miss_prob, "seeds": args.seeds,
-                            "tracker_config": dataclasses.asdict(base), "variants": list(names),
-                            "max_abs_error_pct": worst, "tracker_seconds": secs,
-                            "rows": [r.to_json() for r in rows]})
+        sweep(args.speeds, args.fps, seeds=tuple(args.seeds), names=tuple(names), base=base, progress=done,
+              fragment_prob=args.fragment_prob, miss_prob=args.miss_prob, depths_m=tuple(args.depths))
+    worst, secs = _motion_sweep_table(doc["rows"], names)
+    _write_json(args.json, {**doc, "max_abs_error_pct": worst, "tracker_seconds": secs})
     return 0
 
 
@@ -351,4 +375,6 @@ def register(subparsers) -> None:
     p.add_argument("--tracker-json", type=Path)
     p.add_argument("--set", action="append", metavar="KEY=VALUE")
     p.add_argument("--json", type=Path)
+    p.add_argument("--from-json", type=Path, nargs="+", metavar="JSON",
+                   help="do not run: print (and with --json write) the joined table of earlier runs")
     p.set_defaults(func=_motion_sweep)

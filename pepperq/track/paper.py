@@ -57,6 +57,7 @@ from pepperq.config import TrackerConfig
 from pepperq.track.boxes import centres_2d
 from pepperq.track.building import filter_tracks, tracks_from_log
 from pepperq.track.count_rule import count_by_quality, mark_centre_line_crossings, track_velocities_x
+from pepperq.track.fragments import absorb_parts, second_chance
 from pepperq.track.kernel import associate
 from pepperq.track.motion import CameraMotion, ImageShiftEstimator, TrackMotion
 from pepperq.track.relink import merge_forward_backward, relink_tracks
@@ -323,10 +324,11 @@ class PaperTracker:
         self._act_last_c[r] = c[ok]
         self._act_last_f[r] = frame
 
-    def _second_chance(self, det_of_track: np.ndarray, track_row: np.ndarray, born: np.ndarray,
+    def _second_chance_reference(self, det_of_track: np.ndarray, track_row: np.ndarray, born: np.ndarray,
                        xyxy: np.ndarray, scores: np.ndarray) -> None:
         """Predicted-position gating: unmatched tracks take the nearest unmatched detection within
-        ``gate_distance`` box sizes (similar height, centres within half a height vertically). In place."""
+        ``gate_distance`` box sizes (similar height, centres within half a height vertically). In place.
+        The numpy reference of :func:`pepperq.track.fragments.second_chance` (what update runs)."""
         free_t = np.flatnonzero(det_of_track < 0)
         u = self._travel(xyxy)
         free_d = np.flatnonzero((track_row < 0) & (scores >= self.cfg.min_score) & (u < self._stop_u))
@@ -342,7 +344,7 @@ class PaperTracker:
         ok = (dist < self.cfg.gate_distance) & (np.abs(tc[:, None, 1] - dc[None, :, 1]) < 0.5 * th[:, None])
         ok &= (dh[None, :] < 2.0 * th[:, None]) & (dh[None, :] > 0.5 * th[:, None])
         dist = np.where(ok, dist, np.inf)
-        for flat in np.argsort(dist, axis=None):
+        for flat in np.argsort(dist, axis=None, kind="mergesort"):
             r, c = divmod(int(flat), free_d.size)
             if not np.isfinite(dist[r, c]):
                 break
@@ -354,7 +356,7 @@ class PaperTracker:
             self._act_area[i] = float((xyxy[j, 2] - xyxy[j, 0]) * (xyxy[j, 3] - xyxy[j, 1]))
             self._act_unseen[i] = 0
 
-    def _absorb(self, predicted: np.ndarray, det_of_track: np.ndarray, born: np.ndarray, xyxy: np.ndarray) -> None:
+    def _absorb_reference(self, predicted: np.ndarray, det_of_track: np.ndarray, born: np.ndarray, xyxy: np.ndarray) -> None:
         """Fragments (``absorb_fragments``), in place.
 
         A matched track whose detection is a part of its predicted box (same height, at most 80 % of
@@ -362,6 +364,7 @@ class PaperTracker:
         vertical edge (a leaf hides the other side), so it does not shrink to the part. A would-be
         new track lying inside a matched track's box (more than ``absorb_fragments`` of its area) is
         another part of that fruit: it starts no track and the track's box becomes the union.
+        The numpy reference of :func:`pepperq.track.fragments.absorb_parts` (what update runs).
         """
         rows = np.flatnonzero(det_of_track >= 0)
         if rows.size == 0:
@@ -486,9 +489,11 @@ class PaperTracker:
             self._act_boxes, self._act_area, self._act_unseen, xyxy, dets.scores, cfg.min_score,
             self._sign, self._start_u, self._stop_u, cfg.min_match_iou, cfg.merge_iou, cfg.boundary_containment)
         if cfg.gate_distance > 0 and self._act_ids.size:
-            self._second_chance(det_row, track_row, born, xyxy, dets.scores)
+            free = (track_row < 0) & (dets.scores >= cfg.min_score) & (self._travel(xyxy) < self._stop_u)
+            second_chance(self._act_boxes, self._act_area, self._act_unseen, det_row, track_row, born, xyxy, free,
+                          float(cfg.gate_distance))
         if predicted is not None:
-            self._absorb(predicted, det_row, born, xyxy)
+            absorb_parts(self._act_boxes, self._act_area, predicted, det_row, born, xyxy, float(cfg.absorb_fragments))
         matched = track_row >= 0
         out = np.where(matched, self._act_ids[track_row], -1) if self._act_ids.size else track_row
         if matched.any():

@@ -235,3 +235,50 @@ def test_truth_counts_each_crossing_once_over_consecutive_runs():
     assert not (first & second).any()
     assert ((first | second) == whole).all()
     assert whole.sum() > 20
+
+
+# ------------------------------------------------------------------------------------ compiled == numpy
+def _scene(rng, m=12, n=14):
+    cx = rng.uniform(50, 600, m)
+    cy = rng.uniform(50, 430, m)
+    tracks = _boxes(cx, cy).astype(np.float32)
+    # Detections near some tracks, parts of others, a few strays.
+    src = rng.integers(0, m, n)
+    dets = tracks[src] + rng.normal(0, 8, (n, 4)).astype(np.float32)
+    part = rng.random(n) < 0.4
+    w = dets[:, 2] - dets[:, 0]
+    dets[part, 2] = dets[part, 0] + w[part] * rng.uniform(0.3, 0.6, part.sum())
+    dets[:, 2:] = np.maximum(dets[:, 2:], dets[:, :2] + 2)
+    det_of_track = np.full(m, -1, np.int64)
+    track_row = np.full(n, -1, np.int64)
+    for i, j in zip(rng.permutation(m)[: m // 2], rng.permutation(n)[: m // 2]):
+        det_of_track[i], track_row[j] = j, i
+    born = (track_row < 0) & (rng.random(n) < 0.7)
+    return tracks, dets, det_of_track, track_row, born
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_compiled_gating_and_absorption_match_the_numpy_reference(seed):
+    from pepperq.track.fragments import absorb_parts, second_chance
+
+    rng = np.random.default_rng(seed)
+    tracks, dets, det_of_track, track_row, born = _scene(rng)
+    cfg = dataclasses.replace(SPEED_FREE, motion="detections", min_score=0.0, stop_zone_frac=0.0)
+    ref = PaperTracker(cfg, frame_size=(640, 480))
+
+    def state():
+        return (tracks.copy(), ((tracks[:, 2] - tracks[:, 0]) * (tracks[:, 3] - tracks[:, 1])).astype(np.float32),
+                np.ones(len(tracks), np.int64), det_of_track.copy(), track_row.copy(), born.copy())
+
+    b, a, u, dt, tr, bo = state()
+    ref._act_boxes, ref._act_area, ref._act_unseen = b, a, u
+    ref._second_chance_reference(dt, tr, bo, dets, np.ones(len(dets), np.float32))
+    predicted = tracks.copy()
+    ref._absorb_reference(predicted, dt, bo, dets)
+    b2, a2, u2, dt2, tr2, bo2 = state()
+    free = (tr2 < 0) & (ref._travel(dets) < ref._stop_u)
+    second_chance(b2, a2, u2, dt2, tr2, bo2, dets, free, float(cfg.gate_distance))
+    absorb_parts(b2, a2, predicted, dt2, bo2, dets, float(cfg.absorb_fragments))
+    assert (dt == dt2).all() and (tr == tr2).all() and (bo == bo2).all() and (u == u2).all()
+    np.testing.assert_allclose(b, b2, atol=1e-3)
+    np.testing.assert_allclose(a, a2, rtol=1e-4)
