@@ -26,6 +26,7 @@ import pyarrow as pa
 
 from pepperq.capture.manifest import CaptureError, Manifest, SubRegionRef, find_sub_regions, load_manifest, parse_date
 from pepperq.capture.sources import batched, open_frames
+from pepperq.capture.camera_motion import camera_motions
 from pepperq.config import CaptureConfig, ConfigError, TrackerConfig, farm_tracker, from_mapping, load_farm_config
 from pepperq.report import build_night_reports
 from pepperq.store.schema import COUNTS, DETECTIONS, RUNS, SCHEMA_VERSION, TRACKS
@@ -469,6 +470,9 @@ def process_sub_region(
         tracker = make_tracker(tracker_name, tracker_cfg, manifest.frame_size, manifest.direction, len(qualities),
                                frame_rate_hz=manifest.frame_rate_hz)
         run = SequenceRun(tracker, len(qualities), use_images=tracker_cfg.motion_needs_images)
+        # Odometry + depth for motion = "odometry" / "auto" (None: the capture has none; the tracker falls back).
+        cameras = (camera_motions(ref.path, manifest) if tracker_name == "paper"
+                   and tracker_cfg.motion in ("odometry", "auto") else None)
         source = open_frames(ref.path, manifest, config=capture, root=ref.captures)
         frames_iter = iter(source)
         pending: list[dict[str, np.ndarray]] = []
@@ -489,7 +493,8 @@ def process_sub_region(
                 if len(dets) != len(batch):
                     raise ValueError(f"detector {det.name} returned {len(dets)} results for {len(batch)} frames")
                 t0 = time.perf_counter()
-                ids = [run.step(f.index, d, f.image) for d, f in zip(dets, batch)]
+                ids = [run.step(f.index, d, f.image, cameras(f.index) if cameras is not None else None)
+                       for d, f in zip(dets, batch)]
                 durations["track_s"] += time.perf_counter() - t0
                 part = _detections_batch(run_id, indices, dets, ids)
                 if part is not None:

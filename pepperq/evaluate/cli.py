@@ -102,7 +102,7 @@ def _qualities(args: argparse.Namespace, detector) -> QualityClasses:
     return detector.qualities if detector is not None else capture_qualities(args.captures)
 
 
-def _sequences(args: argparse.Namespace, with_images: bool = False):
+def _sequences(args: argparse.Namespace, with_images: bool = False, with_cameras: bool = False):
     """The selected sub-region sequences and their quality classes (see :func:`_qualities`)."""
     from pepperq.capture.manifest import CaptureError
     from pepperq.evaluate.counting import load_sequences, select_sequences
@@ -113,7 +113,7 @@ def _sequences(args: argparse.Namespace, with_images: bool = False):
     for folder in args.captures:
         for seq in load_sequences(folder, qualities, args.detections, seed=args.seed, with_images=with_images,
                                   min_visible_fraction=args.min_visible_fraction, detector=detector,
-                                  detections_cache=args.detections_cache):
+                                  detections_cache=args.detections_cache, with_cameras=with_cameras):
             if seq.ref.key in where:
                 raise CaptureError(f"{folder}: sub-region {seq.ref.key} is also in {where[seq.ref.key]}; "
                                    "captures folders evaluated together need distinct dates")
@@ -126,7 +126,8 @@ def _evaluate_counts(args: argparse.Namespace) -> int:
     from pepperq.evaluate.counting import evaluate_counts
 
     cfg = _tracker_config(args)
-    seqs, q = _sequences(args, with_images=cfg.motion_needs_images)
+    seqs, q = _sequences(args, with_images=cfg.motion_needs_images,
+                         with_cameras=cfg.motion in ("odometry", "auto"))
     table = evaluate_counts(seqs, cfg, q, tracker=args.tracker, frame_step=args.frame_step, with_mot=args.mot,
                             settings={"detections": args.detections, "split": args.split, "seed": args.seed},
                             mot_min_visible_fraction=args.min_visible_fraction, mot_export_dir=args.mot_export)

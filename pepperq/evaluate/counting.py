@@ -26,6 +26,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from pepperq.capture.camera_motion import CameraFactory, camera_motions
 from pepperq.capture.ground_truth import GroundTruth, iter_ground_truth
 from pepperq.capture.manifest import (MANIFEST_NAME, CaptureError, Manifest, SubRegionRef, find_sub_regions, iter_dates,
                                       load_manifest)
@@ -76,6 +77,8 @@ class SubRegionSequence:
         ground_truth: its ground truth.
         detections: one :class:`Detections` per frame, frame 0 first.
         images: optional factory of ``(frame_index, image)`` pairs; used only by motion compensation.
+        cameras: optional frame index -> :class:`~pepperq.types.CameraMotion` (odometry + depth), for
+            ``motion = "odometry"`` / ``"auto"``; ``None`` when the capture has no odometry.
     """
 
     ref: SubRegionRef
@@ -83,6 +86,7 @@ class SubRegionSequence:
     ground_truth: GroundTruth
     detections: Sequence[Detections]
     images: ImageFactory | None = None
+    cameras: CameraFactory | None = None
 
 
 def _frame_count(gt: GroundTruth, manifest: Manifest) -> int:
@@ -241,6 +245,7 @@ def load_sequences(
     min_visible_fraction: float = 0.3,
     detector: FrameDetector | None = None,
     detections_cache: str | Path | None = None,
+    with_cameras: bool = False,
 ) -> list[SubRegionSequence]:
     """Sub-region sequences with detections from the ground-truth oracle, its degraded copy, or a model.
 
@@ -253,6 +258,7 @@ def load_sequences(
         noise: the degradation for ``"gt-noisy"``.
         seed: base seed for the degradation (each sub-region gets its own stream).
         with_images: attach an image factory (needed for image-based motion compensation).
+        with_cameras: attach the odometry + depth of captures that have them (``motion = "odometry"``).
         min_visible_fraction: ground-truth boxes of fruit less visible than this are not turned
             into detections (default 0.3, the simulator's counting rule: a fruit never that visible
             is not counted, and a detector is not expected to find it).
@@ -272,7 +278,9 @@ def load_sequences(
         elif detections == "gt-noisy":
             dets = degrade_detections(dets, manifest.frame_size, noise, seed=seed * 1_000_003 + i,
                                       scene_shift_px=scene_shift_from_gt(gt))
-        out.append(SubRegionSequence(ref, manifest, gt, dets, _image_factory(ref, manifest) if with_images else None))
+        cams = camera_motions(ref.path, manifest) if with_cameras else None
+        out.append(SubRegionSequence(ref, manifest, gt, dets, _image_factory(ref, manifest) if with_images else None,
+                                     cams))
     return out
 
 
@@ -301,12 +309,14 @@ def run_tracker(
                      frame_rate_hz=seq.manifest.frame_rate_hz / frame_step)
     use_images = (cfg.motion_needs_images or getattr(t, "wants_images", False)) and seq.images is not None
     kept = range(0, len(seq.detections), frame_step)
-    return track_sequence(_kept_frames(seq, kept, use_images), t, len(qualities), use_images=use_images,
+    cams = seq.cameras if cfg.motion in ("odometry", "auto") and tracker == "paper" else None
+    return track_sequence(_kept_frames(seq, kept, use_images, cams), t, len(qualities), use_images=use_images,
                           num_frames=len(kept))
 
 
-def _kept_frames(seq: SubRegionSequence, kept: range, use_images: bool) -> Iterator[tuple[int, Detections, Any]]:
-    """``(kept frame number, detections, image or None)`` of the kept frames ``kept`` of ``seq``."""
+def _kept_frames(seq: SubRegionSequence, kept: range, use_images: bool,
+                 cameras: CameraFactory | None = None) -> Iterator[tuple]:
+    """``(kept frame number, detections, image or None, camera or None)`` of the kept frames ``kept``."""
     it = iter(seq.images()) if use_images else None
     pending: tuple[int, np.ndarray] | None = None
     for n, f in enumerate(kept):
@@ -317,7 +327,7 @@ def _kept_frames(seq: SubRegionSequence, kept: range, use_images: bool) -> Itera
                 pending = next(it, (10**12, None))
             if pending[0] == f:
                 image = pending[1]
-        yield n, seq.detections[f], image
+        yield n, seq.detections[f], image, (cameras(f) if cameras is not None else None)
 
 
 def percent_error(estimated: int, gt: int) -> float | None:
