@@ -337,14 +337,25 @@ class TrackMotion:
         g = self.scene
         out = np.column_stack([np.where(has_k, k, 1.0) * g[0], np.full(m, g[1])])
         if modes.shape[0] > 1 and xyxy.shape[0]:
-            # Each track takes the depth layer's shift that lands it on a detection; a track with a
-            # measured factor keeps its own prediction unless a layer's is clearly better (the scene
-            # may have moved to another layer, or the robot braked).
+            # A young track (no parallax factor yet) takes the depth layer's shift that lands it on a
+            # detection best; a track with a measured factor keeps its own prediction.
             out = _best_mode(boxes, modes[:, :2], xyxy, out, np.where(has_k, np.inf, 0.0))
         if measured is not None:
             ok = np.isfinite(measured).all(axis=1)
             out[ok] = measured[ok]
+            if used == "odometry" and ok.sum() >= 3 and xyxy.shape[0] >= 3:
+                out += self._residual(boxes + np.concatenate([out, out], axis=1), xyxy)
         return out
+
+    def _residual(self, predicted: np.ndarray, xyxy: np.ndarray) -> np.ndarray:
+        """The common shift left between the odometry-predicted boxes and this frame's detections (the
+        camera's yaw and pitch shake, which odometry along the row does not see), when at least three
+        tracks agree on it; else 0."""
+        w = float(np.median(predicted[:, 2] - predicted[:, 0]))
+        modes = shift_modes(predicted, xyxy, self.sign, 0.5 * w, 1)
+        if modes.shape[0] == 0 or modes[0, 3] < 3:
+            return np.zeros(2)
+        return modes[0, :2]
 
     def _remember(self, xyxy: np.ndarray, image: np.ndarray | None, camera: CameraMotion | None) -> None:
         if xyxy.shape[0]:
