@@ -336,10 +336,11 @@ class TrackMotion:
             return np.zeros((m, 2)) if measured is None else np.nan_to_num(measured)
         g = self.scene
         out = np.column_stack([np.where(has_k, k, 1.0) * g[0], np.full(m, g[1])])
-        if modes.shape[0] > 1 and xyxy.shape[0]:
+        young = ~has_k
+        if modes.shape[0] > 1 and xyxy.shape[0] and young.any():
             # A young track (no parallax factor yet) takes the depth layer's shift that lands it on a
             # detection best; a track with a measured factor keeps its own prediction.
-            out = _best_mode(boxes, modes[:, :2], xyxy, out, np.where(has_k, np.inf, 0.0))
+            out[young] = _best_mode(boxes[young], modes[:, :2], xyxy, out[young], np.zeros(int(young.sum())))
         if measured is not None:
             ok = np.isfinite(measured).all(axis=1)
             out[ok] = measured[ok]
