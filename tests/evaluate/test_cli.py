@@ -189,3 +189,22 @@ def test_captures_naming_different_classes_are_refused(tmp_path, capsys):
     write_synthetic_capture(tmp_path, "2026-12-01", "row-02", "sub-01", seq3)
     assert main(["evaluate-counts", "--captures", str(tmp_path)]) == 2
     assert "differ from" in capsys.readouterr().err
+
+
+def test_motion_sweep_table_json_and_join(tmp_path, capsys):
+    out = tmp_path / "ms.json"
+    assert main(["motion-sweep", "--speeds", "1.2", "--fps", "10", "--seeds", "0", "--variants", "plain",
+                 "detections", "bytetrack", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    (row,) = doc["rows"]
+    assert doc["variants"] == ["plain", "detections", "bytetrack"] and row["truth"] > 10
+    for name, n in row["counts"].items():  # the error column is the count against the truth
+        assert row["error_pct"][name] == pytest.approx(100.0 * (n - row["truth"]) / row["truth"], abs=0.01)
+    # The detection source follows 48 px / frame; without motion the boxes do not overlap.
+    assert abs(row["error_pct"]["detections"]) < abs(row["error_pct"]["plain"])
+    joined = tmp_path / "joined.json"
+    assert main(["motion-sweep", "--from-json", str(out), str(out), "--json", str(joined)]) == 0
+    assert len(json.loads(joined.read_text())["rows"]) == 2
+    assert "max |err| %" in capsys.readouterr().out
+    assert main(["motion-sweep", "--variants", "kalman"]) == 2
+    assert "kalman" in capsys.readouterr().err
