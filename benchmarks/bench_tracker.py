@@ -75,8 +75,8 @@ def main() -> int:
     speed_free = dict(gate_distance=1.0, absorb_fragments=0.8, min_track_visible_frac=0.15, min_track_detections=1,
                       max_unseen_visible_frac=0.15)
 
-    def run_motion(source: str):
-        cfg = TrackerConfig(motion=source, **speed_free)
+    def run_motion(source: str, paper_settings: bool = False):
+        cfg = TrackerConfig() if paper_settings else TrackerConfig(motion=source, **speed_free)
         t = PaperTracker(cfg, frame_size=prow.frame_size)
         imgs = cfg.motion_needs_images
         cams = source in ("odometry", "auto")
@@ -99,6 +99,7 @@ def main() -> int:
         "sort": lambda: run_baseline(SORTTracker),
         "ocsort": lambda: run_baseline(OCSORTTracker),
         "parallax: bytetrack": lambda: run_baseline_parallax(ByteTrackTracker),
+        "parallax: paper, paper's settings": lambda: run_motion("none", paper_settings=True),
         **{f"parallax: paper motion={m}": (lambda m=m: run_motion(m)) for m in sources},
     }
     warnings.simplefilter("ignore")
@@ -116,13 +117,15 @@ def main() -> int:
     frames_of = {name: (prow.num_frames if name.startswith("parallax") else args.frames) for name in best}
     results = {name: {"seconds": sec, "us_per_frame": 1e6 * sec / frames_of[name]} for name, sec in best.items()}
     for name, r in results.items():
-        print(f"{name:<36}{r['us_per_frame']:>10.1f} us/frame")
+        print(f"{name:<40}{r['us_per_frame']:>10.1f} us/frame")
     speedup = results["bytetrack"]["seconds"] / results["paper"]["seconds"]
     print(f"paper tracker is {speedup:.1f}x faster than trackers' ByteTrack ({mean_n:.1f} detections/frame; "
           f"{results['bytetrack']['seconds'] / results['paper (update only)']['seconds']:.1f}x without finish()); "
           f"load average {os.getloadavg()[0]:.1f}")
     byte_p = results["parallax: bytetrack"]["seconds"]
     motion_ratios = {m: byte_p / results[f"parallax: paper motion={m}"]["seconds"] for m in sources}
+    motion_ratios["none, paper's settings (no gating / fragments / speed-free limits)"] = \
+        byte_p / results["parallax: paper, paper's settings"]["seconds"]
     print(f"parallax row ({prow.num_frames} frames, {np.mean([len(d) for d in p_dets]):.1f} detections/frame): "
           "ByteTrack time / paper time with motion = " + ", ".join(f"{m} {r:.1f}x" for m, r in motion_ratios.items()))
     doc = {
