@@ -209,6 +209,13 @@ class TrackerConfig:
         for key in ("min_track_visible_frac", "relink_max_gap_visible_frac", "relink_max_overlap_visible_frac",
                     "max_unseen_visible_frac"):
             _check_range(src, key, getattr(self, key), 0.0, 10.0)
+        # A speed-free limit replaces its frame-counted twin: both set would silently ignore one.
+        for frac, frames, off in (("min_track_visible_frac", "min_track_detections", 1),
+                                  ("relink_max_gap_visible_frac", "relink_max_gap_frames", 0),
+                                  ("relink_max_overlap_visible_frac", "relink_max_overlap_frames", 0)):
+            if getattr(self, frac) > 0 and getattr(self, frames) != off:
+                raise ConfigError(f"{src}: {frac} = {getattr(self, frac)} replaces {frames} (got "
+                                  f"{getattr(self, frames)}); set one of them ({frames} = {off} with {frac})")
 
 
 @dataclass(frozen=True)

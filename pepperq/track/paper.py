@@ -566,10 +566,12 @@ class PaperTracker:
         relink_cfg = cfg
         if expected is not None and cfg.relink_max_gap_visible_frac > 0:
             relink_cfg = dataclasses.replace(
-                relink_cfg, relink_max_gap_frames=max(1, math.ceil(cfg.relink_max_gap_visible_frac * expected)))
+                relink_cfg, relink_max_gap_frames=max(1, math.ceil(cfg.relink_max_gap_visible_frac * expected)),
+                relink_max_gap_visible_frac=0.0)
         if expected is not None and cfg.relink_max_overlap_visible_frac > 0:
             relink_cfg = dataclasses.replace(
-                relink_cfg, relink_max_overlap_frames=math.ceil(cfg.relink_max_overlap_visible_frac * expected))
+                relink_cfg, relink_max_overlap_frames=math.ceil(cfg.relink_max_overlap_visible_frac * expected),
+                relink_max_overlap_visible_frac=0.0)
         if relink_cfg.relink_max_gap_frames > 0 or relink_cfg.relink_max_overlap_frames > 0:
             tracks = relink_tracks(tracks, relink_cfg, direction=self.direction)
         if cfg.min_track_visible_frac > 0 and tracks:

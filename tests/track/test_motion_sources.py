@@ -282,3 +282,17 @@ def test_compiled_gating_and_absorption_match_the_numpy_reference(seed):
     assert (dt == dt2).all() and (tr == tr2).all() and (bo == bo2).all() and (u == u2).all()
     np.testing.assert_allclose(b, b2, atol=1e-3)
     np.testing.assert_allclose(a, a2, rtol=1e-4)
+
+
+def test_a_speed_free_limit_and_its_frame_counted_twin_are_not_both_set():
+    from pepperq.config import ConfigError
+
+    with pytest.raises(ConfigError, match="replaces min_track_detections"):
+        TrackerConfig(min_track_visible_frac=0.1, min_track_detections=5)
+    with pytest.raises(ConfigError, match="replaces relink_max_gap_frames"):
+        TrackerConfig(relink_max_gap_visible_frac=0.4, relink_max_gap_frames=30)
+    # The re-linking reach in frames is derived at the end of a run without tripping the check.
+    seq = parallax_sequence(num_frames=80, speed_fruit_widths=0.6, seed=2)
+    cfg = dataclasses.replace(SPEED_FREE, motion="detections", relink_max_gap_visible_frac=0.45,
+                              relink_max_overlap_visible_frac=0.05)
+    assert abs(_count(seq, cfg) - seq.truth_count()) <= 1
