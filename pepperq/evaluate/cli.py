@@ -4,6 +4,7 @@
 ``pepperq tune-tracker``      grid search of the tracker thresholds on a train split
 ``pepperq compare-trackers``  the paper's tracker beside SORT, ByteTrack and OC-SORT
 ``pepperq frame-rate-sweep``  plain vs motion-compensated tracker at 1, 1/2, 1/4, 1/8 of the frame rate
+``pepperq motion-sweep``      synthetic parallax rows: each motion source and ByteTrack / BoT-SORT, speeds x fps
 
 Detections come from a model (``model``, the default: the shipped detector unless ``--model``), the
 ground truth (``gt``: the tracker alone) or a degraded copy standing in for a detector (``gt-noisy``).
@@ -113,7 +114,7 @@ def _qualities(args: argparse.Namespace, detector) -> QualityClasses:
     return detector.qualities if detector is not None else capture_qualities(args.captures)
 
 
-def _sequences(args: argparse.Namespace, with_images: bool = False):
+def _sequences(args: argparse.Namespace, with_images: bool = False, with_cameras: bool = False):
     """The selected sub-region sequences and their quality classes (see :func:`_qualities`)."""
     from pepperq.capture.manifest import CaptureError
     from pepperq.evaluate.counting import load_sequences, select_sequences
@@ -124,7 +125,7 @@ def _sequences(args: argparse.Namespace, with_images: bool = False):
     for folder in args.captures:
         for seq in load_sequences(folder, qualities, args.detections, seed=args.seed, with_images=with_images,
                                   min_visible_fraction=args.min_visible_fraction, detector=detector,
-                                  detections_cache=args.detections_cache):
+                                  detections_cache=args.detections_cache, with_cameras=with_cameras):
             if seq.ref.key in where:
                 raise CaptureError(f"{folder}: sub-region {seq.ref.key} is also in {where[seq.ref.key]}; "
                                    "captures folders evaluated together need distinct dates")
@@ -137,7 +138,8 @@ def _evaluate_counts(args: argparse.Namespace) -> int:
     from pepperq.evaluate.counting import evaluate_counts
 
     cfg = _tracker_config(args)
-    seqs, q = _sequences(args, with_images=cfg.motion_compensation)
+    seqs, q = _sequences(args, with_images=cfg.motion_needs_images,
+                         with_cameras=cfg.motion in ("odometry", "auto"))
     table = evaluate_counts(seqs, cfg, q, tracker=args.tracker, frame_step=args.frame_step, with_mot=args.mot,
                             settings={"detections": args.detections, "split": args.split, "seed": args.seed},
                             mot_min_visible_fraction=args.min_visible_fraction, mot_export_dir=args.mot_export)
@@ -236,8 +238,8 @@ def _sweep(args: argparse.Namespace) -> int:
 
     cfg = _tracker_config(args)
     variants = {
-        "plain": dataclasses.replace(cfg, motion_compensation=False),
-        "compensated": dataclasses.replace(cfg, motion_compensation=True),
+        "plain": dataclasses.replace(cfg, motion="none"),
+        "compensated": dataclasses.replace(cfg, motion=cfg.motion if cfg.motion_on else "phase"),
     }
     seqs, q = _sequences(args, with_images=not args.no_images)
     out = []
@@ -261,6 +263,69 @@ def _sweep(args: argparse.Namespace) -> int:
             out.append({"frame_step": step, "variant": name, "summary": s, "table": table.to_json()})
     _write_json(args.json, {"detections": args.detections, "split": args.split, "images": not args.no_images,
                             "runs": out})
+    return 0
+
+
+def _motion_sweep_table(rows: list[dict], names: list[str]) -> tuple[dict, dict]:
+    """Print the sweep's table from its JSON rows; returns (max |error| %, tracker seconds) per column."""
+    head = f"{'speed':>6}{'fps':>5}{'truth':>6}" + "".join(f"{n:>11}" for n in names)
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        print(f"{r['speed_fruit_widths_per_frame']:>6.2f}{r['fps']:>5.0f}{r['truth']:>6d}"
+              + "".join(f"{r['error_pct'][n]:>+11.1f}" for n in names))
+    print("-" * len(head))
+    worst = {n: max(abs(r["error_pct"][n]) for r in rows) for n in names}
+    secs = {n: round(sum(r["tracker_seconds"][n] for r in rows), 2) for n in names}
+    print(f"{'max |err| %':<17}" + "".join(f"{worst[n]:>11.1f}" for n in names))
+    print(f"{'tracker s':<17}" + "".join(f"{secs[n]:>11.2f}" for n in names))
+    return worst, secs
+
+
+def _motion_sweep(args: argparse.Namespace) -> int:
+    import warnings
+
+    from pepperq.evaluate.motion_sweep import SWEEP_TRACKER, sweep, variants
+
+    if args.from_json:  # the table of earlier runs (e.g. one per frame rate), joined
+        docs = []
+        for path in args.from_json:
+            try:
+                docs.append(json.loads(Path(path).read_text(encoding="utf-8")))
+            except (OSError, json.JSONDecodeError) as exc:
+                raise ConfigError(f"{path}: cannot read a motion-sweep JSON: {exc}") from None
+        names = docs[0]["variants"]
+        rows = sorted((r for d in docs for r in d["rows"]),
+                      key=lambda r: (r["speed_fruit_widths_per_frame"], -r["fps"]))
+        worst, secs = _motion_sweep_table(rows, names)
+        _write_json(args.json, {**docs[0], "rows": rows, "max_abs_error_pct": worst, "tracker_seconds": secs,
+                                "joined_from": [str(p) for p in args.from_json]})
+        return 0
+    base = SWEEP_TRACKER
+    if args.farm_config or args.tracker_json or args.set:
+        base = _tracker_config(args)
+    names = list(args.variants) if args.variants else list(variants(base))
+    unknown = sorted(set(names) - set(variants(base)))
+    if unknown:
+        raise ConfigError(f"--variants: unknown {unknown}; choose from {list(variants(base))}")
+    print(f"parallax rows: depths {args.depths} m, fragments {args.fragment_prob:g}, misses {args.miss_prob:g}, "
+          f"seeds {args.seeds}; ground-truth boxes; count error % (summed over seeds)")
+    doc = {"benchmark": "motion_sweep", "depths_m": args.depths, "fragment_prob": args.fragment_prob,
+           "miss_prob": args.miss_prob, "seeds": args.seeds, "tracker_config": dataclasses.asdict(base),
+           "variants": names, "rows": []}
+
+    def done(row) -> None:  # each cell is written as soon as it is measured
+        doc["rows"].append(row.to_json())
+        print(f"{row.speed:>6.2f}{row.fps:>5.0f}{row.truth:>6d}" + "".join(f"{row.error_pct(n):>+11.1f}" for n in names),
+              flush=True)
+        _write_json(args.json, doc)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the baselines' deprecation chatter
+        sweep(args.speeds, args.fps, seeds=tuple(args.seeds), names=tuple(names), base=base, progress=done,
+              fragment_prob=args.fragment_prob, miss_prob=args.miss_prob, depths_m=tuple(args.depths))
+    worst, secs = _motion_sweep_table(doc["rows"], names)
+    _write_json(args.json, {**doc, "max_abs_error_pct": worst, "tracker_seconds": secs})
     return 0
 
 
@@ -314,3 +379,26 @@ def register(subparsers) -> None:
     p.add_argument("--no-images", action="store_true",
                    help="estimate motion from the detections only (no image decoding)")
     p.set_defaults(func=_sweep)
+
+    p = subparsers.add_parser("motion-sweep", help="motion sources vs ByteTrack / BoT-SORT on synthetic parallax rows",
+                              description="Ground-truth boxes of synthetic rows with parallax (two depths), shake, "
+                              "varying speed, a stop and leaf-split fragments; the paper tracker plain and with each "
+                              "motion source, and trackers' ByteTrack and BoT-SORT (CMC), at every speed x fps.")
+    p.add_argument("--speeds", type=float, nargs="+", default=[0.2, 0.5, 1.0, 1.5],
+                   help="fruit widths per frame at the reference depth")
+    p.add_argument("--fps", type=float, nargs="+", default=[30.0, 15.0, 10.0, 5.0])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--variants", nargs="+", default=None, help="columns (default: all)")
+    p.add_argument("--depths", type=float, nargs="+", default=[0.45, 0.6], help="fruit depth layers, m")
+    p.add_argument("--fragment-prob", type=float, default=0.1, help="chance a fruit's box is split by a leaf")
+    p.add_argument("--miss-prob", type=float, default=0.05)
+    p.add_argument("--farm-config", type=Path, default=None,
+                   help="farm TOML whose [tracker] table replaces the sweep's settings (default: the sweep's own)")
+    p.add_argument("--config", dest="farm_config", type=Path, action=DeprecatedAlias, new="--farm-config",
+                   help=argparse.SUPPRESS)
+    p.add_argument("--tracker-json", type=Path, help="tune-tracker JSON output (its best_config)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrackerConfig field")
+    p.add_argument("--json", type=Path, help="write the result as JSON here")
+    p.add_argument("--from-json", type=Path, nargs="+", metavar="JSON",
+                   help="do not run: print (and with --json write) the joined table of earlier runs")
+    p.set_defaults(func=_motion_sweep)

@@ -49,6 +49,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import logging
+import math
 
 import numpy as np
 
@@ -56,8 +57,9 @@ from pepperq.config import TrackerConfig
 from pepperq.track.boxes import centres_2d
 from pepperq.track.building import filter_tracks, tracks_from_log
 from pepperq.track.count_rule import count_by_quality, mark_centre_line_crossings, track_velocities_x
+from pepperq.track.fragments import absorb_parts, second_chance
 from pepperq.track.kernel import associate
-from pepperq.track.motion import ImageShiftEstimator
+from pepperq.track.motion import CameraMotion, ImageShiftEstimator, TrackMotion
 from pepperq.track.relink import merge_forward_backward, relink_tracks
 from pepperq.track.tracks import Track, fuse_quality
 from pepperq.types import DIRECTIONS, Detections, Direction
@@ -106,6 +108,40 @@ def greedy_match(similarity: np.ndarray, threshold: float) -> tuple[np.ndarray, 
         sim[r, :] = -1.0
         sim[:, c] = -1.0
     return np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+
+
+def merge_parts(rows: np.ndarray, boxes: np.ndarray, fruit_width: float) -> tuple[np.ndarray, np.ndarray]:
+    """New tracks of one frame that are parts of one fruit (side by side, the same vertical extent,
+    each narrower than 0.75 ``fruit_width`` and together at most 1.3 of it: a leaf across the fruit)
+    start one track, with the union box; the wider part stays its detection.
+
+    Returns:
+        (rows kept, their boxes, float32).
+    """
+    boxes = np.asarray(boxes, np.float32).copy()
+    keep = np.ones(rows.size, bool)
+    w = boxes[:, 2] - boxes[:, 0]
+    h = boxes[:, 3] - boxes[:, 1]
+    small = np.flatnonzero(w < 0.75 * fruit_width)
+    for a in small:
+        if not keep[a]:
+            continue
+        for b in small:
+            if b == a or not keep[b]:
+                continue
+            hh = max(h[a], h[b])
+            if abs(boxes[a, 1] - boxes[b, 1]) > 0.15 * hh or abs(boxes[a, 3] - boxes[b, 3]) > 0.15 * hh:
+                continue
+            x1, x2 = min(boxes[a, 0], boxes[b, 0]), max(boxes[a, 2], boxes[b, 2])
+            if x2 - x1 > 1.3 * fruit_width:
+                continue
+            big, other = (a, b) if w[a] >= w[b] else (b, a)
+            boxes[big] = [x1, min(boxes[a, 1], boxes[b, 1]), x2, max(boxes[a, 3], boxes[b, 3])]
+            w[big] = x2 - x1
+            keep[other] = False
+            if big != a:
+                break
+    return rows[keep], boxes[keep]
 
 
 class PaperTracker:
@@ -169,6 +205,11 @@ class PaperTracker:
         self._act_last_f = np.zeros(0, np.int64)  # frame of the last matched detection
         self._scene_velocity = np.zeros(2, np.float64)  # median track velocity, for young tracks
         self._shift_estimator = ImageShiftEstimator()
+        self._track_motion = (TrackMotion(self.cfg.motion, self._sign, self.frame_size[0])
+                              if self.cfg.motion in TrackMotion.SOURCES else None)
+        self._act_k = np.zeros(0, np.float64)  # parallax factor: own x motion / scene x motion
+        self._act_has_k = np.zeros(0, bool)
+        self._act_acc = np.zeros(0, np.float64)  # scene x travel since the last match, px
         # Per frame: (frame, active ids, their boxes, detection row per track or -1, the Detections).
         self._log: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, Detections]] = []
 
@@ -199,11 +240,14 @@ class PaperTracker:
         self._act_boxes = self._act_boxes[keep]
         self._act_area = self._act_area[keep]
         self._act_unseen = self._act_unseen[keep]
-        if self.cfg.motion_compensation:
+        if self.cfg.motion_on:
             self._act_vel = self._act_vel[keep]
             self._act_has_vel = self._act_has_vel[keep]
             self._act_last_c = self._act_last_c[keep]
             self._act_last_f = self._act_last_f[keep]
+            self._act_k = self._act_k[keep]
+            self._act_has_k = self._act_has_k[keep]
+            self._act_acc = self._act_acc[keep]
 
     def _add_tracks(self, frame: int, boxes: np.ndarray, areas: np.ndarray) -> np.ndarray:
         n = boxes.shape[0]
@@ -212,11 +256,14 @@ class PaperTracker:
         self._act_boxes = np.concatenate([self._act_boxes, boxes])
         self._act_area = np.concatenate([self._act_area, areas])
         self._act_unseen = np.concatenate([self._act_unseen, np.zeros(n, np.int64)])
-        if self.cfg.motion_compensation:
+        if self.cfg.motion_on:
             self._act_vel = np.concatenate([self._act_vel, np.zeros((n, 2))])
             self._act_has_vel = np.concatenate([self._act_has_vel, np.zeros(n, bool)])
             self._act_last_c = np.concatenate([self._act_last_c, centres_2d(boxes).astype(np.float64)])
             self._act_last_f = np.concatenate([self._act_last_f, np.full(n, frame, np.int64)])
+            self._act_k = np.concatenate([self._act_k, np.ones(n)])
+            self._act_has_k = np.concatenate([self._act_has_k, np.zeros(n, bool)])
+            self._act_acc = np.concatenate([self._act_acc, np.zeros(n)])
         return new_ids
 
     def _predict(self, image: np.ndarray | None) -> None:
@@ -245,13 +292,148 @@ class PaperTracker:
         self._act_last_f[rows] = frame
         self._scene_velocity = np.median(self._act_vel[self._act_has_vel], axis=0)
 
+    def _predict_tracks(self, xyxy: np.ndarray, scores: np.ndarray, image: np.ndarray | None,
+                        camera: CameraMotion | None) -> None:
+        """Move every active track by its predicted shift (the sources of :class:`TrackMotion`)."""
+        cand = xyxy[scores >= self.cfg.min_score]
+        shifts = self._track_motion.predict(self._act_boxes.astype(np.float64), self._act_k, self._act_has_k, cand,
+                                            image, camera)
+        if self._act_ids.size == 0:
+            return
+        scene = self._track_motion.scene
+        if scene is not None:
+            self._act_acc = self._act_acc + scene[0]
+        self._act_boxes = (self._act_boxes + np.concatenate([shifts, shifts], axis=1)).astype(np.float32)
+
+    def _measure_parallax(self, frame: int, rows: np.ndarray, boxes: np.ndarray) -> None:
+        """Update matched tracks' parallax factors: their x travel since the last match over the scene's."""
+        c = centres_2d(boxes).astype(np.float64)
+        acc = self._act_acc[rows]
+        moved = c[:, 0] - self._act_last_c[rows, 0]
+        # A ratio only over enough scene travel (a quarter of the box): while the robot stops, box
+        # jitter over a near-zero travel would set any factor; the travel then keeps accumulating.
+        ok = np.abs(acc) >= np.maximum(1.0, 0.25 * (boxes[:, 2] - boxes[:, 0]))
+        ratio = np.clip(np.divide(moved, acc, out=np.ones_like(acc), where=ok), 0.2, 5.0)
+        had = self._act_has_k[rows]
+        self._act_k[rows] = np.where(ok, np.where(had, 0.5 * self._act_k[rows] + 0.5 * ratio, ratio), self._act_k[rows])
+        self._act_has_k[rows] = had | ok
+        r = rows[ok]
+        self._act_acc[r] = 0.0
+        self._act_last_c[r] = c[ok]
+        self._act_last_f[r] = frame
+
+    def _second_chance_reference(self, det_of_track: np.ndarray, track_row: np.ndarray, born: np.ndarray,
+                       xyxy: np.ndarray, scores: np.ndarray) -> None:
+        """Predicted-position gating: unmatched tracks take the nearest unmatched detection within
+        ``gate_distance`` box sizes (similar height, centres within half a height vertically). In place.
+        The numpy reference of :func:`pepperq.track.fragments.second_chance` (what update runs)."""
+        free_t = np.flatnonzero(det_of_track < 0)
+        u = self._travel(xyxy)
+        free_d = np.flatnonzero((track_row < 0) & (scores >= self.cfg.min_score) & (u < self._stop_u))
+        if free_t.size == 0 or free_d.size == 0:
+            return
+        tb = self._act_boxes[free_t].astype(np.float64)
+        db = xyxy[free_d].astype(np.float64)
+        tc, dc = centres_2d(tb), centres_2d(db)
+        th = tb[:, 3] - tb[:, 1]
+        tsize = np.maximum(tb[:, 2] - tb[:, 0], th)
+        dh = db[:, 3] - db[:, 1]
+        dist = np.hypot(tc[:, None, 0] - dc[None, :, 0], tc[:, None, 1] - dc[None, :, 1]) / tsize[:, None]
+        ok = (dist < self.cfg.gate_distance) & (np.abs(tc[:, None, 1] - dc[None, :, 1]) < 0.5 * th[:, None])
+        ok &= (dh[None, :] < 2.0 * th[:, None]) & (dh[None, :] > 0.5 * th[:, None])
+        dist = np.where(ok, dist, np.inf)
+        for flat in np.argsort(dist, axis=None, kind="mergesort"):
+            r, c = divmod(int(flat), free_d.size)
+            if not np.isfinite(dist[r, c]):
+                break
+            i, j = free_t[r], free_d[c]
+            if det_of_track[i] >= 0 or track_row[j] >= 0:
+                continue
+            det_of_track[i], track_row[j], born[j] = j, i, False
+            self._act_boxes[i] = xyxy[j]
+            self._act_area[i] = float((xyxy[j, 2] - xyxy[j, 0]) * (xyxy[j, 3] - xyxy[j, 1]))
+            self._act_unseen[i] = 0
+
+    def _absorb_reference(self, predicted: np.ndarray, det_of_track: np.ndarray, born: np.ndarray, xyxy: np.ndarray) -> None:
+        """Fragments (``absorb_fragments``), in place.
+
+        A matched track whose detection is a part of its predicted box (same height, at most 80 % of
+        the width, overlapping it) keeps the predicted box's width, aligned on the part's nearer
+        vertical edge (a leaf hides the other side), so it does not shrink to the part. A would-be
+        new track lying inside a matched track's box (more than ``absorb_fragments`` of its area) is
+        another part of that fruit: it starts no track and the track's box becomes the union.
+        The numpy reference of :func:`pepperq.track.fragments.absorb_parts` (what update runs).
+        """
+        rows = np.flatnonzero(det_of_track >= 0)
+        if rows.size == 0:
+            return
+        p = predicted[rows].astype(np.float64)
+        d = xyxy[det_of_track[rows]].astype(np.float64)
+        pw, ph = p[:, 2] - p[:, 0], p[:, 3] - p[:, 1]
+        dw, dh = d[:, 2] - d[:, 0], d[:, 3] - d[:, 1]
+        ov = np.clip(np.minimum(p[:, 2], d[:, 2]) - np.maximum(p[:, 0], d[:, 0]), 0, None)
+        part = (dw < 0.8 * pw) & (np.abs(dh - ph) < 0.2 * ph) & (ov > 0.7 * dw)
+        if part.any():
+            left, right = d[:, 0] - p[:, 0], d[:, 2] - p[:, 2]
+            dx = np.where(np.abs(left) < np.abs(right), left, right)
+            kept = np.column_stack([p[:, 0] + dx, d[:, 1], p[:, 2] + dx, d[:, 3]])
+            i = rows[part]
+            self._act_boxes[i] = kept[part].astype(np.float32)
+            self._act_area[i] = (pw[part] * dh[part]).astype(np.float32)
+        cand = np.flatnonzero(born)
+        if cand.size == 0:
+            return
+        t = self._act_boxes[rows].astype(np.float64)
+        c = xyxy[cand].astype(np.float64)
+        w = np.clip(np.minimum(t[:, None, 2], c[None, :, 2]) - np.maximum(t[:, None, 0], c[None, :, 0]), 0, None)
+        h = np.clip(np.minimum(t[:, None, 3], c[None, :, 3]) - np.maximum(t[:, None, 1], c[None, :, 1]), 0, None)
+        area = np.maximum((c[:, 2] - c[:, 0]) * (c[:, 3] - c[:, 1]), 1e-9)
+        inside = w * h / area[None, :]
+        # A part beside the kept box (a few px of prediction error cut a narrow part's overlap): the
+        # same top and bottom within 15 % of the height and the union at most 1.25 x the box's width.
+        th = t[:, 3] - t[:, 1]
+        same_rows = ((np.abs(t[:, None, 1] - c[None, :, 1]) < 0.15 * th[:, None])
+                     & (np.abs(t[:, None, 3] - c[None, :, 3]) < 0.15 * th[:, None]))
+        union_w = np.maximum(t[:, None, 2], c[None, :, 2]) - np.minimum(t[:, None, 0], c[None, :, 0])
+        beside = same_rows & (union_w <= 1.25 * (t[:, 2] - t[:, 0])[:, None]) & (inside > 0.2)
+        inside = np.where(beside, np.maximum(inside, 1.0), inside)
+        best = inside.argmax(axis=0)
+        for k, j in enumerate(cand):
+            r = best[k]
+            if inside[r, k] <= self.cfg.absorb_fragments:
+                continue
+            i = rows[r]
+            b = self._act_boxes[i]
+            u = np.array([min(b[0], xyxy[j, 0]), min(b[1], xyxy[j, 1]), max(b[2], xyxy[j, 2]), max(b[3], xyxy[j, 3])],
+                         np.float32)
+            self._act_boxes[i] = u
+            self._act_area[i] = float((u[2] - u[0]) * (u[3] - u[1]))
+            born[j] = False
+
+    def _max_unseen(self) -> int:
+        """Misses before a track dies: ``max_unseen_frames``, or more with ``max_unseen_visible_frac``
+        at the motion estimate's running speed."""
+        cfg = self.cfg
+        speed = self._track_motion.speed_px if self._track_motion is not None else None
+        if cfg.max_unseen_visible_frac <= 0 or not speed:
+            return cfg.max_unseen_frames
+        return max(cfg.max_unseen_frames, int(math.ceil(cfg.max_unseen_visible_frac * self.expected_visible_frames(speed))))
+
+    def expected_visible_frames(self, speed_px: float) -> float:
+        """Frames a fruit moving ``speed_px`` per frame stays in the counting region (width minus zones)."""
+        region = self.frame_size[0] * (1.0 - self.cfg.start_zone_frac - self.cfg.stop_zone_frac)
+        return region / max(abs(speed_px), 0.5)
+
     # ------------------------------------------------------------------ update
-    def update(self, dets: Detections, image: np.ndarray | None = None) -> np.ndarray:
+    def update(self, dets: Detections, image: np.ndarray | None = None,
+               camera: CameraMotion | None = None) -> np.ndarray:
         """Process the next frame.
 
         Args:
             dets: the frame's detections (N may be 0); quality_probs must have K columns.
-            image: the frame (H, W, 3) BGR uint8; used only when ``cfg.motion_compensation``.
+            image: the frame (H, W, 3) BGR uint8; used only by the image motion sources
+                (``cfg.motion`` "phase", "flow", "auto").
+            camera: the frame's odometry and depth; used only by ``cfg.motion`` "odometry" / "auto".
 
         Returns:
             (N,) int64 track id per detection, row-aligned with ``dets``; -1 when the detection
@@ -275,18 +457,24 @@ class PaperTracker:
             out = np.full(n, -1, np.int64)
             cand = np.flatnonzero(dets.scores >= cfg.min_score)
             boxes = xyxy[cand]
+            if cfg.absorb_fragments > 0 and cand.size > 1:
+                cand, boxes = merge_parts(cand, boxes, float(np.median(xyxy[:, 2] - xyxy[:, 0])))
             wh = boxes[:, 2:] - boxes[:, :2]
+            if self._track_motion is not None:
+                self._track_motion.predict(np.zeros((0, 4)), np.zeros(0), np.zeros(0, bool), boxes, image, camera)
             out[cand] = self._add_tracks(frame, boxes, wh[:, 0] * wh[:, 1])
             self._log.append((frame, self._act_ids, self._act_boxes.copy(), cand, dets))
-            if cfg.motion_compensation and image is not None:
+            if cfg.motion == "phase" and image is not None:
                 self._shift_estimator.update(image)
             return out
 
-        if cfg.motion_compensation:
+        if self._track_motion is not None:
+            self._predict_tracks(xyxy, dets.scores, image, camera)
+        elif cfg.motion == "phase":
             self._predict(image)
         # Tracks in Z_stop close. Without motion prediction only frame-0 tracks can be there (a
         # matched box is a detection outside Z_stop and a held box does not move).
-        if self._act_ids.size and (cfg.motion_compensation or frame == 1):
+        if self._act_ids.size and (cfg.motion_on or frame == 1):
             gone = self._travel(self._act_boxes) >= self._stop_u
             if gone.any():
                 self._keep(~gone)
@@ -294,15 +482,25 @@ class PaperTracker:
         # Score and stop-zone filtering, stage 1 (greedy IoU association) and stage 2 (new-track
         # suppression by gamma_merge and gamma_bndry against every active track at its updated
         # box), compiled: see track/kernel.py.
+        predicted = self._act_boxes.copy() if cfg.absorb_fragments > 0 else None
         track_row, det_row, born = associate(
             self._act_boxes, self._act_area, self._act_unseen, xyxy, dets.scores, cfg.min_score,
             self._sign, self._start_u, self._stop_u, cfg.min_match_iou, cfg.merge_iou, cfg.boundary_containment)
+        if cfg.gate_distance > 0 and self._act_ids.size:
+            free = (track_row < 0) & (dets.scores >= cfg.min_score) & (self._travel(xyxy) < self._stop_u)
+            second_chance(self._act_boxes, self._act_area, self._act_unseen, det_row, track_row, born, xyxy, free,
+                          float(cfg.gate_distance))
+        if predicted is not None:
+            absorb_parts(self._act_boxes, self._act_area, predicted, det_row, born, xyxy, float(cfg.absorb_fragments))
         matched = track_row >= 0
         out = np.where(matched, self._act_ids[track_row], -1) if self._act_ids.size else track_row
-        if cfg.motion_compensation and matched.any():
-            self._measure_velocity(frame, track_row[matched], xyxy[matched])
+        if matched.any():
+            if self._track_motion is not None:
+                self._measure_parallax(frame, track_row[matched], self._act_boxes[track_row[matched]])
+            elif cfg.motion == "phase":
+                self._measure_velocity(frame, track_row[matched], xyxy[matched])
         # Death after max_unseen_frames consecutive misses.
-        dead = self._act_unseen >= cfg.max_unseen_frames
+        dead = self._act_unseen >= self._max_unseen()
         if dead.any():
             keep = ~dead
             det_row = det_row[keep]
@@ -310,6 +508,8 @@ class PaperTracker:
         if born.any():
             rest = np.flatnonzero(born)
             boxes = xyxy[rest]
+            if cfg.absorb_fragments > 0 and rest.size > 1:
+                rest, boxes = merge_parts(rest, boxes, float(np.median(xyxy[:, 2] - xyxy[:, 0])))
             wh = boxes[:, 2:] - boxes[:, :2]
             out[rest] = self._add_tracks(frame, boxes, wh[:, 0] * wh[:, 1])
             det_row = np.concatenate([det_row, rest])
@@ -342,6 +542,48 @@ class PaperTracker:
         probs = np.where(detected[:, None], all_probs[flat], 0.0).astype(np.float32)
         return frame, ids, boxes, scores, probs, detected, row
 
+    @property
+    def _speed_free(self) -> bool:
+        cfg = self.cfg
+        return (cfg.min_track_visible_frac > 0 or cfg.relink_max_gap_visible_frac > 0
+                or cfg.relink_max_overlap_visible_frac > 0)
+
+    def run_speed_px(self, tracks: list[Track]) -> float | None:
+        """The run's measured speed along the travel, px / frame: the median |velocity| of tracks detected
+        at least 3 times, else the motion estimate's; ``None`` when neither is known."""
+        v = track_velocities_x([t for t in tracks if t.num_detections >= 3])
+        if v.size:
+            return float(np.median(np.abs(v)))
+        return self._track_motion.speed_px if self._track_motion is not None else None
+
+    def _speed_free_finish(self, tracks: list[Track], limits) -> list[Track]:
+        """Re-linking and confirmation with the limits given as fractions of the expected visible frames."""
+        cfg = self.cfg
+        speed = self.run_speed_px(tracks)
+        expected = self.expected_visible_frames(speed) if speed else None
+        relink_cfg = cfg
+        if expected is not None and cfg.relink_max_gap_visible_frac > 0:
+            relink_cfg = dataclasses.replace(
+                relink_cfg, relink_max_gap_frames=max(1, math.ceil(cfg.relink_max_gap_visible_frac * expected)),
+                relink_max_gap_visible_frac=0.0)
+        if expected is not None and cfg.relink_max_overlap_visible_frac > 0:
+            relink_cfg = dataclasses.replace(
+                relink_cfg, relink_max_overlap_frames=math.ceil(cfg.relink_max_overlap_visible_frac * expected),
+                relink_max_overlap_visible_frac=0.0)
+        if relink_cfg.relink_max_gap_frames > 0 or relink_cfg.relink_max_overlap_frames > 0:
+            tracks = relink_tracks(tracks, relink_cfg, direction=self.direction)
+        if cfg.min_track_visible_frac > 0 and tracks:
+            # Each track against the frames a fruit at *its* speed is visible (near fruit pass faster),
+            # its speed held within [1/2, 2] x the run's (a short fragment track's own is noise).
+            v = np.abs(track_velocities_x(tracks))
+            if speed:
+                v = np.clip(v, 0.5 * speed, 2.0 * speed)
+            need = np.ceil(cfg.min_track_visible_frac * np.array([self.expected_visible_frames(x) for x in v]))
+            need = np.maximum(need, 1)
+            tracks = [t for t, k in zip(tracks, need) if t.num_detections >= k]
+            return filter_tracks(tracks, 1, limits)
+        return filter_tracks(tracks, cfg.min_track_detections, limits)
+
     def finish(self) -> list[Track]:
         """Close every track and return all tracks of the run, sorted by ``track_id``.
 
@@ -362,7 +604,8 @@ class PaperTracker:
             back = PaperTracker(
                 dataclasses.replace(cfg, backward_min_shared=0, relink_max_gap_frames=0, min_track_detections=1,
                                     min_track_mean_score=0.0, min_track_mean_score_per_quality=(),
-                                    count_rule="all_tracks"),
+                                    count_rule="all_tracks", min_track_visible_frac=0.0,
+                                    relink_max_gap_visible_frac=0.0, relink_max_overlap_visible_frac=0.0),
                 self.frame_size, "left_to_right" if self.direction == "right_to_left" else "right_to_left",
                 self.num_qualities)
             for entry in reversed(self._log):
@@ -374,7 +617,12 @@ class PaperTracker:
         self._log = []
         line_x = self.frame_size[0] * cfg.count_line_frac if cfg.count_rule == "centre_line" else None
         limits = cfg.mean_score_limits(self.num_qualities)
-        if cfg.relink_max_gap_frames > 0 or cfg.relink_max_overlap_frames > 0:
+        if self._speed_free:
+            tracks = tracks_from_log(frame, ids, boxes, scores, probs, detected, fusion=cfg.quality_fusion)
+            tracks = self._speed_free_finish(tracks, limits)
+            if line_x is not None:
+                tracks = mark_centre_line_crossings(tracks, self._frame, line_x)
+        elif cfg.relink_max_gap_frames > 0 or cfg.relink_max_overlap_frames > 0:
             tracks = tracks_from_log(frame, ids, boxes, scores, probs, detected, fusion=cfg.quality_fusion)
             tracks = relink_tracks(tracks, cfg, direction=self.direction)
             tracks = filter_tracks(tracks, cfg.min_track_detections, limits)
