@@ -16,6 +16,7 @@ it the script says so and exits 0. Usage::
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import subprocess
 import sys
@@ -28,9 +29,20 @@ OUT = ROOT / "benchmarks" / "results" / "laboro.json"
 DATA = ROOT.parent / "shared" / "real" / "laboro-tomato"
 CATEGORY_MAP = ("b_green=green,l_green=green,b_half_ripened=mixed,l_half_ripened=mixed,"
                 "b_fully_ripened=red,l_fully_ripened=red")
-#: The README's fine-tuning recipe ("Train on your own images"), shared by every backbone.
-RECIPE = ["--lr", "2e-4", "--warmup-iters", "20", "--freeze-backbone-iters", "100", "--crop", "256",
-          "--batch-size", "4", "--epochs", "400", "--val-fraction", "0.17", "--threads", "1"]
+#: Training recipes compared here (``--recipe``); "readme" is the earlier README recipe
+#: ("Train on your own images"), the others are candidates for few-frame fine-tuning.
+RECIPES: dict[str, list[str]] = {
+    "readme": ["--lr", "2e-4", "--warmup-iters", "20", "--freeze-backbone-iters", "100", "--crop", "256",
+               "--batch-size", "4", "--epochs", "400", "--val-fraction", "0.17"],
+    # All frames train (no validation split), a higher learning rate for the fresh FPN/RPN/heads.
+    "lr1e-3_noval": ["--lr", "1e-3", "--warmup-iters", "50", "--freeze-backbone-iters", "100", "--crop", "256",
+                     "--batch-size", "4", "--epochs", "400", "--val-fraction", "0"],
+    "lr1e-3_noval_576": ["--lr", "1e-3", "--warmup-iters", "50", "--freeze-backbone-iters", "100", "--crop", "256",
+                         "--batch-size", "4", "--epochs", "400", "--val-fraction", "0", "--min-size", "576",
+                         "--max-size", "768"],
+    # pepperq train --recipe few-shot (pepperq/detect/recipes.py): what the README recommends.
+    "few-shot": ["--recipe", "few-shot"],
+}
 
 
 def subset(split: Path, n: int | None, out: Path) -> Path:
@@ -49,20 +61,23 @@ def run(cmd: list[str]) -> None:
         raise RuntimeError(f"{' '.join(cmd[:3])}... exit {proc.returncode}: {proc.stderr[-2000:]}")
 
 
-def one(backbone: str, n: int | None, seed: int, max_minutes: float, patience: int, data: Path, work: Path) -> dict:
+def one(backbone: str, n: int | None, seed: int, max_minutes: float, patience: int, data: Path, work: Path,
+        recipe: str = "readme") -> dict:
     pepperq = [sys.executable, "-m", "pepperq.cli"]
     train_json = subset(data / "train", n, work / f"train_{n}.json")
-    run_dir = work / f"{backbone}_{n}_{seed}"
+    run_dir = work / f"{backbone}_{n}_{seed}_{recipe}"
     start = ["--init"] if backbone == "shipped" else ["--backbone", backbone]
     t0 = time.perf_counter()
     run(pepperq + ["train", "--coco", str(train_json), "--images", str(data / "train" / "images"),
                    "--out", str(run_dir), "--qualities", "green,mixed,red", "--category-map", CATEGORY_MAP,
-                   "--seed", str(seed), "--max-minutes", str(max_minutes), "--patience", str(patience), *RECIPE,
-                   *start])
+                   "--seed", str(seed), "--max-minutes", str(max_minutes), "--threads", "1",
+                   *(["--patience", str(patience)] if patience else []), *RECIPES[recipe], *start])
     train_s = time.perf_counter() - t0
-    row = {"backbone": backbone, "frames": n or "all", "seed": seed, "patience": patience, "max_minutes": max_minutes,
-           "train_s": round(train_s, 1)}
+    row = {"backbone": backbone, "frames": n or "all", "seed": seed, "recipe": recipe, "patience": patience,
+           "max_minutes": max_minutes, "train_s": round(train_s, 1)}
     for weights in ("best", "model"):
+        if not (run_dir / f"{weights}.safetensors").is_file():
+            continue  # no validation split: no best.safetensors
         ev = work / f"eval_{run_dir.name}_{weights}"
         run(pepperq + ["evaluate", "--model", str(run_dir / f"{weights}.safetensors"),
                        "--coco", str(data / "test" / "annotations.json"), "--images", str(data / "test" / "images"),
@@ -91,22 +106,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--max-minutes", type=float, default=12.0, help="per training run")
     p.add_argument("--patience", type=int, default=20, help="validations without a better F1 before stopping; 0 = off")
+    p.add_argument("--recipes", nargs="+", default=["readme"], choices=sorted(RECIPES))
     p.add_argument("--out", type=Path, default=OUT)
     args = p.parse_args(argv)
     if not (args.data / "train" / "annotations.json").is_file():
         print(f"skipped: no Laboro Tomato data at {args.data}")
         return 0
-    rows = json.loads(args.out.read_text())["runs"] if args.out.is_file() else []
     with tempfile.TemporaryDirectory(prefix="laboro-") as tmp:
         for n in args.frames:
             for backbone in args.backbones:
-                for seed in args.seeds:
-                    row = one(backbone, n or None, seed, args.max_minutes, args.patience, args.data, Path(tmp))
+                for seed, recipe in itertools.product(args.seeds, args.recipes):
+                    row = one(backbone, n or None, seed, args.max_minutes, args.patience, args.data, Path(tmp),
+                              recipe)
                     print(json.dumps(row), flush=True)
-                    key = ("backbone", "frames", "seed", "patience", "max_minutes")
-                    rows = [r for r in rows if [r.get(k) for k in key] != [row[k] for k in key]] + [row]
+                    key = ("backbone", "frames", "seed", "recipe", "patience", "max_minutes")
+                    # Re-read first: another bench process (other frames or backbones) may have written rows.
+                    rows = json.loads(args.out.read_text())["runs"] if args.out.is_file() else []
+                    rows = [r for r in rows if [r.get(k, "readme" if k == "recipe" else None) for k in key]
+                            != [row[k] for k in key]] + [row]
                     args.out.parent.mkdir(parents=True, exist_ok=True)
-                    args.out.write_text(json.dumps({"recipe": RECIPE, "category_map": CATEGORY_MAP, "runs": rows},
+                    args.out.write_text(json.dumps({"recipes": RECIPES, "category_map": CATEGORY_MAP, "runs": rows},
                                                    indent=1) + "\n")
     return 0
 

@@ -40,7 +40,15 @@ def register(subparsers) -> None:
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--warmup-iters", type=int, default=150)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--val-fraction", type=float, default=0.1, help="fraction of images held out for validation")
+    p.add_argument("--val-fraction", type=float, default=None,
+                   help="fraction of images held out for validation (default: 0.1, none below 20 images)")
+    p.add_argument("--val-every-steps", type=int, default=None, metavar="N",
+                   help="validate every N steps instead of every epoch (--patience then counts these validations)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after N optimiser steps (default: the epochs)")
+    p.add_argument("--recipe", default="default", choices=("default", "few-shot"),
+                   help="named settings (pepperq/detect/recipes.py); options given on the command line win. "
+                        "few-shot: fine-tuning on 5-50 labelled real photos (the ImageNet EfficientNet backbone, "
+                        "a step budget, real-photo augmentation)")
     p.add_argument("--crop", type=int, default=256,
                    help="train on random CROP px squares at network scale (faster on CPU); 0 = whole frames")
     p.add_argument("--max-minutes", type=float, default=None, help="stop and save after this wall time")
@@ -67,7 +75,7 @@ def register(subparsers) -> None:
                    help="Parallel only: raise the quality loss's weight linearly from 0 to 1 over the first N "
                         "steps, so detection is learnt first (default 0: full weight, the paper's loss)")
     p.add_argument("--name", default=None, help="model name stored in the weights")
-    p.set_defaults(func=_train)
+    p.set_defaults(func=_train, _train_parser=p)
 
     p = subparsers.add_parser("evaluate", help="the paper's detection + quality evaluation of a model on COCO data")
     p.add_argument("--model", default=None, help="model .safetensors (default: the shipped model)")
@@ -165,6 +173,14 @@ def _train(args: argparse.Namespace) -> int:
     if args.quality_ramp_iters < 0:
         print(f"error: --quality-ramp-iters must be >= 0, got {args.quality_ramp_iters}", file=sys.stderr)
         return 2
+    recipe = _apply_recipe(args)
+    if args.val_fraction is None:
+        from pepperq.detect.recipes import MIN_IMAGES_FOR_VAL_SPLIT, auto_val_fraction
+
+        args.val_fraction = auto_val_fraction(len(samples))
+        if args.val_fraction == 0:
+            print(f"{len(samples)} images (< {MIN_IMAGES_FOR_VAL_SPLIT}): no validation split, all train; the final "
+                  "weights are the model (--val-fraction to hold some out)", file=sys.stderr)
     train, val = split_samples(samples, args.val_fraction, args.seed)
     out = _train_dir(args.out, args.resume, args.exist_ok)
     report_doc = reports[0].to_dict() if len(reports) == 1 else {c: r.to_dict() for c, r in zip(args.coco, reports)}
@@ -188,6 +204,7 @@ def _train(args: argparse.Namespace) -> int:
         max_minutes=args.max_minutes, num_threads=args.threads, crop_px=args.crop or None,
         freeze_backbone_iters=args.freeze_backbone_iters, patience_vals=args.patience,
         quality_weights=quality_weights, quality_ramp_iters=args.quality_ramp_iters,
+        max_steps=args.max_steps, val_every_steps=args.val_every_steps, augment=recipe.augment,
     )
     info = {
         "name": args.name or f"{args.variant}_frcnn",
@@ -197,6 +214,7 @@ def _train(args: argparse.Namespace) -> int:
                  "ignored_categories": ignored},
         # Stored so evaluate/detect map the same data's categories the same way without --category-map.
         "category_map": {k: v for r in reports for k, v in r.category_map.items()},
+        "recipe": recipe.name,
     }
     bar = tqdm(unit="step", dynamic_ncols=True, mininterval=2.0)
 
@@ -217,6 +235,24 @@ def _train(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+def _apply_recipe(args: argparse.Namespace):
+    """Fill the options not given on the command line from ``--recipe``; returns the recipe.
+
+    An option counts as given when its value differs from its default. A recipe's backbone yields to
+    ``--init`` (fine-tuning keeps the init model's backbone).
+    """
+    from pepperq.detect.recipes import RECIPES
+
+    recipe = RECIPES[args.recipe]
+    parser = args._train_parser
+    for dest, value in recipe.options.items():
+        if dest == "backbone" and args.init is not None:
+            continue
+        if getattr(args, dest) == parser.get_default(dest):
+            setattr(args, dest, value)
+    return recipe
 
 
 def _evaluate(args: argparse.Namespace) -> int:

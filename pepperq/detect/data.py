@@ -602,6 +602,16 @@ class AugmentSettings:
         contrast: max relative contrast change.
         min_visible: a cropped box is kept if at least this fraction of it remains.
         scale_jitter: (min, max) extra scale factor in crop training (see :class:`DetectionDataset`).
+        vflip_prob: probability of a vertical flip (fruit hang every way up in a photo; off by default).
+        saturation: max relative saturation change (real cameras and light differ; 0 = off).
+        hue_deg: max hue shift, degrees of the 360 degree wheel. Kept small (a few degrees) because
+            colour *is* the quality: green, orange-ish mixed and red sit 30-90 degrees apart.
+        white_balance: max relative gain per colour channel (a camera's white balance; 0 = off).
+        blur_prob: probability of a Gaussian blur (sigma 0.5-1.5 px: focus and motion).
+        noise_std: max sensor-noise standard deviation, fraction of 255 (0 = off).
+
+    The photometric options after ``contrast`` default to off and draw random numbers only when on,
+    so earlier settings give the same augmented images as before.
     """
 
     hflip_prob: float = 0.5
@@ -613,6 +623,12 @@ class AugmentSettings:
     contrast: float = 0.25
     min_visible: float = 0.5
     scale_jitter: tuple[float, float] = (0.8, 1.25)
+    vflip_prob: float = 0.0
+    saturation: float = 0.0
+    hue_deg: float = 0.0
+    white_balance: float = 0.0
+    blur_prob: float = 0.0
+    noise_std: float = 0.0
 
 
 class DetectionDataset(torch.utils.data.Dataset):
@@ -754,7 +770,32 @@ def _augment(img: np.ndarray, xyxy: np.ndarray, quality: np.ndarray, a: AugmentS
         b = rng.uniform(-a.brightness, a.brightness) * 255.0
         mean = img.mean()
         img = np.clip((img.astype(np.float32) - mean) * c + mean + b, 0, 255).astype(np.uint8)
+    if a.vflip_prob > 0 and rng.random() < a.vflip_prob:
+        img = img[::-1]
+        xyxy = np.stack([xyxy[:, 0], h - xyxy[:, 3], xyxy[:, 2], h - xyxy[:, 1]], axis=1).astype(np.float32)
+    img = _photometric(np.ascontiguousarray(img), a, rng)
     return np.ascontiguousarray(img), xyxy.astype(np.float32).reshape(-1, 4), quality
+
+
+def _photometric(img: np.ndarray, a: AugmentSettings, rng: np.random.Generator) -> np.ndarray:
+    """What a real camera varies: saturation, a small hue shift, white balance, blur, sensor noise (BGR uint8)."""
+    if a.saturation > 0 or a.hue_deg > 0:
+        hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV).astype(np.float32)
+        if a.hue_deg > 0:  # OpenCV's 8-bit hue is degrees / 2
+            hsv[..., 0] = np.mod(hsv[..., 0] + rng.uniform(-a.hue_deg, a.hue_deg) / 2.0, 180.0)
+        if a.saturation > 0:
+            hsv[..., 1] *= 1.0 + rng.uniform(-a.saturation, a.saturation)
+        img = cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2BGR)
+    if a.white_balance > 0:
+        gains = 1.0 + rng.uniform(-a.white_balance, a.white_balance, size=3)
+        img = np.clip(img.astype(np.float32) * gains.astype(np.float32), 0, 255).astype(np.uint8)
+    if a.blur_prob > 0 and rng.random() < a.blur_prob:
+        img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(0.5, 1.5)))
+    if a.noise_std > 0:
+        sigma = rng.uniform(0.0, a.noise_std) * 255.0
+        noise = rng.normal(0.0, sigma, size=img.shape).astype(np.float32)
+        img = np.clip(img.astype(np.float32) + noise, 0, 255).astype(np.uint8)
+    return img
 
 
 def collate(batch):

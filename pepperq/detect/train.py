@@ -50,6 +50,9 @@ class TrainSettings:
 
     Attributes:
         epochs: passes over the training set.
+        max_steps: stop after this many optimiser steps even if epochs remain (``None``: the epochs
+            decide). A step budget means the same on any machine and for any number of images; the
+            learning-rate schedule runs over ``min(epochs * steps_per_epoch, max_steps)``.
         batch_size: images per step.
         lr: peak learning rate.
         weight_decay: AdamW weight decay.
@@ -58,7 +61,10 @@ class TrainSettings:
         seed: seeds torch, numpy, python and the per-item augmentation.
         max_minutes: stop (and save) after this wall time; ``None`` = no limit.
         checkpoint_every_iters: write ``last.safetensors`` + ``state.pt`` this often.
-        val_every_epochs: validate every N epochs (and at the end).
+        val_every_epochs: validate every N epochs (and at the end); ignored when ``val_every_steps`` is set.
+        val_every_steps: validate every N optimiser steps instead (and at the end). With a handful of
+            images an epoch is one or two steps, so epoch-based validation and patience measure almost
+            nothing; steps keep the same meaning whatever the data set's size.
         max_val_images: validate on at most this many images (speed).
         num_threads: torch threads (``None`` = torch default).
         augment: augmentation settings.
@@ -68,7 +74,8 @@ class TrainSettings:
             many steps, so the fresh layers settle before their gradients reach it (0 = never).
         patience_vals: early stopping: stop when this many validations in a row did not improve the
             best validation F1 @ IoU 0.4 (``None`` = never; the count is saved with the checkpoint, so
-            it carries across ``--resume``).
+            it carries across ``--resume``). With ``val_every_steps`` the patience is
+            ``patience_vals * val_every_steps`` steps.
             ``best.safetensors`` keeps the best weights either way.
         quality_weights: Parallel-FRCNN: per-quality class weights of the quality cross-entropy (one per
             quality, in order; ``None`` = unweighted, the paper's loss). See :func:`parse_quality_weights`.
@@ -78,6 +85,7 @@ class TrainSettings:
     """
 
     epochs: int = 12
+    max_steps: int | None = None
     batch_size: int = 4
     lr: float = 2e-3
     weight_decay: float = 1e-4
@@ -87,6 +95,7 @@ class TrainSettings:
     max_minutes: float | None = None
     checkpoint_every_iters: int = 200
     val_every_epochs: int = 1
+    val_every_steps: int | None = None
     max_val_images: int = 150
     num_threads: int | None = None
     augment: AugmentSettings = field(default_factory=AugmentSettings)
@@ -99,6 +108,10 @@ class TrainSettings:
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1 or None, got {self.max_steps}")
+        if self.val_every_steps is not None and self.val_every_steps < 1:
+            raise ValueError(f"val_every_steps must be >= 1 or None, got {self.val_every_steps}")
         if self.quality_ramp_iters < 0:
             raise ValueError(f"quality_ramp_iters must be >= 0, got {self.quality_ramp_iters}")
         if not self.lr > 0:
@@ -497,6 +510,8 @@ class _Run:
         self.history: list[dict] = []
         self.steps_per_epoch = math.ceil(len(dataset) / settings.batch_size)
         self.total_steps = self.steps_per_epoch * settings.epochs
+        if settings.max_steps is not None:
+            self.total_steps = min(self.total_steps, settings.max_steps)
         self.budget_s = None if settings.max_minutes is None else 60.0 * settings.max_minutes
         self.last_position = [progress.epoch, progress.batch_in_epoch]
         self.backbone_params = list(model.backbone.body.parameters())
@@ -567,17 +582,20 @@ class _Run:
         self.t0 = time.monotonic()
         self.model.train()
         stopped = early_stopped = False
+        outcome = None
         start_epoch, start_batch = p.epoch, p.batch_in_epoch
         epoch = start_epoch
         for epoch in range(start_epoch, s.epochs):
-            stopped = self._train_epoch(epoch, start_batch if epoch == start_epoch else 0)
-            if stopped:
+            outcome = self._train_epoch(epoch, start_batch if epoch == start_epoch else 0)
+            stopped, early_stopped = outcome == "time", outcome == "early"
+            if stopped or early_stopped:
                 break
-            validate = (epoch + 1) % s.val_every_epochs == 0 and epoch + 1 < s.epochs
+            validate = (s.val_every_steps is None and (epoch + 1) % s.val_every_epochs == 0
+                        and epoch + 1 < s.epochs)
             if validate:
                 self.validate(epoch + 1)
             self.checkpoint(epoch + 1, 0)  # after validation: best F1 and the patience count are saved with it
-            if validate and s.patience_vals and p.stale_vals >= s.patience_vals:
+            if validate and self._out_of_patience():
                 log.info("early stop after epoch %d: %d validations without a better F1@0.4 than %.3f",
                          epoch + 1, p.stale_vals, p.best_f1)
                 early_stopped = True
@@ -586,23 +604,42 @@ class _Run:
             self.validate(epoch + (0 if stopped else 1))
             self.checkpoint(*self.last_position)  # the same position, with this validation's best F1 and patience
         _set_transform_size(self.model, None, self.config)
-        return epoch + (0 if stopped else 1)
+        return epoch + (0 if stopped or outcome == "early" else 1)
 
-    def _train_epoch(self, epoch: int, first_batch: int) -> bool:
-        """One epoch's batches from ``first_batch``, checkpointing on the way; returns whether the time ran out."""
+    def _out_of_patience(self) -> bool:
+        s = self.settings
+        return bool(s.patience_vals) and self.progress.stale_vals >= s.patience_vals
+
+    def _train_epoch(self, epoch: int, first_batch: int) -> str | None:
+        """One epoch's batches from ``first_batch``, checkpointing (and, with ``val_every_steps``, validating)
+        on the way; returns ``"time"`` when the time ran out, ``"early"`` on an early stop, else ``None``."""
         p, s = self.progress, self.settings
         self.dataset.epoch = epoch
         order = np.random.default_rng([s.seed, epoch]).permutation(len(self.dataset))
         for b in range(first_batch, self.steps_per_epoch):
             idx = order[b * s.batch_size : (b + 1) * s.batch_size]
             self._step(*collate([self.dataset[int(i)] for i in idx]), epoch)
-            if p.step % s.checkpoint_every_iters == 0:
+            natural_end = epoch + 1 == s.epochs and b + 1 == self.steps_per_epoch
+            budget_end = s.max_steps is not None and p.step >= s.max_steps and not natural_end
+            last_step = natural_end or budget_end
+            if s.val_every_steps and p.step % s.val_every_steps == 0 and self.val_samples and not last_step:
+                self.validate(epoch)
+                self.checkpoint(epoch, b + 1)
+                if self._out_of_patience():
+                    log.info("early stop at step %d: %d validations (%d steps) without a better F1@0.4 than %.3f",
+                             p.step, p.stale_vals, p.stale_vals * s.val_every_steps, p.best_f1)
+                    return "early"
+            elif p.step % s.checkpoint_every_iters == 0:
                 self.checkpoint(epoch, b + 1)
             if self.budget_s is not None and self.elapsed_s() > self.budget_s:
                 log.warning("time limit of %.1f min reached at step %d; stopping", s.max_minutes, p.step)
                 self.checkpoint(epoch, b + 1)
-                return True
-        return False
+                return "time"
+            if budget_end:
+                log.info("step budget of %d steps reached", s.max_steps)
+                self.checkpoint(epoch, b + 1)
+                return "time"  # like the time limit: stop here, validate and save the final model
+        return None
 
     def _step(self, images, targets, epoch: int) -> None:
         """One optimiser step on a batch (learning-rate schedule, clipped gradients, backbone unfreezing, logging).

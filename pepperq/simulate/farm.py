@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pepperq.simulate.crops import crop_spec
 from pepperq.simulate.spec import FarmSpec, rng_for
 
 __all__ = [
@@ -130,11 +131,14 @@ def fruit_population(spec: FarmSpec, row: str) -> FruitPopulation:
     # Fruit hang near the plants' stems, spread along and up the row, not on top of each other.
     plants = np.arange(np.floor(x_lo / PLANT_SPACING_M), np.ceil(x_hi / PLANT_SPACING_M)) * PLANT_SPACING_M
     plants = plants + PLANT_SPACING_M / 2
-    width = rng.uniform(0.065, 0.092, n)
+    crop = crop_spec(spec.crop)
+    width = rng.uniform(*crop.width_m, n)
     layer = (rng.random(n) < 0.5).astype(np.int8)
     xs = np.empty(n)
     ys = np.empty(n)
-    for i in range(n):
+    if crop.truss_size[1] > 1:
+        _place_trusses(rng, crop.truss_size, plants, width, layer, xs, ys)
+    for i in range(n if crop.truss_size[1] == 1 else 0):
         for _attempt in range(12):
             x = rng.choice(plants) + rng.normal(0, 0.07)
             y = rng.uniform(*FRUIT_Y_RANGE_M)
@@ -151,12 +155,29 @@ def fruit_population(spec: FarmSpec, row: str) -> FruitPopulation:
         y_m=ys[order],
         layer=layer[order],
         width_m=width[order],
-        aspect=rng.uniform(0.92, 1.18, n)[order],
+        aspect=rng.uniform(*crop.aspect, n)[order],
         age0_d=age0[order],
         lobes=rng.choice(np.array([3, 4], np.int8), n)[order],
         tilt_deg=rng.normal(0, 7, n)[order],
         turn_jitter=rng.uniform(0, 1, n)[order],
     )
+
+
+def _place_trusses(rng: np.random.Generator, truss_size: tuple[int, int], plants: np.ndarray, width: np.ndarray,
+                   layer: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> None:
+    """Fill ``xs``/``ys`` with fruit hanging in trusses (tomato): a truss at a plant, its fruit packed round
+    the truss's point, each fruit a body width or so from the next, as on a real truss."""
+    i, n = 0, len(xs)
+    while i < n:
+        k = min(int(rng.integers(truss_size[0], truss_size[1] + 1)), n - i)
+        x0, y0 = rng.choice(plants) + rng.normal(0, 0.05), rng.uniform(*FRUIT_Y_RANGE_M)
+        step = float(width[i : i + k].mean()) * 0.95
+        for j in range(k):
+            ang = rng.uniform(0, 2 * np.pi)
+            r = step * np.sqrt(j) * rng.uniform(0.8, 1.05)
+            xs[i + j], ys[i + j] = x0 + r * np.cos(ang), y0 + 0.7 * r * abs(np.sin(ang)) + 0.3 * step * j / k
+        layer[i : i + k] = layer[i]
+        i += k
 
 
 @dataclass(frozen=True)

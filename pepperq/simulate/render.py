@@ -45,7 +45,8 @@ from pepperq.simulate.farm import (
     leaf_population,
 )
 from pepperq.simulate.spec import FarmSpec, rng_for
-from pepperq.simulate.sprites import draw_fruit, leaf_bank, transform_sprite
+from pepperq.simulate.crops import crop_spec, draw_round_fruit
+from pepperq.simulate.sprites import FruitSprite, draw_fruit, leaf_bank, transform_sprite
 
 __all__ = ["FrameTruth", "SceneFruit", "SubRegionScene", "focal_px"]
 
@@ -177,10 +178,22 @@ def _background_tile(seed: int, row: str, width: int, height: int) -> np.ndarray
 # ~0.3 MB per sprite at 640x480: 128 of them bound the cache to ~40 MB.
 @functools.lru_cache(maxsize=128)
 def _fruit_sprite(
-    seed: int, fruit_id: int, width_px: float, height_px: float, redness: float, juvenile: bool, lobes: int, tilt: float
+    seed: int, fruit_id: int, width_px: float, height_px: float, redness: float, juvenile: bool, lobes: int, tilt: float,
+    crop: str = "pepper", variety: str = "",
 ):
-    """A fruit's sprite, drawn from its own generator and cached: adjacent sub-regions of a night share fruit."""
-    return draw_fruit(rng_for(seed, "fruit-sprite", fruit_id), width_px, height_px, redness, juvenile, lobes, tilt)
+    """A fruit's sprite, drawn from its own generator and cached: adjacent sub-regions of a night share fruit.
+
+    The crop's spec (:mod:`pepperq.simulate.crops`) picks the shape and colours; Red Jet pepper draws as it
+    always did."""
+    rng = rng_for(seed, "fruit-sprite", fruit_id)
+    spec = crop_spec(crop)
+    if spec.shape == "round":
+        return FruitSprite(*draw_round_fruit(rng, spec, spec.variety(variety), width_px, height_px, redness, juvenile,
+                                             tilt))
+    if not variety or variety == "red":
+        return draw_fruit(rng, width_px, height_px, redness, juvenile, lobes, tilt)
+    v = spec.variety(variety)
+    return draw_fruit(rng, width_px, height_px, redness, juvenile, lobes, tilt, v.ripe_bgr, v.turning_bgr)
 
 
 @functools.lru_cache(maxsize=32)
@@ -286,6 +299,8 @@ class SubRegionScene:
                 bool(st.juvenile[k]),
                 int(pop.lobes[k]),
                 float(pop.tilt_deg[k]),
+                self.spec.crop,
+                self.spec.variety,
             )
             self._sprites[k] = sprite
             self.fruit.append(

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pepperq.capture.manifest import DIRECTIONS, MAX_NUM_FRAMES, MIN_FRAME_RATE_HZ
+from pepperq.simulate.crops import crop_spec
 from pepperq.types import validate_name
 
 __all__ = ["FOLIAGE_LEVELS", "FarmSpec", "rng_for", "sub_region_names"]
@@ -71,6 +72,8 @@ class FarmSpec:
         write_depth: also write 16-bit depth PNGs (mm) of the front-most layer per pixel.
         utc_offset_h: UTC offset of the capture clock (the paper's farm is in Queensland, +10).
         video_container: ``"mkv"`` (default: frames before a cut stay readable) or ``"mp4"``.
+        crop: the crop drawn, a name in :data:`pepperq.simulate.crops.CROPS` (``pepper``, ``tomato``).
+        variety: the crop's variety (its ripe colour; ``""``: the crop's first, red).
     """
 
     seed: int = 0
@@ -92,6 +95,8 @@ class FarmSpec:
     write_depth: bool = False
     utc_offset_h: float = 10.0
     video_container: str = "mkv"
+    crop: str = "pepper"
+    variety: str = ""
 
     def __post_init__(self) -> None:
         def fail(key: str, expected: str, got: object) -> None:
@@ -147,6 +152,10 @@ class FarmSpec:
             fail("jpeg_quality", "an int in 1..100", self.jpeg_quality)
         if not isinstance(self.fruit_per_m, (int, float)) or not 0 <= self.fruit_per_m <= 200:
             fail("fruit_per_m", "a number in [0, 200]", self.fruit_per_m)
+        try:
+            crop_spec(self.crop).variety(self.variety)
+        except ValueError as exc:
+            raise ValueError(f"FarmSpec.crop/variety: {exc}") from None
         if not isinstance(self.utc_offset_h, (int, float)) or not -14 <= self.utc_offset_h <= 14:
             fail("utc_offset_h", "hours in [-14, 14]", self.utc_offset_h)
 

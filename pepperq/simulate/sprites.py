@@ -171,6 +171,8 @@ def draw_fruit(
     juvenile: bool,
     lobes: int,
     tilt_deg: float,
+    ripe_bgr: tuple[float, float, float] | None = None,
+    turning_bgr: tuple[float, float, float] | None = None,
 ) -> FruitSprite:
     """Draw one blocky pepper hanging from its pedicel.
 
@@ -181,6 +183,7 @@ def draw_fruit(
         juvenile: small, lighter and more matte green fruit.
         lobes: 3 or 4 lobes visible at the bottom.
         tilt_deg: small rotation of the whole fruit.
+        ripe_bgr, turning_bgr: the variety's ripe and turning colours (``None``: Red Jet's red and brown).
 
     Returns:
         The sprite; ``mask.sum()`` is the fruit's full (unoccluded) area in px.
@@ -241,8 +244,9 @@ def draw_fruit(
         grad = rng.uniform(-1, 1) * u + rng.uniform(-1, 1) * v
         t = np.clip((patches * 0.8 + grad + (redness - 0.5) * 4.0) * 0.5 + 0.5, 0, 1).astype(np.float32)
     base_g = (JUVENILE_BGR if juvenile else GREEN_BGR) * rng.uniform(0.82, 1.18, 3).astype(np.float32)
-    base_r = RED_BGR * rng.uniform(0.85, 1.15, 3).astype(np.float32)
-    mid = np.array([20, 40, 75], np.float32)  # chocolate-brown of the turning zone
+    base_r = (RED_BGR if ripe_bgr is None else np.array(ripe_bgr, np.float32)) * rng.uniform(0.85, 1.15, 3).astype(np.float32)
+    # Chocolate-brown of Red Jet's turning zone (a yellow variety turns through olive).
+    mid = np.array([20, 40, 75] if turning_bgr is None else turning_bgr, np.float32)
     tt = t[..., None]
     col = np.where(tt < 0.5, base_g * (1 - 2 * tt) + mid * 2 * tt, mid * (2 - 2 * tt) + base_r * (2 * tt - 1))
     col = col * shade[..., None] * (1 + 0.05 * _smooth_noise(rng, h, w, 3.0))[..., None]
