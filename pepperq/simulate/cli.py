@@ -65,8 +65,15 @@ def register(subparsers) -> None:
                    help="mkv (default): the frames before a cut (a power loss) stay readable; mp4: its index "
                         "(moov atom) is written last, so a cut file opens in no reader")
     p.add_argument("--depth", action="store_true", help="also write 16-bit depth PNGs (mm)")
+    p.add_argument("--crop", default=d.crop, help="crop drawn (pepperq/simulate/crops.py): pepper, tomato")
+    p.add_argument("--variety", default=d.variety, help="the crop's variety, its ripe colour (pepper: red, yellow, "
+                   "orange); default the crop's first")
+    p.add_argument("--randomise", action="store_true",
+                   help="domain randomisation: camera, greenhouse, leaves, glossy fruit (pepperq/simulate/randomise.py)")
     p.add_argument("--preview", nargs="?", const="", default=None, metavar="PNG",
                    help="also write a contact sheet (default <out>/preview.png)")
+    p.add_argument("--preview-reference", type=Path, default=None, metavar="DIR",
+                   help="real frames shown beside the simulated ones in the preview (e.g. ../shared/reference)")
     p.add_argument("--coco", type=Path, default=None, metavar="DIR", help="also export a COCO json + images here")
     p.add_argument("--coco-rows", type=_csv, default=None, help="rows for the COCO export (default all)")
     p.add_argument("--coco-every", type=int, default=5, help="every n-th frame into the COCO export")
@@ -94,7 +101,7 @@ def _run(args: argparse.Namespace) -> int:
         speed_m_s=args.speed, direction=args.direction, foliage=args.foliage, quality_mix=args.quality_mix,
         juvenile_frac=args.juvenile_frac, frame_size=(w, h), output="video" if args.video else "frames",
         jpeg_quality=args.jpeg_quality, fruit_per_m=args.fruit_per_m, write_depth=args.depth,
-        video_container=args.video_container,
+        video_container=args.video_container, crop=args.crop, variety=args.variety, randomise=args.randomise,
     )
     _check_out(args.out, args.overwrite)
     refs = replace_farm(args.out, spec) if args.overwrite else simulate_farm(args.out, spec)
@@ -107,7 +114,7 @@ def _run(args: argparse.Namespace) -> int:
               f"{n['green']:>5} {n['mixed']:>5} {n['red']:>5} {c['total']:>5}")
     if args.preview is not None:
         png = Path(args.preview) if args.preview else args.out / "preview.png"
-        print(f"preview: {render_preview(args.out, png)}")
+        print(f"preview: {render_preview(args.out, png, reference=args.preview_reference)}")
     if args.coco is not None:
         path = export_coco(args.out, args.coco, rows=args.coco_rows, every_nth_frame=args.coco_every,
                            min_visible_fraction=args.coco_min_visible)

@@ -55,6 +55,7 @@ def render_preview(
     max_captures: int = 4,
     tile_width: int = 426,
     row: str | None = None,
+    reference: str | Path | None = None,
 ) -> Path:
     """Write a contact sheet PNG: a few frames from captures of each foliage level, boxes optionally drawn.
 
@@ -71,6 +72,8 @@ def render_preview(
         max_captures: at most this many captures (sheet rows); each foliage level is shown first.
         tile_width: px per tile.
         row: only this row (default: the first).
+        reference: a folder of real frames (``*.jpg``, ``*.png``; e.g. ``../shared/reference``) shown in the
+            sheet's last row(s), captioned ``real``, to judge the simulated frames against.
 
     Returns:
         ``out_png`` as a Path.
@@ -145,6 +148,9 @@ def render_preview(
                 tiles.append(_tile(imgs[index], boxes, cap, tile_width))
     if not tiles:
         raise ValueError("no frames to preview")
+    if reference is not None:
+        tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % frames_per_capture)  # the real frames start a row
+        tiles += _reference_tiles(Path(reference), tiles[0].shape[:2], frames_per_capture, tile_width)
     sheet = _grid(tiles, frames_per_capture)
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
@@ -152,6 +158,20 @@ def render_preview(
         raise ValueError(f"{out_png}: cannot write PNG")
     log.info("preview %s: %d tiles", out_png, len(tiles))
     return out_png
+
+
+def _reference_tiles(folder: Path, tile_hw: tuple[int, int], cols: int, tile_width: int) -> list[np.ndarray]:
+    """The real frames of ``folder`` as tiles (cropped to the sheet's tile height), starting a new sheet row."""
+    files = sorted(p for p in folder.glob("*") if p.suffix.lower() in (".jpg", ".jpeg", ".png")) if folder.is_dir() else []
+    if not files:
+        raise FileNotFoundError(f"{folder}: no reference frames (*.jpg, *.png) found")
+    out = []
+    for f in files:
+        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+        if img is None:
+            raise ValueError(f"{f}: not a readable image")
+        out.append(_tile(img, [], f"real {f.name}", tile_width)[: tile_hw[0]])
+    return out
 
 
 def _load(folder: Path, manifest, wanted: list[int]) -> dict[int, np.ndarray]:

@@ -46,6 +46,7 @@ from pepperq.simulate.farm import (
 )
 from pepperq.simulate.spec import FarmSpec, rng_for
 from pepperq.simulate.crops import crop_spec, draw_round_fruit
+from pepperq.simulate.randomise import apply_camera_look, camera_look, glossy_fruit, greenhouse_clutter, vary_leaf
 from pepperq.simulate.sprites import FruitSprite, draw_fruit, leaf_bank, transform_sprite
 
 __all__ = ["FrameTruth", "SceneFruit", "SubRegionScene", "focal_px"]
@@ -124,13 +125,14 @@ def _paste(strip: _Strip, color: np.ndarray, alpha: np.ndarray, x0: int, y0: int
 
 
 @functools.lru_cache(maxsize=16)
-def _background_tile(seed: int, row: str, width: int, height: int) -> np.ndarray:
+def _background_tile(seed: int, row: str, width: int, height: int, randomise: bool = False) -> np.ndarray:
     """A periodic (height, period) BGR uint8 texture: the next row's plants against the white roof.
 
     The sky through the roof is near white (the RealSense clips it); the far plants are dark, desaturated
     leaf silhouettes in clumps (one per plant, every 0.25 m) with bright gaps between them. It is drawn at
     half resolution for frames >= 320 px wide (it is out of focus anyway) and scaled up, which keeps the
-    per-row set-up cost low. The texture repeats every ``4 * width`` px.
+    per-row set-up cost low. The texture repeats every ``4 * width`` px. ``randomise``: draw the greenhouse
+    (roof glare, gutters, lamps, pipes, floor film: :func:`~pepperq.simulate.randomise.greenhouse_clutter`).
     """
     rng = rng_for(seed, "background", row)
     period = max(4 * width, 256)
@@ -146,6 +148,8 @@ def _background_tile(seed: int, row: str, width: int, height: int) -> np.ndarray
     for _ in range(2):
         y = int(rng.uniform(0.05, 0.4) * ph)
         cv2.line(tile.color, (0, y), (pw, y), (185, 188, 185), 1, cv2.LINE_AA)
+    if randomise:
+        greenhouse_clutter(tile.color, rng_for(seed, "randomise-background", row), scale)
     bank = leaf_bank(seed)
     ppm = focal_px(width) / LAYERS[0][1] / scale
     spacing = PLANT_SPACING_M * ppm
@@ -179,12 +183,20 @@ def _background_tile(seed: int, row: str, width: int, height: int) -> np.ndarray
 @functools.lru_cache(maxsize=128)
 def _fruit_sprite(
     seed: int, fruit_id: int, width_px: float, height_px: float, redness: float, juvenile: bool, lobes: int, tilt: float,
-    crop: str = "pepper", variety: str = "",
+    crop: str = "pepper", variety: str = "", randomise: bool = False,
 ):
     """A fruit's sprite, drawn from its own generator and cached: adjacent sub-regions of a night share fruit.
 
     The crop's spec (:mod:`pepperq.simulate.crops`) picks the shape and colours; Red Jet pepper draws as it
-    always did."""
+    always did. ``randomise``: dark glossy green and a sharp specular spot (:func:`glossy_fruit`)."""
+    sprite = _draw_sprite(seed, fruit_id, width_px, height_px, redness, juvenile, lobes, tilt, crop, variety)
+    if not randomise:
+        return sprite
+    color = glossy_fruit(sprite.color, sprite.mask, redness, rng_for(seed, "randomise-fruit", fruit_id))
+    return FruitSprite(color, sprite.alpha, sprite.mask, sprite.anchor)
+
+
+def _draw_sprite(seed, fruit_id, width_px, height_px, redness, juvenile, lobes, tilt, crop, variety):
     rng = rng_for(seed, "fruit-sprite", fruit_id)
     spec = crop_spec(crop)
     if spec.shape == "round":
@@ -301,6 +313,7 @@ class SubRegionScene:
                 float(pop.tilt_deg[k]),
                 self.spec.crop,
                 self.spec.variety,
+                self.spec.randomise,
             )
             self._sprites[k] = sprite
             self.fruit.append(
@@ -360,6 +373,10 @@ class SubRegionScene:
         self._noise_pos = np.clip(noise, 0, None).astype(np.uint8)
         self._noise_neg = np.clip(-noise, 0, None).astype(np.uint8)
         self._noise_offsets = rng.integers(0, pad, (n, 3))
+        self.look = None
+        if self.spec.randomise:
+            self.look = camera_look(rng_for(self.spec.seed, "randomise-camera", self.row, self.date,
+                                            self.sub_region_index))
 
     # ---- strips ---------------------------------------------------------------------------------
     def _leaves_for(self, layer: str):
@@ -389,6 +406,8 @@ class SubRegionScene:
                 self._draw_petiole(strip, gx - strip.g0, gy, length_px, angle, bool(pop.flip[j]), ppm, light)
             c, a = transform_sprite(leaf.color, leaf.alpha, length_px, angle, bool(pop.flip[j]))
             c = c * (pop.tint[j] * light).astype(np.float32)
+            if self.spec.randomise:
+                c, a = vary_leaf(c, a, rng_for(self.spec.seed, "randomise-leaf", self.row, layer, int(j)))
             d = a.shape[0]
             placed = _paste(strip, c, a, int(round(gx - d / 2)) - strip.g0, int(round(gy - d / 2)))
             if placed is not None and strip.ids is not None:
@@ -453,7 +472,7 @@ class SubRegionScene:
         g0, g1 = int(off.min()) - pad, int(off.max()) + self.W + pad
         Ws = g1 - g0
         if layer == "background":
-            tile = _background_tile(self.spec.seed, self.row, self.W, self.Hs)
+            tile = _background_tile(self.spec.seed, self.row, self.W, self.Hs, self.spec.randomise)
             cols = np.arange(g0, g1) % tile.shape[1]
             color = tile[:, cols].astype(np.float32)
             return self._motion_blur(_Strip(g0, color, np.ones((self.Hs, Ws), np.float32)), layer)
@@ -585,6 +604,9 @@ class SubRegionScene:
         ny, nx, nb = (int(v) for v in self._noise_offsets[i])
         cv2.add(out, self._noise_pos[nb % 2, ny : ny + self.H, nx : nx + W], dst=out)
         cv2.subtract(out, self._noise_neg[nb % 2, ny : ny + self.H, nx : nx + W], dst=out)
+        if self.look is not None:
+            out = apply_camera_look(out, self.look, rng_for(self.spec.seed, "randomise-noise", self.row, self.date,
+                                                            self.sub_region_index, i))
         return out, depth
 
     def frames(self) -> Iterator[tuple[np.ndarray, np.ndarray | None, FrameTruth]]:

@@ -74,6 +74,9 @@ class FarmSpec:
         video_container: ``"mkv"`` (default: frames before a cut stay readable) or ``"mp4"``.
         crop: the crop drawn, a name in :data:`pepperq.simulate.crops.CROPS` (``pepper``, ``tomato``).
         variety: the crop's variety (its ripe colour; ``""``: the crop's first, red).
+        randomise: domain randomisation (:mod:`pepperq.simulate.randomise`): camera white balance, exposure,
+            gamma, blur, noise and JPEG; the greenhouse behind the row; leaves with holes, yellowing and
+            backlight; dark glossy fruit. Off by default: a farm without it renders exactly as before.
     """
 
     seed: int = 0
@@ -97,6 +100,7 @@ class FarmSpec:
     video_container: str = "mkv"
     crop: str = "pepper"
     variety: str = ""
+    randomise: bool = False
 
     def __post_init__(self) -> None:
         def fail(key: str, expected: str, got: object) -> None:
@@ -156,6 +160,8 @@ class FarmSpec:
             crop_spec(self.crop).variety(self.variety)
         except ValueError as exc:
             raise ValueError(f"FarmSpec.crop/variety: {exc}") from None
+        if not isinstance(self.randomise, bool):
+            fail("randomise", "a bool", self.randomise)
         if not isinstance(self.utc_offset_h, (int, float)) or not -14 <= self.utc_offset_h <= 14:
             fail("utc_offset_h", "hours in [-14, 14]", self.utc_offset_h)
 
