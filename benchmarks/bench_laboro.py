@@ -42,6 +42,8 @@ RECIPES: dict[str, list[str]] = {
                          "--max-size", "768"],
     # pepperq train --recipe few-shot (pepperq/detect/recipes.py): what the README recommends.
     "few-shot": ["--recipe", "few-shot"],
+    # The same at a larger network input (small fruit: Laboro's 768x1024 photos at 576 px instead of 384).
+    "few-shot_576": ["--recipe", "few-shot", "--min-size", "576", "--max-size", "768"],
 }
 
 
@@ -97,6 +99,39 @@ def one(backbone: str, n: int | None, seed: int, max_minutes: float, patience: i
     return row
 
 
+CARD = ROOT / "pepperq" / "models" / "MODEL_CARD.md"
+CARD_START, CARD_END = "<!-- laboro-table:start -->", "<!-- laboro-table:end -->"
+
+
+def table(doc: dict) -> str:
+    """The model card's Markdown table of every run in a results document (``laboro.json``)."""
+    lines = ["| backbone | recipe | frames | seed | minutes | steps | weights | F1@0.4 (P=R) | best F1 | P / R at best "
+             "| ripeness acc. % |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    runs = sorted(doc["runs"], key=lambda r: (str(r["backbone"]), str(r.get("recipe", "readme")),
+                                               int(r["frames"]) if str(r["frames"]).isdigit() else 10**6, r["seed"]))
+    for r in runs:
+        for weights in ("model", "best"):
+            m = r.get(weights)
+            if m is None:
+                continue
+            pr = m["precision_recall_at_best"]
+            lines.append(f"| {r['backbone']} | {r.get('recipe', 'readme')} | {r['frames']} | {r['seed']} | "
+                         f"{r['max_minutes']:g} | {r.get('steps', '')} | {weights} | {m['f1_equal_pr']} | {m['best_f1']} "
+                         f"| {pr[0]} / {pr[1]} | {m['ripeness_accuracy']} |")
+    return "\n".join(lines)
+
+
+def write_card(results: Path, card: Path = CARD) -> None:
+    """Replace the table between the card's laboro-table markers with :func:`table` of ``results``."""
+    text = card.read_text(encoding="utf-8")
+    if CARD_START not in text or CARD_END not in text:
+        raise ValueError(f"{card}: no {CARD_START} ... {CARD_END} markers to fill")
+    head, rest = text.split(CARD_START, 1)
+    _, tail = rest.split(CARD_END, 1)
+    body = table(json.loads(results.read_text(encoding="utf-8")))
+    card.write_text(f"{head}{CARD_START}\n{body}\n{CARD_END}{tail}", encoding="utf-8")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", type=Path, default=DATA)
@@ -108,7 +143,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--patience", type=int, default=20, help="validations without a better F1 before stopping; 0 = off")
     p.add_argument("--recipes", nargs="+", default=["readme"], choices=sorted(RECIPES))
     p.add_argument("--out", type=Path, default=OUT)
+    p.add_argument("--write-card", action="store_true",
+                   help="only rewrite the model card's Laboro table from --out (no training)")
     args = p.parse_args(argv)
+    if args.write_card:
+        write_card(args.out)
+        print(f"wrote the Laboro table of {args.out} into {CARD}")
+        return 0
     if not (args.data / "train" / "annotations.json").is_file():
         print(f"skipped: no Laboro Tomato data at {args.data}")
         return 0
