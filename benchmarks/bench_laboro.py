@@ -44,6 +44,10 @@ RECIPES: dict[str, list[str]] = {
     "few-shot": ["--recipe", "few-shot"],
     # The same at a larger network input (small fruit: Laboro's 768x1024 photos at 576 px instead of 384).
     "few-shot_576": ["--recipe", "few-shot", "--min-size", "576", "--max-size", "768"],
+    # The same with a short frozen-backbone phase and warm-up (for short budgets: ~120 steps on a busy CPU).
+    "few-shot_fz20": ["--recipe", "few-shot", "--freeze-backbone-iters", "20", "--warmup-iters", "20"],
+    # The same with the README recipe's learning rate (is lr 1e-3 what hurts?).
+    "few-shot_lr2e-4": ["--recipe", "few-shot", "--lr", "2e-4", "--warmup-iters", "20"],
 }
 
 
