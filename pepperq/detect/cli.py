@@ -71,8 +71,18 @@ def register(subparsers) -> None:
     p.add_argument("--warmup-iters", type=non_negative_int, default=None,
                    help=_recipe_help("warmup_iters", "linear warm-up steps"))
     p.add_argument("--seed", type=int, default=0, help="seeds the split, the augmentation and the weights")
-    p.add_argument("--val-fraction", type=fraction_below_one, default=0.1,
-                   help="fraction of images held out for validation (0: no validation, no best.safetensors)")
+    p.add_argument("--val-fraction", type=fraction_below_one, default=None,
+                   help="fraction of images held out for validation (0: no validation, no best.safetensors) "
+                        "(default: 0.1, none below 20 images)")
+    p.add_argument("--val-every-steps", type=positive_int, default=None, metavar="N",
+                   help="validate every N steps instead of every epoch (--patience then counts these validations) "
+                        "(default: every epoch)")
+    p.add_argument("--max-steps", type=positive_int, default=None,
+                   help="stop after N optimiser steps (default: the epochs)")
+    p.add_argument("--recipe", default="default", choices=("default", "few-shot"),
+                   help="named settings (pepperq/detect/recipes.py); options given on the command line win. "
+                        "few-shot: fine-tuning on 5-50 labelled real photos (the ImageNet EfficientNet backbone, "
+                        "a step budget, real-photo augmentation)")
     p.add_argument("--crop", type=non_negative_int, default=256,
                    help="train on random CROP px squares at network scale (faster on CPU); 0 = whole frames")
     p.add_argument("--max-minutes", type=positive_float, default=None,
@@ -101,7 +111,7 @@ def register(subparsers) -> None:
                    help="Parallel only: raise the quality loss's weight linearly from 0 to 1 over the first N "
                         "steps, so detection is learnt first (default 0: full weight, the paper's loss)")
     p.add_argument("--name", default=None, help="model name stored in the weights (default: <variant>_frcnn)")
-    p.set_defaults(func=_train)
+    p.set_defaults(func=_train, _train_parser=p)
 
     p = subparsers.add_parser("evaluate", help="the paper's detection + quality evaluation of a model on COCO data",
                               description="F1 where precision = recall and the quality confusion at IoU 0.4 "
@@ -212,6 +222,14 @@ def _train(args: argparse.Namespace) -> int:
     if args.quality_ramp_iters and args.variant != "parallel":
         print("error: --quality-ramp-iters applies to the parallel variant only", file=sys.stderr)
         return 2
+    named = _apply_recipe(args)
+    if args.val_fraction is None:
+        from pepperq.detect.recipes import MIN_IMAGES_FOR_VAL_SPLIT, auto_val_fraction
+
+        args.val_fraction = auto_val_fraction(len(samples))
+        if args.val_fraction == 0:
+            print(f"{len(samples)} images (< {MIN_IMAGES_FOR_VAL_SPLIT}): no validation split, all train; the final "
+                  "weights are the model (--val-fraction to hold some out)", file=sys.stderr)
     train, val = split_samples(samples, args.val_fraction, args.seed)
     out = _train_dir(args.out, args.resume, args.exist_ok)
     report_doc = reports[0].to_dict() if len(reports) == 1 else {c: r.to_dict() for c, r in zip(args.coco, reports)}
@@ -236,6 +254,7 @@ def _train(args: argparse.Namespace) -> int:
         seed=args.seed, max_minutes=args.max_minutes, num_threads=args.threads, crop_px=args.crop or None,
         freeze_backbone_iters=recipe["freeze_backbone_iters"], patience_vals=args.patience,
         quality_weights=quality_weights, quality_ramp_iters=args.quality_ramp_iters,
+        max_steps=args.max_steps, val_every_steps=args.val_every_steps, augment=named.augment,
     )
     info = {
         "name": args.name or f"{args.variant}_frcnn",
@@ -245,6 +264,7 @@ def _train(args: argparse.Namespace) -> int:
                  "ignored_categories": ignored},
         # Stored so evaluate/detect map the same data's categories the same way without --category-map.
         "category_map": {k: v for r in reports for k, v in r.category_map.items()},
+        "recipe": named.name,
     }
     bar = tqdm(unit="step", dynamic_ncols=True, mininterval=2.0)
 
@@ -296,6 +316,24 @@ def _out_dir(out: str, exist_ok: bool) -> Path:
 def _pct(fraction: float | None) -> str:
     """A 0-1 fraction as percent with one decimal (how every command prints F1, precision and recall)."""
     return "n/a" if fraction is None else f"{100 * fraction:.1f}"
+
+
+def _apply_recipe(args: argparse.Namespace):
+    """Fill the options not given on the command line from ``--recipe``; returns the recipe.
+
+    An option counts as given when its value differs from its default. A recipe's backbone yields to
+    ``--init`` (fine-tuning keeps the init model's backbone).
+    """
+    from pepperq.detect.recipes import RECIPES
+
+    recipe = RECIPES[args.recipe]
+    parser = args._train_parser
+    for dest, value in recipe.options.items():
+        if dest == "backbone" and args.init is not None:
+            continue
+        if getattr(args, dest) == parser.get_default(dest):
+            setattr(args, dest, value)
+    return recipe
 
 
 def _evaluate(args: argparse.Namespace) -> int:

@@ -16,6 +16,7 @@ import numpy as np
 
 from pepperq.capture.manifest import MAX_NUM_FRAMES, MIN_FRAME_RATE_HZ
 from pepperq.simulate.camera import FRUIT_WIDTH_M, MotionSpec
+from pepperq.simulate.crops import crop_spec
 from pepperq.types import DIRECTIONS, Direction, validate_name
 
 __all__ = ["FOLIAGE_LEVELS", "FarmSpec", "rng_for", "sub_region_names"]
@@ -76,6 +77,11 @@ class FarmSpec:
             one steady speed; old seeds give the same bytes); a :class:`~pepperq.simulate.camera.MotionSpec`
             renders with renderer 2 (:mod:`pepperq.simulate.depth_scene`: every object at its own depth,
             varying speed, stops, drops, shake). ``motion.speed_fw_per_frame`` overrides ``speed_m_s``.
+        crop: the crop drawn, a name in :data:`pepperq.simulate.crops.CROPS` (``pepper``, ``tomato``).
+        variety: the crop's variety (its ripe colour; ``""``: the crop's first, red).
+        randomise: domain randomisation (:mod:`pepperq.simulate.randomise`): camera white balance, exposure,
+            gamma, blur, noise and JPEG; the greenhouse behind the row; leaves with holes, yellowing and
+            backlight; dark glossy fruit. Off by default: a farm without it renders exactly as before.
     """
 
     seed: int = 0
@@ -98,6 +104,9 @@ class FarmSpec:
     utc_offset_h: float = 10.0
     video_container: str = "mkv"
     motion: MotionSpec | None = None
+    crop: str = "pepper"
+    variety: str = ""
+    randomise: bool = False
 
     def __post_init__(self) -> None:
         def fail(key: str, expected: str, got: object) -> None:
@@ -160,6 +169,12 @@ class FarmSpec:
             fail("jpeg_quality", "an int in 1..100", self.jpeg_quality)
         if not isinstance(self.fruit_per_m, (int, float)) or not 0 <= self.fruit_per_m <= 200:
             fail("fruit_per_m", "a number in [0, 200]", self.fruit_per_m)
+        try:
+            crop_spec(self.crop).variety(self.variety)
+        except ValueError as exc:
+            raise ValueError(f"FarmSpec.crop/variety: {exc}") from None
+        if not isinstance(self.randomise, bool):
+            fail("randomise", "a bool", self.randomise)
         if not isinstance(self.utc_offset_h, (int, float)) or not -14 <= self.utc_offset_h <= 14:
             fail("utc_offset_h", "hours in [-14, 14]", self.utc_offset_h)
 
