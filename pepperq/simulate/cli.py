@@ -58,7 +58,8 @@ def register(subparsers) -> None:
                    help="sub-region length along the row (m) instead of --frames: frames = M / (speed / fps), "
                         "so farms at different speeds and frame rates film the same plants")
     p.add_argument("--fps", type=float, default=d.frame_rate_hz)
-    p.add_argument("--speed", type=float, default=d.speed_m_s, help="m/s along the row")
+    p.add_argument("--speed", type=float, default=None,
+                   help=f"m/s along the row (default: {d.speed_m_s}; renderer 2 can take --speed-fw instead)")
     p.add_argument("--direction", choices=DIRECTIONS, default=d.direction)
     p.add_argument("--foliage", type=_csv, default=d.foliage, help=f"per night, cycled; of {','.join(FOLIAGE_LEVELS)}")
     p.add_argument("--quality-mix", type=_mix, default=d.quality_mix, help="green,mixed,red shares")
@@ -142,8 +143,10 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError:
         raise ValueError(f"--size must be WIDTHxHEIGHT, got {args.size!r}") from None
     motion = motion_from_args(args)
-    speed = args.speed
+    speed = FarmSpec().speed_m_s if args.speed is None else args.speed
     if motion is not None and motion.speed_fw_per_frame is not None:
+        if args.speed is not None:
+            raise ValueError("give --speed (m/s) or --speed-fw (fruit widths per frame), not both")
         speed = motion.speed_fw_per_frame * FRUIT_WIDTH_M * args.fps
     if args.frames is not None and args.sub_region_m is not None:
         raise ValueError("give --frames or --sub-region-m, not both")

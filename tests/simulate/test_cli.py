@@ -82,3 +82,6 @@ def test_cli_motion_rejects_bad_values(tmp_path, capsys):
     assert "MotionSpec.speed_fw_per_frame must be a number in [0.01, 3], got 9.0" in capsys.readouterr().err
     assert main(["simulate", "--out", str(tmp_path / "b"), "--frames", "5", "--sub-region-m", "1"]) == 2
     assert "--frames or --sub-region-m" in capsys.readouterr().err
+    assert main(["simulate", "--out", str(tmp_path / "c"), "--speed", "0.2", "--speed-fw", "1.0"]) == 2
+    assert "--speed (m/s) or --speed-fw" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
