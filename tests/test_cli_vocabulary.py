@@ -37,7 +37,8 @@ def test_every_option_of_every_command_shows_its_default_in_help():
                 missing.append(f"{name} {action.option_strings[0]}")
     assert not missing, missing
     text = build_parser()._subparsers._group_actions[0].choices["train"].format_help()
-    assert "(default: 16)" in text and "(default: 0.1)" in text  # --epochs, --val-fraction
+    text = " ".join(text.split())  # help lines wrap
+    assert "(default: 16)" in text and "(default: 0.1, none below 20 images)" in text  # --epochs, --val-fraction
 
 
 def test_verbose_works_before_and_after_the_command():

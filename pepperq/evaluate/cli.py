@@ -67,6 +67,17 @@ def _write_json(path: Path | None, doc: Any) -> None:
     os.replace(tmp, path)
 
 
+def _tracker_options(p: argparse.ArgumentParser, default: str) -> None:
+    """The tracker settings options (``--farm-config``, ``--tracker-json``, ``--set``) and ``--json``."""
+    p.add_argument("--farm-config", type=Path, default=None,
+                   help=f"farm TOML whose [tracker] table to use (default: {default})")
+    p.add_argument("--config", dest="farm_config", type=Path, action=DeprecatedAlias, new="--farm-config",
+                   help=argparse.SUPPRESS)
+    p.add_argument("--tracker-json", type=Path, help="tune-tracker JSON output (its best_config)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrackerConfig field")
+    p.add_argument("--json", type=Path, help="write the result as JSON here")
+
+
 def _common(p: argparse.ArgumentParser, split_help: str = "sub-regions to use") -> None:
     p.add_argument("--captures", required=True, type=Path, nargs="+",
                    help="captures folder(s) (<date>/<row>/<sub_region>/); several farms are pooled (distinct dates)")
@@ -89,13 +100,7 @@ def _common(p: argparse.ArgumentParser, split_help: str = "sub-regions to use") 
     p.add_argument("--min-visible-fraction", type=probability, default=0.3,
                    help="GT boxes of fruit less visible than this are not detections (and are ignored by "
                    "the MOT metrics)")
-    p.add_argument("--farm-config", type=Path, default=None,
-                   help="farm TOML whose [tracker] table to use (default: none, the paper's tracker settings)")
-    p.add_argument("--config", dest="farm_config", type=Path, action=DeprecatedAlias, new="--farm-config",
-                   help=argparse.SUPPRESS)
-    p.add_argument("--tracker-json", type=Path, help="tune-tracker JSON output (its best_config)")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrackerConfig field")
-    p.add_argument("--json", type=Path, help="write the result as JSON here")
+    _tracker_options(p, "none, the paper's tracker settings")
 
 
 def _detector(args: argparse.Namespace):
@@ -392,13 +397,7 @@ def register(subparsers) -> None:
     p.add_argument("--depths", type=float, nargs="+", default=[0.45, 0.6], help="fruit depth layers, m")
     p.add_argument("--fragment-prob", type=float, default=0.1, help="chance a fruit's box is split by a leaf")
     p.add_argument("--miss-prob", type=float, default=0.05)
-    p.add_argument("--farm-config", type=Path, default=None,
-                   help="farm TOML whose [tracker] table replaces the sweep's settings (default: the sweep's own)")
-    p.add_argument("--config", dest="farm_config", type=Path, action=DeprecatedAlias, new="--farm-config",
-                   help=argparse.SUPPRESS)
-    p.add_argument("--tracker-json", type=Path, help="tune-tracker JSON output (its best_config)")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrackerConfig field")
-    p.add_argument("--json", type=Path, help="write the result as JSON here")
+    _tracker_options(p, "the sweep's own")
     p.add_argument("--from-json", type=Path, nargs="+", metavar="JSON",
                    help="do not run: print (and with --json write) the joined table of earlier runs")
     p.set_defaults(func=_motion_sweep)

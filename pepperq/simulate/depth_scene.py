@@ -56,6 +56,7 @@ from pepperq.simulate.render import (
     SubRegionScene,
     _background_tile,
     _fruit_sprite,
+    draw_stem,
     _light_tile,
 )
 from pepperq.simulate.spec import FarmSpec, rng_for
@@ -308,21 +309,7 @@ class DepthScene(SubRegionScene):
         rng = rng_for(self.spec.seed, "stem", self.row, item.index)
         for _s in range(int(rng.integers(1, 3))):
             x_m = rng.normal(0, 0.03)
-            wob = rng.uniform(0.005, 0.02) * np.sin(ys * rng.uniform(3, 8) + rng.uniform(0, 6.3))
-            px = half_w + (x_m + wob) * ppm
-            py = half_h + ys * ppm
-            pts = np.stack([px, py], 1).astype(np.int32)
-            cv2.polylines(mask, [pts], False, 255, max(1, int(0.006 * ppm)), cv2.LINE_AA)
-            if rng.random() < 0.6:
-                cv2.polylines(twine, [pts + np.array([int(0.012 * ppm), 0])], False, 160, 1, cv2.LINE_AA)
-            for _b in range(int(rng.integers(2, 5))):
-                y0 = rng.uniform(-0.5, 0.5)
-                ang = rng.uniform(0.4, 1.2) * (1 if rng.random() < 0.5 else -1)
-                ln = rng.uniform(0.08, 0.2)
-                i0 = np.interp(y0, ys, px), half_h + y0 * ppm
-                i1 = i0[0] + math.sin(ang) * ln * ppm, i0[1] - math.cos(ang) * ln * ppm
-                cv2.line(mask, (int(i0[0]), int(i0[1])), (int(i1[0]), int(i1[1])), 255, max(1, int(0.004 * ppm)),
-                         cv2.LINE_AA)
+            draw_stem(mask, twine, rng, ys, x_m, half_w, half_h, ppm)
         color = np.zeros((hs, ws, 3), np.float32)
         alpha = np.zeros((hs, ws), np.float32)
         for m, col in ((twine, (160, 180, 185)), (mask, (50, 72, 70))):

@@ -49,7 +49,7 @@ from pepperq.simulate.crops import crop_spec, draw_round_fruit
 from pepperq.simulate.randomise import apply_camera_look, camera_look, glossy_fruit, greenhouse_clutter, vary_leaf
 from pepperq.simulate.sprites import FruitSprite, draw_fruit, leaf_bank, transform_sprite
 
-__all__ = ["FrameTruth", "SceneFruit", "SubRegionScene", "focal_px"]
+__all__ = ["FrameTruth", "SceneFruit", "SubRegionScene", "draw_stem", "focal_px"]
 
 log = logging.getLogger(__name__)
 
@@ -225,6 +225,28 @@ def _light_tile(seed: int, row: str, layer: str, date: dt.date, width: int, heig
     g = 1.0 + LIGHT_PATCH_AMPLITUDE * np.tanh(n)
     return cv2.resize(g.astype(np.float32), (period8, height), interpolation=cv2.INTER_LINEAR)
 
+
+
+def draw_stem(mask: np.ndarray, twine: np.ndarray, rng: np.random.Generator, ys: np.ndarray, x_m: float,
+              x0_px: float, cy_px: float, ppm: float) -> None:
+    """One main stem at ``x_m`` (m), its trellis twine and 2-4 side branches, drawn into ``mask`` and ``twine``
+    (uint8) at ``ppm`` pixels per metre; ``x0_px`` / ``cy_px`` place x = 0 and the stem's vertical centre.
+    Both renderers draw their stems with it, so the random draws come in the same order."""
+    wob = rng.uniform(0.005, 0.02) * np.sin(ys * rng.uniform(3, 8) + rng.uniform(0, 6.3))
+    px = (x_m + wob) * ppm + x0_px
+    py = cy_px + ys * ppm
+    pts = np.stack([px, py], 1).astype(np.int32)
+    cv2.polylines(mask, [pts], False, 255, max(1, int(0.006 * ppm)), cv2.LINE_AA)
+    if rng.random() < 0.6:
+        cv2.polylines(twine, [pts + np.array([int(0.012 * ppm), 0])], False, 160, 1, cv2.LINE_AA)
+    for _b in range(int(rng.integers(2, 5))):
+        y0 = rng.uniform(-0.5, 0.5)
+        ang = rng.uniform(0.4, 1.2) * (1 if rng.random() < 0.5 else -1)
+        ln = rng.uniform(0.08, 0.2)
+        i0 = np.interp(y0, ys, px), cy_px + y0 * ppm
+        i1 = i0[0] + math.sin(ang) * ln * ppm, i0[1] - math.cos(ang) * ln * ppm
+        p0, p1 = (int(i0[0]), int(i0[1])), (int(i1[0]), int(i1[1]))
+        cv2.line(mask, p0, p1, 255, max(1, int(0.004 * ppm)), cv2.LINE_AA)
 
 class SubRegionScene:
     """One sub-region capture of one night: frames and ground truth, generated lazily in chunks.
@@ -444,21 +466,7 @@ class SubRegionScene:
             rng = rng_for(self.spec.seed, "stem", self.row, k)
             for s in range(int(rng.integers(1, 3))):
                 x_m = (k + 0.5) * PLANT_SPACING_M + rng.normal(0, 0.03)
-                wob = rng.uniform(0.005, 0.02) * np.sin(ys * rng.uniform(3, 8) + rng.uniform(0, 6.3))
-                px = (x_m + wob) * ppm - strip.g0
-                py = self.scy + ys * ppm
-                pts = np.stack([px, py], 1).astype(np.int32)
-                cv2.polylines(mask, [pts], False, 255, max(1, int(0.006 * ppm)), cv2.LINE_AA)
-                if rng.random() < 0.6:
-                    cv2.polylines(twine, [pts + np.array([int(0.012 * ppm), 0])], False, 160, 1, cv2.LINE_AA)
-                for _b in range(int(rng.integers(2, 5))):
-                    y0 = rng.uniform(-0.5, 0.5)
-                    ang = rng.uniform(0.4, 1.2) * (1 if rng.random() < 0.5 else -1)
-                    ln = rng.uniform(0.08, 0.2)
-                    i0 = np.interp(y0, ys, px), self.scy + y0 * ppm
-                    i1 = i0[0] + math.sin(ang) * ln * ppm, i0[1] - math.cos(ang) * ln * ppm
-                    p0, p1 = (int(i0[0]), int(i0[1])), (int(i1[0]), int(i1[1]))
-                    cv2.line(mask, p0, p1, 255, max(1, int(0.004 * ppm)), cv2.LINE_AA)
+                draw_stem(mask, twine, rng, ys, x_m, -strip.g0, self.scy, ppm)
         for m, col in ((twine, (160, 180, 185)), (mask, (50, 72, 70))):
             a = m.astype(np.float32) / 255.0 * 0.95
             c = np.empty((self.Hs, Ws, 3), np.float32)
