@@ -24,6 +24,7 @@ LAYERS = {
     "evaluate": 3, "report": 3,
     "pipeline": 4,
     "cli": 5,
+    "__main__": 6,  # python -m pepperq: runs the command line
 }
 
 
