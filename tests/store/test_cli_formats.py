@@ -9,19 +9,10 @@ from pathlib import Path
 import pytest
 
 from pepperq.cli import main
-from pepperq.store import TrackStore
-from tests.store.test_track_store import write
+from tests.store.test_cli import store  # noqa: F401  (the fixture: a store of two rows, one night)
 
 SUMMARY = "SELECT row, fruit, by_quality FROM row_day_summary ORDER BY row"
 
-
-@pytest.fixture
-def store(tmp_path: Path) -> Path:
-    s = TrackStore(tmp_path / "store")
-    write(s, "2026-12-01", "r01", "s01", 3)
-    write(s, "2026-12-01", "r02", "s01", 2)
-    s.refresh_views()
-    return s.root
 
 
 def _json(store: Path, capsys) -> list[dict]:
