@@ -24,6 +24,7 @@ __all__ = [
     "TrackerConfig",
     "DetectorConfig",
     "LabourConfig",
+    "LIMIT_TWINS",
     "CaptureConfig",
     "FarmConfig",
     "farm_tracker",
@@ -59,6 +60,15 @@ def _check_choice(source: str, key: str, value: object, options: Any) -> None:
     choices = typing.get_args(options)
     if value not in choices:
         raise ConfigError(f"{source}: {key} must be {' or '.join(repr(c) for c in choices)}, got {value!r}")
+
+
+#: ``TrackerConfig``'s speed-free track limits and the frame-counted limit each replaces, with the value that
+#: turns the frame-counted one off: (speed-free field, frame-counted field, off value). Only one of a pair may be set.
+LIMIT_TWINS: tuple[tuple[str, str, int], ...] = (
+    ("min_track_visible_frac", "min_track_detections", 1),
+    ("relink_max_gap_visible_frac", "relink_max_gap_frames", 0),
+    ("relink_max_overlap_visible_frac", "relink_max_overlap_frames", 0),
+)
 
 
 @dataclass(frozen=True)
@@ -214,9 +224,7 @@ class TrackerConfig:
                     "max_unseen_visible_frac"):
             _check_range(src, key, getattr(self, key), 0.0, 10.0)
         # A speed-free limit replaces its frame-counted twin: both set would silently ignore one.
-        for frac, frames, off in (("min_track_visible_frac", "min_track_detections", 1),
-                                  ("relink_max_gap_visible_frac", "relink_max_gap_frames", 0),
-                                  ("relink_max_overlap_visible_frac", "relink_max_overlap_frames", 0)):
+        for frac, frames, off in LIMIT_TWINS:
             if getattr(self, frac) > 0 and getattr(self, frames) != off:
                 raise ConfigError(f"{src}: {frac} = {getattr(self, frac)} replaces {frames} (got "
                                   f"{getattr(self, frames)}); set one of them ({frames} = {off} with {frac})")

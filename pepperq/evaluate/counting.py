@@ -30,7 +30,7 @@ from pepperq.capture.camera_motion import CameraFactory, camera_motions
 from pepperq.capture.ground_truth import GroundTruth, iter_ground_truth
 from pepperq.capture.manifest import (MANIFEST_NAME, CaptureError, Manifest, SubRegionRef, find_sub_regions, iter_dates,
                                       load_manifest)
-from pepperq.config import TrackerConfig
+from pepperq.config import LIMIT_TWINS, TrackerConfig
 from pepperq.evaluate.grids import DEFAULT_GRID
 from pepperq.evaluate.oracle import DetectionNoise, degrade_detections, scene_shift_from_gt
 from pepperq.track.boxes import centres_x
@@ -568,6 +568,28 @@ def _tune_point(params: dict[str, Any]) -> dict[str, Any]:
     return {"params": params, "objective": count_error_objective(table), "summary": table.summary()}
 
 
+def _base_for_grid(base: TrackerConfig, names: Sequence[str]) -> TrackerConfig:
+    """``base`` with the twin of every track limit the grid searches turned off (:data:`LIMIT_TWINS`).
+
+    A grid over ``min_track_detections`` on a base with the speed-free ``min_track_visible_frac`` (or the
+    other way round) searches the grid's form of the limit: the base's twin is set to its off value, and the
+    log says so. A grid over both forms of one limit is refused.
+    """
+    for frac, frames, off in LIMIT_TWINS:
+        if frac in names and frames in names:
+            raise ValueError(f"grid searches both {frac} and {frames}: they are one limit (speed-free and in "
+                             "frames); search one of them")
+        if frames in names and getattr(base, frac) > 0:
+            log.info("tuning: the grid searches %s, so the base's %s = %s is turned off", frames, frac,
+                     getattr(base, frac))
+            base = dataclasses.replace(base, **{frac: 0.0})
+        elif frac in names and getattr(base, frames) != off:
+            log.info("tuning: the grid searches %s, so the base's %s = %s is turned off (%s)", frac, frames,
+                     getattr(base, frames), off)
+            base = dataclasses.replace(base, **{frames: off})
+    return base
+
+
 def tune_tracker(
     train: Sequence[SubRegionSequence],
     base: TrackerConfig,
@@ -587,8 +609,12 @@ def tune_tracker(
     Returns:
         (best configuration, one result per grid point sorted best first: params, objective, summary).
 
+    A grid over one form of a track limit (``min_track_detections`` or the speed-free
+    ``min_track_visible_frac``, :data:`~pepperq.config.LIMIT_TWINS`) turns the base's other form off.
+
     Raises:
-        ValueError: empty train split, or a grid key that is not a TrackerConfig field.
+        ValueError: empty train split, a grid key that is not a TrackerConfig field, or a grid over both forms
+            of one track limit.
     """
     if not train:
         raise ValueError("tune_tracker needs at least one train sub-region")
@@ -597,6 +623,7 @@ def tune_tracker(
     bad = sorted(set(names) - valid)
     if bad:
         raise ValueError(f"grid keys {bad} are not TrackerConfig fields")
+    base = _base_for_grid(base, names)
     points = [dict(zip(names, values)) for values in itertools.product(*(grid[n] for n in names))]
     if workers > 1 and len(points) > 1:
         import multiprocessing

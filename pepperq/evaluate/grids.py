@@ -71,10 +71,12 @@ TUNING_GRIDS: dict[str, dict[str, tuple[float, ...]]] = {
     },
     # Tuning on a farm's hand counts (tune-tracker --hand-counts): a few dozen counted sub-regions supervise only
     # totals, so few settings are searched, those a new look of the crop shifts most: the detection score limit
-    # and the track confirmation limits (a farm whose fruit score lower loses partly hidden ones first).
+    # and the track confirmation limits (a farm whose fruit score lower loses partly hidden ones first). The
+    # confirmation limit is speed-free, as in configs/farm.toml: 0.075 / 0.15 / 0.225 of the frames a fruit is
+    # expected in view are 5 / 10 / 15 detections at the simulator's speed.
     "hand_counts": {
         "min_score": (0.3, 0.4, 0.5, 0.6, 0.7),
-        "min_track_detections": (5, 10, 15),
+        "min_track_visible_frac": (0.075, 0.15, 0.225),
         "min_track_mean_score": (0.5, 0.6, 0.7, 0.8),
         "merge_iou": (0.3, 0.4),
     },

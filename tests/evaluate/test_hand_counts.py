@@ -160,6 +160,35 @@ def test_tune_on_hand_counts_prints_train_and_held_out_error(farm, tmp_path: Pat
     assert "4 held out (nights left out)" in capsys.readouterr().out
 
 
+def test_tune_on_hand_counts_from_the_shipped_farm_config(farm, tmp_path: Path, capsys) -> None:
+    """configs/farm.toml's limits are speed-free (min_track_visible_frac); the hand-counts grid searched the
+    frame-counted min_track_detections, and every grid point was refused as setting both."""
+    cap, _ = farm
+    store = _fresh_store(farm, tmp_path)
+    lines = [f"{day},{row},{sub},{q.count('green')},{q.count('mixed')},{q.count('red')},s,"
+             for day in (D1, D2) for row, subs in NIGHT.items() for sub, q in subs.items()]
+    import_hand_counts(_csv(tmp_path / "hc.csv", lines), TrackStore(store))
+    farm_toml = Path(__file__).resolve().parents[2] / "configs" / "farm.toml"
+    out_json = tmp_path / "tune.json"
+    assert main(["tune-tracker", "--hand-counts", "--store", str(store), "--captures", str(cap), "--detections",
+                 "gt", "--farm-config", str(farm_toml), "--held-out-fraction", "0.5", "--json", str(out_json)]) == 0
+    best = json.loads(out_json.read_text())["best_config"]
+    assert best["min_track_visible_frac"] in (0.075, 0.15, 0.225) and best["min_track_detections"] == 1
+    assert best["relink_max_gap_visible_frac"] == 0.45  # the farm's other speed-free limit is kept
+
+
+def test_a_grid_over_one_form_of_a_limit_turns_the_other_off() -> None:
+    from pepperq.evaluate.counting import _base_for_grid
+
+    speed_free = TrackerConfig(min_track_visible_frac=0.15)
+    assert _base_for_grid(speed_free, ["min_track_detections"]) == TrackerConfig()
+    frames = TrackerConfig(min_track_detections=10)
+    assert _base_for_grid(frames, ["min_track_visible_frac"]) == TrackerConfig()
+    assert _base_for_grid(frames, ["min_score"]) is frames
+    with pytest.raises(ValueError, match="both min_track_visible_frac and min_track_detections"):
+        _base_for_grid(TrackerConfig(), ["min_track_visible_frac", "min_track_detections"])
+
+
 def test_tune_without_captures_or_with_a_missing_capture_is_a_clear_error(farm, tmp_path: Path, capsys) -> None:
     store = _fresh_store(farm, tmp_path)
     import_hand_counts(_csv(tmp_path / "hc.csv", [f"{D1},r01,s01,1,0,2,a,", f"{D1},r01,s02,0,1,1,a,"]),
