@@ -1,10 +1,15 @@
 """Few-frame fine-tuning on real photographs: the Laboro Tomato learning curve, per backbone.
 
-Trains with ``pepperq train`` on the first N images of Laboro's train split (three ripeness stages mapped
-onto green / mixed / red) and scores ``pepperq evaluate`` on its whole test split (the paper's protocol:
+Trains with ``pepperq train`` on N images of Laboro's train split (three ripeness stages mapped onto
+green / mixed / red) and scores ``pepperq evaluate`` on its whole test split (the paper's protocol:
 F1 where precision equals recall at IoU 0.4, ripeness accuracy of matched fruit). Each (backbone, N,
 seed) is one run; results go to ``benchmarks/results/laboro.json`` (figures only: the data's licence is
 non-commercial, so no image, label or weight trained on it leaves the temporary folder).
+
+The N images are a random sample of the train split drawn with the run's seed (``--pick random``, the
+default). The split is ordered by scene: its first 18 images hold only large tomatoes (``b_*``, 2-6 per
+image) while 68 % of the test split's fruit are cherry tomatoes (``l_*``), so the first N images
+(``--pick first``, what the runs before 2026-12-20 13:00 used) cannot teach a third of what is scored.
 
 The data is ``../shared/real/laboro-tomato`` beside the checkout (``--data`` to point elsewhere); without
 it the script says so and exits 0. Usage::
@@ -23,6 +28,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "laboro.json"
@@ -51,14 +58,34 @@ RECIPES: dict[str, list[str]] = {
 }
 
 
-def subset(split: Path, n: int | None, out: Path) -> Path:
-    """A COCO file of the first ``n`` images of ``split`` (all when ``None``) and their annotations."""
+#: How the training images are chosen from the train split (``--pick``).
+PICKS = ("random", "first")
+
+
+def subset(split: Path, n: int | None, out: Path, pick: str = "random", seed: int = 0) -> tuple[Path, list[str]]:
+    """A COCO file of ``n`` images of ``split`` (all when ``None``) and their annotations; and their file names.
+
+    ``pick`` "random": a sample drawn with ``seed`` (``numpy.random.default_rng``), listed in id order;
+    "first": the first ``n`` by id (the split is ordered by scene, so these are all of one kind).
+
+    Raises:
+        ValueError: an unknown ``pick``, or ``n`` larger than the split.
+    """
+    if pick not in PICKS:
+        raise ValueError(f"pick must be one of {PICKS}, got {pick!r}")
     doc = json.loads((split / "annotations.json").read_text())
-    images = sorted(doc["images"], key=lambda im: im["id"])[:n] if n else doc["images"]
+    images = sorted(doc["images"], key=lambda im: im["id"])
+    if n is not None and n > len(images):
+        raise ValueError(f"{split}: asked for {n} images, the split has {len(images)}")
+    if n and pick == "first":
+        images = images[:n]
+    elif n:
+        chosen = np.random.default_rng(seed).choice(len(images), size=n, replace=False)
+        images = [images[i] for i in sorted(chosen)]
     ids = {im["id"] for im in images}
     doc = {**doc, "images": images, "annotations": [a for a in doc["annotations"] if a["image_id"] in ids]}
     out.write_text(json.dumps(doc))
-    return out
+    return out, [im["file_name"] for im in images]
 
 
 def run(cmd: list[str]) -> None:
@@ -68,30 +95,35 @@ def run(cmd: list[str]) -> None:
 
 
 def one(backbone: str, n: int | None, seed: int, max_minutes: float, patience: int, data: Path, work: Path,
-        recipe: str = "readme") -> dict:
+        recipe: str = "readme", pick: str = "random", threads: int = 1, eval_train: bool = False) -> dict:
     pepperq = [sys.executable, "-m", "pepperq.cli"]
-    train_json = subset(data / "train", n, work / f"train_{n}.json")
-    run_dir = work / f"{backbone}_{n}_{seed}_{recipe}"
+    train_json, names = subset(data / "train", n, work / f"train_{n}_{pick}_{seed}.json", pick, seed)
+    run_dir = work / f"{backbone}_{n}_{seed}_{recipe}_{pick}"
     start = ["--init"] if backbone == "shipped" else ["--backbone", backbone]
     t0 = time.perf_counter()
     run(pepperq + ["train", "--coco", str(train_json), "--images", str(data / "train" / "images"),
                    "--out", str(run_dir), "--qualities", "green,mixed,red", "--category-map", CATEGORY_MAP,
-                   "--seed", str(seed), "--max-minutes", str(max_minutes), "--threads", "1",
+                   "--seed", str(seed), "--max-minutes", str(max_minutes), "--threads", str(threads),
                    *(["--patience", str(patience)] if patience else []), *RECIPES[recipe], *start])
     train_s = time.perf_counter() - t0
     row = {"backbone": backbone, "frames": n or "all", "seed": seed, "recipe": recipe, "patience": patience,
-           "max_minutes": max_minutes, "train_s": round(train_s, 1)}
-    for weights in ("best", "model"):
+           "max_minutes": max_minutes, "pick": pick, "threads": threads, "train_s": round(train_s, 1),
+           "images": names if n else None}
+    scored = [("best", "test"), ("model", "test")] + ([("model", "train")] if eval_train else [])
+    for weights, split in scored:
         if not (run_dir / f"{weights}.safetensors").is_file():
             continue  # no validation split: no best.safetensors
-        ev = work / f"eval_{run_dir.name}_{weights}"
-        run(pepperq + ["evaluate", "--model", str(run_dir / f"{weights}.safetensors"),
-                       "--coco", str(data / "test" / "annotations.json"), "--images", str(data / "test" / "images"),
+        ev = work / f"eval_{run_dir.name}_{weights}_{split}"
+        coco = data / "test" / "annotations.json" if split == "test" else train_json
+        run(pepperq + ["evaluate", "--model", str(run_dir / f"{weights}.safetensors"), "--threads", str(threads),
+                       "--coco", str(coco), "--images", str(data / split / "images"),
                        "--category-map", CATEGORY_MAP, "--out", str(ev)])
         res = json.loads((ev / "results.json").read_text())
         det, q = res["detection"]["0.4"], res["quality"]
         cm = q["confusion_counts"]
-        row[weights] = {
+        # --eval-train scores the model on its own training frames: high there but low on test = too few or
+        # unrepresentative frames (over-fitting); low on both = under-training or a bug.
+        row[weights if split == "test" else "model_on_train_frames"] = {
             "f1_equal_pr": round(100 * det["f1_equal_pr"]["f1"], 1), "best_f1": round(100 * det["best_f1"]["f1"], 1),
             "precision_recall_at_best": [round(100 * det["best_f1"][k], 1) for k in ("precision", "recall")],
             "ripeness_accuracy": round(100 * sum(cm[i][i] for i in range(len(cm))) / max(1, q["matched"]), 1),
@@ -103,25 +135,37 @@ def one(backbone: str, n: int | None, seed: int, max_minutes: float, patience: i
     return row
 
 
+#: What makes two runs the same cell (a new run replaces the older row), with the value a row written before
+#: that key existed stands for.
+KEY_DEFAULTS = {"backbone": None, "frames": None, "seed": None, "recipe": "readme", "patience": None,
+                "max_minutes": None, "pick": "first", "threads": 1}
+
+
+def _key(row: dict) -> list:
+    return [row.get(k, d) for k, d in KEY_DEFAULTS.items()]
+
+
 CARD = ROOT / "pepperq" / "models" / "MODEL_CARD.md"
 CARD_START, CARD_END = "<!-- laboro-table:start -->", "<!-- laboro-table:end -->"
 
 
 def table(doc: dict) -> str:
     """The model card's Markdown table of every run in a results document (``laboro.json``)."""
-    lines = ["| backbone | recipe | frames | seed | minutes | steps | weights | F1@0.4 (P=R) | best F1 | P / R at best "
-             "| ripeness acc. % |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| backbone | recipe | frames | picked | seed | minutes | steps | weights | F1@0.4 (P=R) | best F1 "
+             "| P / R at best | ripeness acc. % |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     runs = sorted(doc["runs"], key=lambda r: (str(r["backbone"]), str(r.get("recipe", "readme")),
-                                               int(r["frames"]) if str(r["frames"]).isdigit() else 10**6, r["seed"]))
+                                               int(r["frames"]) if str(r["frames"]).isdigit() else 10**6,
+                                               r.get("pick", "first"), r["seed"]))
     for r in runs:
-        for weights in ("model", "best"):
+        for weights in ("model", "best", "model_on_train_frames"):
             m = r.get(weights)
             if m is None:
                 continue
             pr = m["precision_recall_at_best"]
-            lines.append(f"| {r['backbone']} | {r.get('recipe', 'readme')} | {r['frames']} | {r['seed']} | "
-                         f"{r['max_minutes']:g} | {r.get('steps', '')} | {weights} | {m['f1_equal_pr']} | {m['best_f1']} "
-                         f"| {pr[0]} / {pr[1]} | {m['ripeness_accuracy']} |")
+            shown = "model, on its training frames" if weights == "model_on_train_frames" else weights
+            lines.append(f"| {r['backbone']} | {r.get('recipe', 'readme')} | {r['frames']} | {r.get('pick', 'first')} "
+                         f"| {r['seed']} | {r['max_minutes']:g} | {r.get('steps', '')} | {shown} | {m['f1_equal_pr']} "
+                         f"| {m['best_f1']} | {pr[0]} / {pr[1]} | {m['ripeness_accuracy']} |")
     return "\n".join(lines)
 
 
@@ -146,6 +190,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-minutes", type=float, default=12.0, help="per training run")
     p.add_argument("--patience", type=int, default=20, help="validations without a better F1 before stopping; 0 = off")
     p.add_argument("--recipes", nargs="+", default=["readme"], choices=sorted(RECIPES))
+    p.add_argument("--pick", choices=PICKS, default="random",
+                   help="training images: a random sample drawn with the run's seed (default), or the first N of "
+                        "the split (all large tomatoes: what the runs before 2026-12-20 13:00 used)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of training and evaluation")
+    p.add_argument("--eval-train", action="store_true",
+                   help="also score the final model on its own training frames (under- or over-fitting?)")
     p.add_argument("--out", type=Path, default=OUT)
     p.add_argument("--write-card", action="store_true",
                    help="only rewrite the model card's Laboro table from --out (no training)")
@@ -162,13 +212,11 @@ def main(argv: list[str] | None = None) -> int:
             for backbone in args.backbones:
                 for seed, recipe in itertools.product(args.seeds, args.recipes):
                     row = one(backbone, n or None, seed, args.max_minutes, args.patience, args.data, Path(tmp),
-                              recipe)
+                              recipe, args.pick, args.threads, args.eval_train)
                     print(json.dumps(row), flush=True)
-                    key = ("backbone", "frames", "seed", "recipe", "patience", "max_minutes")
                     # Re-read first: another bench process (other frames or backbones) may have written rows.
                     rows = json.loads(args.out.read_text())["runs"] if args.out.is_file() else []
-                    rows = [r for r in rows if [r.get(k, "readme" if k == "recipe" else None) for k in key]
-                            != [row[k] for k in key]] + [row]
+                    rows = [r for r in rows if _key(r) != _key(row)] + [row]
                     args.out.parent.mkdir(parents=True, exist_ok=True)
                     args.out.write_text(json.dumps({"recipes": RECIPES, "category_map": CATEGORY_MAP, "runs": rows},
                                                    indent=1) + "\n")

@@ -32,8 +32,48 @@ def test_card_table_is_rewritten_from_the_results(tmp_path):
     text = card.read_text()
     assert "old table" not in text and text.endswith(f"{bench.CARD_END}\nafter\n")
     rows = [x for x in text.splitlines() if x.startswith("| efficientnet")]
-    assert len(rows) == 2 and "| few-shot | 10 | 0 | 12 | 130 | model | 51.2 | 52.0 | 60.0 / 45.3 | 83.4 |" in rows[0]
+    assert len(rows) == 2 and "| few-shot | 10 | first | 0 | 12 | 130 | model | 51.2 | 52.0 | 60.0 / 45.3 | 83.4 |" in rows[0]
     assert "| readme |" in rows[1] and "| 30.1 |" in rows[1]
     card.write_text("# no markers\n")
     with pytest.raises(ValueError, match="markers"):
         bench.write_card(results, card)
+
+
+def _ordered_split(tmp_path, n=40):
+    """A train split ordered by scene, as Laboro's is: the first half one kind of fruit, the second another."""
+    images = [{"id": i + 1, "file_name": f"IMG_{i:04d}.jpg", "width": 768, "height": 1024} for i in range(n)]
+    anns = [{"id": i + 1, "image_id": i + 1, "category_id": 1 if i < n // 2 else 2, "bbox": [10, 10, 50, 50],
+             "area": 2500, "iscrowd": 0} for i in range(n)]
+    split = tmp_path / "train"
+    split.mkdir()
+    (split / "annotations.json").write_text(json.dumps({
+        "images": images[::-1], "annotations": anns,  # file order is not id order
+        "categories": [{"id": 1, "name": "b_green"}, {"id": 2, "name": "l_green"}]}))
+    return split
+
+
+def test_training_frames_are_a_seeded_sample_of_the_whole_split(tmp_path):
+    split = _ordered_split(tmp_path)
+    path, names = bench.subset(split, 10, tmp_path / "s0.json", "random", seed=0)
+    doc = json.loads(path.read_text())
+    assert len(doc["images"]) == 10 and len(names) == 10 and names == [im["file_name"] for im in doc["images"]]
+    assert [im["id"] for im in doc["images"]] == sorted(im["id"] for im in doc["images"])
+    assert {a["category_id"] for a in doc["annotations"]} == {1, 2}  # both halves of the split
+    assert {a["image_id"] for a in doc["annotations"]} == {im["id"] for im in doc["images"]}
+    assert bench.subset(split, 10, tmp_path / "again.json", "random", seed=0)[1] == names
+    assert bench.subset(split, 10, tmp_path / "s1.json", "random", seed=1)[1] != names
+    # The earlier pick, kept for reproducing the earlier rows: the first 10 by id, all of the first kind.
+    path, first = bench.subset(split, 10, tmp_path / "first.json", "first")
+    assert first == [f"IMG_{i:04d}.jpg" for i in range(10)]
+    assert {a["category_id"] for a in json.loads(path.read_text())["annotations"]} == {1}
+    assert len(bench.subset(split, None, tmp_path / "all.json")[1]) == 40
+    with pytest.raises(ValueError, match="41 images"):
+        bench.subset(split, 41, tmp_path / "x.json")
+    with pytest.raises(ValueError, match="pick"):
+        bench.subset(split, 10, tmp_path / "x.json", "last")
+
+
+def test_rows_before_the_pick_option_are_first_n_rows():
+    old = {k: v for k, v in ROW.items()}
+    assert bench._key(old) == bench._key({**ROW, "pick": "first", "threads": 1})
+    assert bench._key(old) != bench._key({**ROW, "pick": "random", "threads": 1})
