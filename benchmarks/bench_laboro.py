@@ -21,6 +21,7 @@ it the script says so and exits 0. Usage::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import subprocess
@@ -55,6 +56,9 @@ RECIPES: dict[str, list[str]] = {
     "few-shot_fz20": ["--recipe", "few-shot", "--freeze-backbone-iters", "20", "--warmup-iters", "20"],
     # The same with the README recipe's learning rate (is lr 1e-3 what hurts?).
     "few-shot_lr2e-4": ["--recipe", "few-shot", "--lr", "2e-4", "--warmup-iters", "20"],
+    # Longer: on a random 10-frame sample, 600 steps leave the model at F1 77 on its own training frames.
+    "few-shot_1500": ["--recipe", "few-shot", "--max-steps", "1500"],
+    "few-shot_576_1500": ["--recipe", "few-shot", "--min-size", "576", "--max-size", "768", "--max-steps", "1500"],
 }
 
 
@@ -196,6 +200,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1, help="torch threads of training and evaluation")
     p.add_argument("--eval-train", action="store_true",
                    help="also score the final model on its own training frames (under- or over-fitting?)")
+    p.add_argument("--work", type=Path, default=None,
+                   help="keep the run and evaluation folders here (default: a temporary folder, deleted). Weights "
+                        "trained on Laboro are under its non-commercial licence: keep them out of the repository")
     p.add_argument("--out", type=Path, default=OUT)
     p.add_argument("--write-card", action="store_true",
                    help="only rewrite the model card's Laboro table from --out (no training)")
@@ -207,7 +214,10 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.data / "train" / "annotations.json").is_file():
         print(f"skipped: no Laboro Tomato data at {args.data}")
         return 0
-    with tempfile.TemporaryDirectory(prefix="laboro-") as tmp:
+    if args.work:  # a new folder per invocation: a run folder that exists would make pepperq train number a new one
+        keep = args.work / time.strftime("laboro-%Y%m%d-%H%M%S")
+        keep.mkdir(parents=True)
+    with contextlib.nullcontext(str(keep)) if args.work else tempfile.TemporaryDirectory(prefix="laboro-") as tmp:
         for n in args.frames:
             for backbone in args.backbones:
                 for seed, recipe in itertools.product(args.seeds, args.recipes):
