@@ -98,12 +98,38 @@ def run(cmd: list[str]) -> None:
         raise RuntimeError(f"{' '.join(cmd[:3])}... exit {proc.returncode}: {proc.stderr[-2000:]}")
 
 
+def scores(results_json: Path) -> dict:
+    """The figures a row keeps from a ``pepperq evaluate`` results.json: F1@0.4 (P=R and best, percent), P / R
+    at the best F1, ripeness accuracy of matched fruit and its per-class mean."""
+    res = json.loads(Path(results_json).read_text())
+    det, q = res["detection"]["0.4"], res["quality"]
+    cm = q["confusion_counts"]
+    return {
+        "f1_equal_pr": round(100 * det["f1_equal_pr"]["f1"], 1), "best_f1": round(100 * det["best_f1"]["f1"], 1),
+        "precision_recall_at_best": [round(100 * det["best_f1"][k], 1) for k in ("precision", "recall")],
+        "ripeness_accuracy": round(100 * sum(cm[i][i] for i in range(len(cm))) / max(1, q["matched"]), 1),
+        "ripeness_mean_per_class": q["average_accuracy"] and round(q["average_accuracy"], 1),
+        "num_gt": res["num_gt"],
+    }
+
+
+def _start(backbone: str) -> list[str]:
+    """``pepperq train`` options a ``--backbones`` entry stands for: ``shipped`` (--init the shipped model),
+    ``init:PATH`` (--init that model, e.g. one trained on simulated tomatoes by bench_laboro_transfer.py),
+    else a backbone name."""
+    if backbone == "shipped":
+        return ["--init"]
+    if backbone.startswith("init:"):
+        return ["--init", backbone.removeprefix("init:")]
+    return ["--backbone", backbone]
+
+
 def one(backbone: str, n: int | None, seed: int, max_minutes: float, patience: int, data: Path, work: Path,
         recipe: str = "readme", pick: str = "random", threads: int = 1, eval_train: bool = False) -> dict:
     pepperq = [sys.executable, "-m", "pepperq.cli"]
     train_json, names = subset(data / "train", n, work / f"train_{n}_{pick}_{seed}.json", pick, seed)
-    run_dir = work / f"{backbone}_{n}_{seed}_{recipe}_{pick}"
-    start = ["--init"] if backbone == "shipped" else ["--backbone", backbone]
+    run_dir = work / f"{Path(backbone).stem if backbone.startswith('init:') else backbone}_{n}_{seed}_{recipe}_{pick}"
+    start = _start(backbone)
     t0 = time.perf_counter()
     run(pepperq + ["train", "--coco", str(train_json), "--images", str(data / "train" / "images"),
                    "--out", str(run_dir), "--qualities", "green,mixed,red", "--category-map", CATEGORY_MAP,
@@ -122,18 +148,9 @@ def one(backbone: str, n: int | None, seed: int, max_minutes: float, patience: i
         run(pepperq + ["evaluate", "--model", str(run_dir / f"{weights}.safetensors"), "--threads", str(threads),
                        "--coco", str(coco), "--images", str(data / split / "images"),
                        "--category-map", CATEGORY_MAP, "--out", str(ev)])
-        res = json.loads((ev / "results.json").read_text())
-        det, q = res["detection"]["0.4"], res["quality"]
-        cm = q["confusion_counts"]
         # --eval-train scores the model on its own training frames: high there but low on test = too few or
         # unrepresentative frames (over-fitting); low on both = under-training or a bug.
-        row[weights if split == "test" else "model_on_train_frames"] = {
-            "f1_equal_pr": round(100 * det["f1_equal_pr"]["f1"], 1), "best_f1": round(100 * det["best_f1"]["f1"], 1),
-            "precision_recall_at_best": [round(100 * det["best_f1"][k], 1) for k in ("precision", "recall")],
-            "ripeness_accuracy": round(100 * sum(cm[i][i] for i in range(len(cm))) / max(1, q["matched"]), 1),
-            "ripeness_mean_per_class": q["average_accuracy"] and round(q["average_accuracy"], 1),
-            "num_gt": res["num_gt"],
-        }
+        row[weights if split == "test" else "model_on_train_frames"] = scores(ev / "results.json")
     history = [json.loads(x) for x in (run_dir / "history.jsonl").read_text().splitlines()]
     row["steps"] = max((h.get("step", 0) for h in history), default=0)
     return row
@@ -189,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", type=Path, default=DATA)
     p.add_argument("--frames", type=int, nargs="+", default=[10], help="training images per run (0 = all 149)")
     p.add_argument("--backbones", nargs="+", default=["shipped", "efficientnet_lite0_fpn"],
-                   help="'shipped' fine-tunes the shipped model (--init); any other name trains that backbone")
+                   help="'shipped' fine-tunes the shipped model (--init); 'init:PATH' fine-tunes that model (e.g. the "
+                        "simulated-tomato model of bench_laboro_transfer.py); any other name trains that backbone")
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--max-minutes", type=float, default=12.0, help="per training run")
     p.add_argument("--patience", type=int, default=20, help="validations without a better F1 before stopping; 0 = off")

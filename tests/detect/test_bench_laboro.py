@@ -77,3 +77,29 @@ def test_rows_before_the_pick_option_are_first_n_rows():
     old = {k: v for k, v in ROW.items()}
     assert bench._key(old) == bench._key({**ROW, "pick": "first", "threads": 1})
     assert bench._key(old) != bench._key({**ROW, "pick": "random", "threads": 1})
+
+
+def test_backbone_entries_become_train_options():
+    assert bench._start("shipped") == ["--init"]
+    assert bench._start("init:/m/tomato.safetensors") == ["--init", "/m/tomato.safetensors"]
+    assert bench._start("efficientnet_lite0_fpn") == ["--backbone", "efficientnet_lite0_fpn"]
+
+
+def test_scores_are_percent_with_ripeness_from_the_confusion_counts(tmp_path):
+    res = {"num_gt": 10, "detection": {"0.4": {"f1_equal_pr": {"f1": 0.5}, "best_f1": {"f1": 0.55, "precision": 0.6,
+                                                                                          "recall": 0.5}}},
+           "quality": {"confusion_counts": [[3, 1], [0, 4]], "matched": 8, "average_accuracy": 87.5}}
+    (tmp_path / "results.json").write_text(json.dumps(res))
+    assert bench.scores(tmp_path / "results.json") == {
+        "f1_equal_pr": 50.0, "best_f1": 55.0, "precision_recall_at_best": [60.0, 50.0], "ripeness_accuracy": 87.5,
+        "ripeness_mean_per_class": 87.5, "num_gt": 10}
+
+
+def test_transfer_bench_skips_cleanly_without_the_data(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location(
+        "bench_laboro_transfer", Path(__file__).resolve().parents[2] / "benchmarks" / "bench_laboro_transfer.py")
+    transfer = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(transfer)
+    out = tmp_path / "t.json"
+    assert transfer.main(["--data", str(tmp_path / "absent"), "--out", str(out)]) == 0
+    assert "skipped" in capsys.readouterr().out and not out.exists()

@@ -1,0 +1,112 @@
+"""Transfer without real training: a tomato model trained on simulated tomatoes only, scored on Laboro Tomato.
+
+Three steps, each a pepperq command (skipped when ``--work`` already holds its output, so a run can be
+re-scored or resumed): ``pepperq simulate --crop tomato`` renders a farm and exports every n-th frame as COCO;
+``pepperq train`` trains a detector on it (by default the ImageNet EfficientNet backbone with the few-shot
+recipe's augmentation and a step budget); ``pepperq evaluate`` scores it on Laboro's test split with the
+paper's protocol (F1 where precision equals recall at IoU 0.4; ripeness accuracy of matched fruit). One row per
+(simulator settings, backbone, steps, seed) goes to ``benchmarks/results/laboro_transfer.json``.
+
+Only figures leave ``--work``: the model is trained on simulated images alone, but it is scored on data under a
+non-commercial licence, and the script never copies that data. Without the Laboro folder it says so and exits 0::
+
+    nice -n 10 python benchmarks/bench_laboro_transfer.py --work /tmp/simtomato
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_laboro import CATEGORY_MAP, DATA, run, scores  # noqa: E402  (the benchmark folder is not a package)
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "benchmarks" / "results" / "laboro_transfer.json"
+
+
+def simulate_args(args: argparse.Namespace) -> list[str]:
+    """The ``pepperq simulate`` options of the training farm."""
+    return ["--seed", str(args.sim_seed), "--rows", str(args.rows), "--sub-regions", str(args.sub_regions),
+            "--days", str(args.days), "--frames", str(args.frames), "--crop", "tomato",
+            "--quality-mix", args.quality_mix, "--fruit-per-m", str(args.fruit_per_m), "--foliage", args.foliage,
+            "--coco-every", str(args.coco_every), *(["--randomise"] if args.randomise else [])]
+
+
+def train_args(args: argparse.Namespace) -> list[str]:
+    """The ``pepperq train`` options (after --coco/--images/--out)."""
+    return ["--recipe", "few-shot", "--backbone", args.backbone, "--max-steps", str(args.max_steps),
+            "--val-fraction", "0", "--seed", str(args.seed), "--threads", str(args.threads),
+            "--max-minutes", str(args.max_minutes)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", type=Path, default=DATA, help="the Laboro Tomato folder (default: %(default)s)")
+    p.add_argument("--work", type=Path, default=None, help="farm, model and evaluation (default: a temporary folder)")
+    p.add_argument("--sim-seed", type=int, default=3001)
+    p.add_argument("--rows", type=int, default=3)
+    p.add_argument("--sub-regions", type=int, default=4)
+    p.add_argument("--days", type=int, default=2)
+    p.add_argument("--frames", type=int, default=120)
+    p.add_argument("--quality-mix", default="0.55,0.2,0.25", help="green,mixed,red (Laboro: 0.63,0.17,0.20)")
+    p.add_argument("--fruit-per-m", type=float, default=24.0)
+    p.add_argument("--foliage", default="medium,sparse")
+    p.add_argument("--coco-every", type=int, default=4)
+    p.add_argument("--randomise", action=argparse.BooleanOptionalAction, default=True,
+                   help="domain randomisation (pepperq/simulate/randomise.py) (default: on)")
+    p.add_argument("--backbone", default="efficientnet_lite0_fpn")
+    p.add_argument("--max-steps", type=int, default=2000)
+    p.add_argument("--max-minutes", type=float, default=35.0)
+    p.add_argument("--seed", type=int, default=0, help="training seed")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", type=Path, default=OUT)
+    args = p.parse_args(argv)
+    if not (args.data / "test" / "annotations.json").is_file():
+        print(f"{args.data}: no Laboro Tomato test split here; skipped (see benchmarks/README.md)")
+        return 0
+    pepperq = [sys.executable, "-m", "pepperq.cli"]
+    with tempfile.TemporaryDirectory(prefix="laboro-transfer-") as tmp:
+        work = args.work or Path(tmp)
+        coco, run_dir, ev = work / "coco", work / "run", work / "ev_test"
+        sim_s = train_s = None  # None: the step's output was in --work already
+        if not (coco / "annotations.json").is_file():
+            t0 = time.perf_counter()
+            run(pepperq + ["simulate", "--out", str(work / "captures"), "--coco", str(coco), *simulate_args(args)])
+            sim_s = round(time.perf_counter() - t0, 1)
+        if not (run_dir / "model.safetensors").is_file():
+            t0 = time.perf_counter()
+            run(pepperq + ["train", "--coco", str(coco / "annotations.json"), "--images", str(coco),
+                           "--out", str(run_dir), *train_args(args)])
+            train_s = round(time.perf_counter() - t0, 1)
+        run(pepperq + ["evaluate", "--model", str(run_dir / "model.safetensors"), "--threads", str(args.threads),
+                       "--coco", str(args.data / "test" / "annotations.json"),
+                       "--images", str(args.data / "test" / "images"), "--category-map", CATEGORY_MAP,
+                       "--out", str(ev), "--exist-ok"])
+        history = [json.loads(x) for x in (run_dir / "history.jsonl").read_text().splitlines()]
+        row = {
+            "simulator": {"args": simulate_args(args), "images": len(json.loads((coco / "annotations.json")
+                                                                                .read_text())["images"])},
+            "backbone": args.backbone, "train_args": train_args(args),
+            "steps": max((h.get("step", 0) for h in history), default=0),
+            "seconds": {"simulate": sim_s, "train": train_s},
+            "test": scores(ev / "results.json"),
+            "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": platform.machine(),
+        }
+    print(json.dumps(row))
+    rows = json.loads(args.out.read_text())["runs"] if args.out.is_file() else []
+    key = ("simulator", "backbone", "train_args")
+    rows = [r for r in rows if [r[k]["args"] if k == "simulator" else r[k] for k in key]
+            != [row[k]["args"] if k == "simulator" else row[k] for k in key]] + [row]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"benchmark": "bench_laboro_transfer.py", "runs": rows}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
