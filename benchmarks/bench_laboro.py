@@ -58,6 +58,7 @@ RECIPES: dict[str, list[str]] = {
     "few-shot_lr2e-4": ["--recipe", "few-shot", "--lr", "2e-4", "--warmup-iters", "20"],
     # Longer: on a random 10-frame sample, 600 steps leave the model at F1 77 on its own training frames.
     "few-shot_1500": ["--recipe", "few-shot", "--max-steps", "1500"],
+    "few-shot_3000": ["--recipe", "few-shot", "--max-steps", "3000"],
     "few-shot_576_1500": ["--recipe", "few-shot", "--min-size", "576", "--max-size", "768", "--max-steps", "1500"],
 }
 
