@@ -32,8 +32,74 @@ def test_card_table_is_rewritten_from_the_results(tmp_path):
     text = card.read_text()
     assert "old table" not in text and text.endswith(f"{bench.CARD_END}\nafter\n")
     rows = [x for x in text.splitlines() if x.startswith("| efficientnet")]
-    assert len(rows) == 2 and "| few-shot | 10 | 0 | 12 | 130 | model | 51.2 | 52.0 | 60.0 / 45.3 | 83.4 |" in rows[0]
+    assert len(rows) == 2 and "| few-shot | 10 | first | 0 | 12 | 130 | model | 51.2 | 52.0 | 60.0 / 45.3 | 83.4 |" in rows[0]
     assert "| readme |" in rows[1] and "| 30.1 |" in rows[1]
     card.write_text("# no markers\n")
     with pytest.raises(ValueError, match="markers"):
         bench.write_card(results, card)
+
+
+def _ordered_split(tmp_path, n=40):
+    """A train split ordered by scene, as Laboro's is: the first half one kind of fruit, the second another."""
+    images = [{"id": i + 1, "file_name": f"IMG_{i:04d}.jpg", "width": 768, "height": 1024} for i in range(n)]
+    anns = [{"id": i + 1, "image_id": i + 1, "category_id": 1 if i < n // 2 else 2, "bbox": [10, 10, 50, 50],
+             "area": 2500, "iscrowd": 0} for i in range(n)]
+    split = tmp_path / "train"
+    split.mkdir()
+    (split / "annotations.json").write_text(json.dumps({
+        "images": images[::-1], "annotations": anns,  # file order is not id order
+        "categories": [{"id": 1, "name": "b_green"}, {"id": 2, "name": "l_green"}]}))
+    return split
+
+
+def test_training_frames_are_a_seeded_sample_of_the_whole_split(tmp_path):
+    split = _ordered_split(tmp_path)
+    path, names = bench.subset(split, 10, tmp_path / "s0.json", "random", seed=0)
+    doc = json.loads(path.read_text())
+    assert len(doc["images"]) == 10 and len(names) == 10 and names == [im["file_name"] for im in doc["images"]]
+    assert [im["id"] for im in doc["images"]] == sorted(im["id"] for im in doc["images"])
+    assert {a["category_id"] for a in doc["annotations"]} == {1, 2}  # both halves of the split
+    assert {a["image_id"] for a in doc["annotations"]} == {im["id"] for im in doc["images"]}
+    assert bench.subset(split, 10, tmp_path / "again.json", "random", seed=0)[1] == names
+    assert bench.subset(split, 10, tmp_path / "s1.json", "random", seed=1)[1] != names
+    # The earlier pick, kept for reproducing the earlier rows: the first 10 by id, all of the first kind.
+    path, first = bench.subset(split, 10, tmp_path / "first.json", "first")
+    assert first == [f"IMG_{i:04d}.jpg" for i in range(10)]
+    assert {a["category_id"] for a in json.loads(path.read_text())["annotations"]} == {1}
+    assert len(bench.subset(split, None, tmp_path / "all.json")[1]) == 40
+    with pytest.raises(ValueError, match="41 images"):
+        bench.subset(split, 41, tmp_path / "x.json")
+    with pytest.raises(ValueError, match="pick"):
+        bench.subset(split, 10, tmp_path / "x.json", "last")
+
+
+def test_rows_before_the_pick_option_are_first_n_rows():
+    old = {k: v for k, v in ROW.items()}
+    assert bench._key(old) == bench._key({**ROW, "pick": "first", "threads": 1})
+    assert bench._key(old) != bench._key({**ROW, "pick": "random", "threads": 1})
+
+
+def test_backbone_entries_become_train_options():
+    assert bench._start("shipped") == ["--init"]
+    assert bench._start("init:/m/tomato.safetensors") == ["--init", "/m/tomato.safetensors"]
+    assert bench._start("efficientnet_lite0_fpn") == ["--backbone", "efficientnet_lite0_fpn"]
+
+
+def test_scores_are_percent_with_ripeness_from_the_confusion_counts(tmp_path):
+    res = {"num_gt": 10, "detection": {"0.4": {"f1_equal_pr": {"f1": 0.5}, "best_f1": {"f1": 0.55, "precision": 0.6,
+                                                                                          "recall": 0.5}}},
+           "quality": {"confusion_counts": [[3, 1], [0, 4]], "matched": 8, "average_accuracy": 87.5}}
+    (tmp_path / "results.json").write_text(json.dumps(res))
+    assert bench.scores(tmp_path / "results.json") == {
+        "f1_equal_pr": 50.0, "best_f1": 55.0, "precision_recall_at_best": [60.0, 50.0], "ripeness_accuracy": 87.5,
+        "ripeness_mean_per_class": 87.5, "num_gt": 10}
+
+
+def test_transfer_bench_skips_cleanly_without_the_data(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location(
+        "bench_laboro_transfer", Path(__file__).resolve().parents[2] / "benchmarks" / "bench_laboro_transfer.py")
+    transfer = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(transfer)
+    out = tmp_path / "t.json"
+    assert transfer.main(["--data", str(tmp_path / "absent"), "--out", str(out)]) == 0
+    assert "skipped" in capsys.readouterr().out and not out.exists()
