@@ -75,8 +75,9 @@ TUNING_GRIDS: dict[str, dict[str, tuple[float, ...]]] = {
     # confirmation limit is speed-free, as in configs/farm.toml: 0.075 / 0.15 / 0.225 of the frames a fruit is
     # expected in view are 5 / 10 / 15 detections at the simulator's speed.
     "hand_counts": {
-        "min_score": (0.3, 0.4, 0.5, 0.6, 0.7),
-        "min_track_visible_frac": (0.075, 0.15, 0.225),
+        # From 0.2: on a dim, orange-lit farm (bench_hand_counts --look harsh) the best point was 0.3, the old floor.
+        "min_score": (0.2, 0.3, 0.4, 0.5, 0.6, 0.7),
+        "min_track_visible_frac": (0.05, 0.075, 0.15, 0.225),
         "min_track_mean_score": (0.5, 0.6, 0.7, 0.8),
         "merge_iou": (0.3, 0.4),
     },

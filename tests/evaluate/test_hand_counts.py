@@ -12,6 +12,7 @@ from pepperq import pipeline
 from pepperq.cli import main
 from pepperq.config import TrackerConfig, settings_hash, settings_hash_of_record
 from pepperq.evaluate.counting import SubRegionSequence
+from pepperq.evaluate.grids import TUNING_GRIDS
 from pepperq.evaluate.hand_counts import split_hold_out, validation_table
 from pepperq.store import TrackStore
 from pepperq.store.hand_counts import HandCountsError, import_hand_counts
@@ -173,7 +174,7 @@ def test_tune_on_hand_counts_from_the_shipped_farm_config(farm, tmp_path: Path, 
     assert main(["tune-tracker", "--hand-counts", "--store", str(store), "--captures", str(cap), "--detections",
                  "gt", "--farm-config", str(farm_toml), "--held-out-fraction", "0.5", "--json", str(out_json)]) == 0
     best = json.loads(out_json.read_text())["best_config"]
-    assert best["min_track_visible_frac"] in (0.075, 0.15, 0.225) and best["min_track_detections"] == 1
+    assert best["min_track_visible_frac"] in TUNING_GRIDS["hand_counts"]["min_track_visible_frac"] and best["min_track_detections"] == 1
     assert best["relink_max_gap_visible_frac"] == 0.45  # the farm's other speed-free limit is kept
 
 
