@@ -70,7 +70,9 @@ def log_level(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
+    args._argv = argv  # what was typed: a named recipe yields to options given there (pepperq train --recipe)
     logging.basicConfig(
         level=log_level(args),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

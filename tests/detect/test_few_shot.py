@@ -92,6 +92,21 @@ def test_few_shot_recipe_fills_what_the_command_line_leaves_out(tmp_path):
     assert info["recipe"] == "few-shot" and info["step"] == 3
 
 
+def test_an_option_typed_at_its_default_value_still_wins_over_the_recipe(tmp_path):
+    """--batch-size 8 is the parser's default; typed, it is the user's choice, not a gap for the recipe's 4."""
+    js = write_coco(tmp_path / "data", n_images=3)
+    assert RECIPES["few-shot"].options["batch_size"] != 8
+    common = ["train", "--coco", str(js), "--images", str(tmp_path / "data" / "images"), "--recipe", "few-shot",
+              "--max-steps", "1", "--min-size", "64", "--max-size", "96", "--crop", "48", "--backbone", "tiny_fpn"]
+    for i, typed in enumerate((["--batch-size", "8"], ["--batch=8"])):  # --batch: argparse's prefix of --batch-size
+        assert main(common + ["--out", str(tmp_path / f"typed{i}"), *typed]) == 0
+        ts = read_metadata(tmp_path / f"typed{i}" / "model.safetensors")[1]["train_settings"]
+        assert ts["batch_size"] == 8
+    assert main(common + ["--out", str(tmp_path / "left")]) == 0
+    ts = read_metadata(tmp_path / "left" / "model.safetensors")[1]["train_settings"]
+    assert ts["batch_size"] == RECIPES["few-shot"].options["batch_size"]
+
+
 def _picture():
     img = np.full((40, 60, 3), (60, 90, 60), np.uint8)
     img[4:14, 10:30] = (30, 30, 210)  # a red box near the top
