@@ -24,7 +24,7 @@ from typing import Mapping
 import cv2
 import numpy as np
 
-__all__ = ["CROPS", "CropSpec", "Variety", "crop_spec", "draw_round_fruit"]
+__all__ = ["CROPS", "CropSpec", "Variety", "crop_spec", "draw_round_fruit", "tilt_layers"]
 
 SHAPES = ("blocky", "round")
 
@@ -121,6 +121,13 @@ def _smooth(rng: np.random.Generator, h: int, w: int, sigma: float) -> np.ndarra
     return (n - n.mean()) / (float(n.std()) or 1.0)
 
 
+def tilt_layers(layers, centre: tuple[float, float], tilt_deg: float) -> list[np.ndarray]:
+    """A fruit sprite's layers (colour, alpha, body, ...) turned by ``tilt_deg`` about ``centre``, bilinear, each
+    on its own canvas (all of one size)."""
+    m = cv2.getRotationMatrix2D(centre, tilt_deg, 1.0)
+    return [cv2.warpAffine(x, m, (x.shape[1], x.shape[0]), flags=cv2.INTER_LINEAR) for x in layers]
+
+
 def draw_round_fruit(rng: np.random.Generator, crop: CropSpec, variety: Variety, width_px: float, height_px: float,
                      redness: float, juvenile: bool, tilt_deg: float):
     """Draw one round fruit (tomato) with a star calyx: ``(color, alpha, mask, anchor)`` as a FruitSprite has.
@@ -175,10 +182,7 @@ def draw_round_fruit(rng: np.random.Generator, crop: CropSpec, variety: Variety,
     color = color * (1 - calyx[..., None]) + cal_col * calyx[..., None]
     alpha = np.maximum(alpha, calyx)
     if abs(tilt_deg) > 0.5:
-        m = cv2.getRotationMatrix2D((cx, cy), tilt_deg, 1.0)
-        color = cv2.warpAffine(color.astype(np.float32), m, (w, h), flags=cv2.INTER_LINEAR)
-        alpha = cv2.warpAffine(alpha, m, (w, h), flags=cv2.INTER_LINEAR)
-        body = cv2.warpAffine(body, m, (w, h), flags=cv2.INTER_LINEAR)
+        color, alpha, body = tilt_layers((color.astype(np.float32), alpha, body), (cx, cy), tilt_deg)
     mask = body >= 0.5  # the stem and sepals beyond the body are not fruit (as a pepper's pedicel)
     alpha = np.where(mask, 1.0, np.minimum(alpha, 0.999)).astype(np.float32)
     # Straight colour (not premultiplied), as the sprites module's: divide out the edge alpha.

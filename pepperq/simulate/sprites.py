@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from pepperq.simulate.crops import tilt_layers
 from pepperq.simulate.spec import rng_for
 
 __all__ = ["LeafSprite", "FruitSprite", "leaf_bank", "draw_fruit", "transform_sprite"]
@@ -163,6 +164,7 @@ RED_BGR = np.array([30, 38, 150], np.float32)
 JUVENILE_BGR = np.array([56, 104, 82], np.float32)
 
 
+
 def draw_fruit(
     rng: np.random.Generator,
     width_px: float,
@@ -266,11 +268,7 @@ def draw_fruit(
     color = color * (1 - calyx[..., None]) + cal_col * shade[..., None] * calyx[..., None]
     alpha = np.maximum(alpha, calyx)
     if abs(tilt_deg) > 0.5:
-        m = cv2.getRotationMatrix2D((cx, cy), tilt_deg, 1.0)
-        color = cv2.warpAffine(color.astype(np.float32), m, (w, h), flags=cv2.INTER_LINEAR)
-        alpha = cv2.warpAffine(alpha, m, (w, h), flags=cv2.INTER_LINEAR)
-        body = cv2.warpAffine(body, m, (w, h), flags=cv2.INTER_LINEAR)
-        calyx = cv2.warpAffine(calyx, m, (w, h), flags=cv2.INTER_LINEAR)
+        color, alpha, body, calyx = tilt_layers((color.astype(np.float32), alpha, body, calyx), (cx, cy), tilt_deg)
     mask = (np.maximum(body, calyx) >= 0.5)
     # Ground truth and pixels agree exactly: a fruit pixel is fully opaque fruit, nothing else is.
     alpha = np.where(mask, 1.0, np.minimum(alpha, 0.999)).astype(np.float32)
