@@ -7,7 +7,9 @@ arguments and returns an exit code. Library code never sees the argparse namespa
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import io
 import logging
 import sys
 
@@ -47,6 +49,27 @@ def _finish_subparsers(parser: argparse.ArgumentParser) -> None:
                 _finish_subparsers(sub)
 
 
+def typed_options(argv: list[str]) -> frozenset[str]:
+    """The destinations of the options typed in ``argv`` (``--batch-size 8`` counts even though 8 is the default).
+
+    argparse itself decides: ``argv`` is parsed again by a parser whose every default is "absent", so
+    abbreviations, ``--flag=value``, ``--`` and deprecated spellings are read exactly as in the real parse.
+    ``argv`` must already have parsed (this parse cannot fail then); its warnings are not printed twice.
+    """
+    parser = build_parser()
+    todo = [parser]
+    while todo:
+        p = todo.pop()
+        p._defaults.clear()  # set_defaults(func=...) and the like: not typed
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                todo.extend(action.choices.values())
+            elif action.dest != argparse.SUPPRESS:
+                action.default = argparse.SUPPRESS
+    with contextlib.redirect_stderr(io.StringIO()):
+        return frozenset(vars(parser.parse_args(argv)))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pepperq",
@@ -72,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
-    args._argv = argv  # what was typed: a named recipe yields to options given there (pepperq train --recipe)
+    args._typed = typed_options(argv)  # a named recipe yields to options typed (pepperq train --recipe)
     logging.basicConfig(
         level=log_level(args),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

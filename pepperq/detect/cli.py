@@ -321,42 +321,23 @@ def _pct(fraction: float | None) -> str:
 def _apply_recipe(args: argparse.Namespace):
     """Fill the options not given on the command line from ``--recipe``; returns the recipe.
 
-    An option counts as given when one of its flags was typed (``--batch-size 8`` wins over the recipe even
-    though 8 is the default); called without the typed words (``args._argv``), when its value differs from
-    its default. A recipe's backbone yields to ``--init`` (fine-tuning keeps the init model's backbone).
+    An option counts as given when it was typed (``args._typed``, from :func:`pepperq.cli.typed_options`:
+    ``--batch-size 8`` wins over the recipe although 8 is the default); for args parsed elsewhere, when its
+    value differs from its default. A recipe's backbone yields to ``--init`` (fine-tuning keeps the init model's
+    backbone).
     """
     from pepperq.detect.recipes import RECIPES
 
     recipe = RECIPES[args.recipe]
     parser = args._train_parser
-    typed = getattr(args, "_argv", None)
+    typed = getattr(args, "_typed", None)
     for dest, value in recipe.options.items():
         if dest == "backbone" and args.init is not None:
             continue
-        if typed is not None:
-            given = _typed(parser, dest, typed)
-        else:
-            given = getattr(args, dest) != parser.get_default(dest)
+        given = dest in typed if typed is not None else getattr(args, dest) != parser.get_default(dest)
         if not given:
             setattr(args, dest, value)
     return recipe
-
-
-def _typed(parser: argparse.ArgumentParser, dest: str, argv: list[str]) -> bool:
-    """Was an option of ``dest`` typed in ``argv`` (``--flag``, ``--flag=value``, or an unambiguous prefix)?"""
-    flags = [f for a in parser._actions if a.dest == dest for f in a.option_strings]
-    longs = [f for a in parser._actions for f in a.option_strings if f.startswith("--")]
-    for word in argv:
-        if word == "--":
-            break
-        name = word.split("=", 1)[0]
-        if name in flags:
-            return True
-        if name.startswith("--") and len(name) > 2:  # argparse's prefix matching: --batch for --batch-size
-            matches = [f for f in longs if f.startswith(name)]
-            if len(matches) == 1 and matches[0] in flags:
-                return True
-    return False
 
 
 def _evaluate(args: argparse.Namespace) -> int:

@@ -1,7 +1,8 @@
 """Named training recipes (``pepperq train --recipe NAME``): the settings that measured best for a kind of data.
 
 A recipe is data: the ``pepperq train`` option values it stands for and its augmentation. Options given on
-the command line win over the recipe's (an option counts as given when it was typed, even at its default value). ``few-shot`` is the recipe for fine-tuning on a handful of labelled real photographs; its values
+the command line win over the recipe's (an option counts as given when it was typed, even at its default
+value). ``few-shot`` is the recipe for fine-tuning on a handful of labelled real photographs; its values
 were chosen on the Laboro Tomato benchmark (``benchmarks/bench_laboro.py``; figures in
 ``pepperq/models/MODEL_CARD.md``).
 """

@@ -164,7 +164,6 @@ RED_BGR = np.array([30, 38, 150], np.float32)
 JUVENILE_BGR = np.array([56, 104, 82], np.float32)
 
 
-
 def draw_fruit(
     rng: np.random.Generator,
     width_px: float,

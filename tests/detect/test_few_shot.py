@@ -107,6 +107,17 @@ def test_an_option_typed_at_its_default_value_still_wins_over_the_recipe(tmp_pat
     assert ts["batch_size"] == RECIPES["few-shot"].options["batch_size"]
 
 
+def test_typed_options_are_what_argparse_read_from_the_command_line(capsys):
+    from pepperq.cli import typed_options
+
+    typed = typed_options(["-v", "train", "--coco", "a.json", "--images", "im", "--out", "r", "--batch=8", "--lr", "2e-3"])
+    assert {"batch_size", "lr", "coco", "images", "out", "verbose"} <= typed
+    assert not typed & {"max_steps", "warmup_iters", "crop", "func", "_train_parser"}
+    # A deprecated spelling counts as its option, and its warning is not printed a second time.
+    assert "farm_config" in typed_options(["evaluate-counts", "--captures", "c", "--config", "f.toml"])
+    assert capsys.readouterr().err == ""
+
+
 def _picture():
     img = np.full((40, 60, 3), (60, 90, 60), np.uint8)
     img[4:14, 10:30] = (30, 30, 210)  # a red box near the top

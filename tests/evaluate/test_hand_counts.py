@@ -174,7 +174,8 @@ def test_tune_on_hand_counts_from_the_shipped_farm_config(farm, tmp_path: Path, 
     assert main(["tune-tracker", "--hand-counts", "--store", str(store), "--captures", str(cap), "--detections",
                  "gt", "--farm-config", str(farm_toml), "--held-out-fraction", "0.5", "--json", str(out_json)]) == 0
     best = json.loads(out_json.read_text())["best_config"]
-    assert best["min_track_visible_frac"] in TUNING_GRIDS["hand_counts"]["min_track_visible_frac"] and best["min_track_detections"] == 1
+    assert best["min_track_visible_frac"] in TUNING_GRIDS["hand_counts"]["min_track_visible_frac"]
+    assert best["min_track_detections"] == 1
     assert best["relink_max_gap_visible_frac"] == 0.45  # the farm's other speed-free limit is kept
 
 

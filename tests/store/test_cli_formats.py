@@ -14,7 +14,6 @@ from tests.store.test_cli import store  # noqa: F401  (the fixture: a store of t
 SUMMARY = "SELECT row, fruit, by_quality FROM row_day_summary ORDER BY row"
 
 
-
 def _json(store: Path, capsys) -> list[dict]:
     assert main(["sql", SUMMARY, "--store", str(store), "--format", "json"]) == 0
     return json.loads(capsys.readouterr().out)
