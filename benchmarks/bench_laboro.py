@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
 import itertools
 import json
 import subprocess
@@ -80,8 +81,9 @@ def subset(split: Path, n: int | None, out: Path, pick: str = "random", seed: in
         raise ValueError(f"pick must be one of {PICKS}, got {pick!r}")
     doc = json.loads((split / "annotations.json").read_text())
     images = sorted(doc["images"], key=lambda im: im["id"])
-    if n is not None and n > len(images):
-        raise ValueError(f"{split}: asked for {n} images, the split has {len(images)}")
+    if n is not None and not 1 <= n <= len(images):
+        raise ValueError(f"{split}: asked for {n} images, the split has {len(images)} (give 1-{len(images)}, "
+                         "or none for all)")
     if n and pick == "first":
         images = images[:n]
     elif n:
@@ -125,11 +127,19 @@ def _start(backbone: str) -> list[str]:
     return ["--backbone", backbone]
 
 
+def _run_name(backbone: str) -> str:
+    """A folder-name part for a ``--backbones`` entry; ``init:PATH`` gets a hash of the path, so two models that
+    are both called ``model.safetensors`` get two run folders."""
+    if backbone.startswith("init:"):
+        return "init-" + hashlib.sha256(backbone.encode()).hexdigest()[:10]
+    return backbone
+
+
 def one(backbone: str, n: int | None, seed: int, max_minutes: float, patience: int, data: Path, work: Path,
         recipe: str = "readme", pick: str = "random", threads: int = 1, eval_train: bool = False) -> dict:
     pepperq = [sys.executable, "-m", "pepperq.cli"]
     train_json, names = subset(data / "train", n, work / f"train_{n}_{pick}_{seed}.json", pick, seed)
-    run_dir = work / f"{Path(backbone).stem if backbone.startswith('init:') else backbone}_{n}_{seed}_{recipe}_{pick}"
+    run_dir = work / f"{_run_name(backbone)}_{n}_{seed}_{recipe}_{pick}"
     start = _start(backbone)
     t0 = time.perf_counter()
     run(pepperq + ["train", "--coco", str(train_json), "--images", str(data / "train" / "images"),

@@ -45,6 +45,34 @@ def train_args(args: argparse.Namespace) -> list[str]:
             "--max-minutes", str(args.max_minutes)]
 
 
+SETTINGS = "bench_settings.json"
+
+
+def _check_reuse(work: Path, settings: dict) -> None:
+    """Record the farm's and the training's settings in ``work``; refuse a ``work`` made with other ones.
+
+    A farm or model found in ``work`` is reused, so the row's settings must be the ones that made them. A
+    ``work`` that holds a farm or model but no settings file (made by hand) is taken as made with these.
+
+    Raises:
+        SystemExit: ``work`` was made with other settings (names the file and what differs).
+    """
+    path = work / SETTINGS
+    if path.is_file():
+        old = json.loads(path.read_text())
+        differ = [k for k in settings if old.get(k) != settings[k] and _made(work, k)]
+        if differ:
+            raise SystemExit(f"{path}: {work} was made with other {' and '.join(differ)} settings "
+                             f"({ {k: old.get(k) for k in differ} }); use another --work or delete it")
+    work.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(settings, indent=1) + "\n")
+
+
+def _made(work: Path, step: str) -> bool:
+    """Does ``work`` hold the output of ``step`` ("simulate" or "train")?"""
+    return (work / ("coco/annotations.json" if step == "simulate" else "run/model.safetensors")).is_file()
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", type=Path, default=DATA, help="the Laboro Tomato folder (default: %(default)s)")
@@ -74,12 +102,13 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="laboro-transfer-") as tmp:
         work = args.work or Path(tmp)
         coco, run_dir, ev = work / "coco", work / "run", work / "ev_test"
+        _check_reuse(work, {"simulate": simulate_args(args), "train": train_args(args)})
         sim_s = train_s = None  # None: the step's output was in --work already
-        if not (coco / "annotations.json").is_file():
+        if not _made(work, "simulate"):
             t0 = time.perf_counter()
             run(pepperq + ["simulate", "--out", str(work / "captures"), "--coco", str(coco), *simulate_args(args)])
             sim_s = round(time.perf_counter() - t0, 1)
-        if not (run_dir / "model.safetensors").is_file():
+        if not _made(work, "train"):
             t0 = time.perf_counter()
             run(pepperq + ["train", "--coco", str(coco / "annotations.json"), "--images", str(coco),
                            "--out", str(run_dir), *train_args(args)])

@@ -67,8 +67,6 @@ def test_training_frames_are_a_seeded_sample_of_the_whole_split(tmp_path):
     assert first == [f"IMG_{i:04d}.jpg" for i in range(10)]
     assert {a["category_id"] for a in json.loads(path.read_text())["annotations"]} == {1}
     assert len(bench.subset(split, None, tmp_path / "all.json")[1]) == 40
-    with pytest.raises(ValueError, match="41 images"):
-        bench.subset(split, 41, tmp_path / "x.json")
     with pytest.raises(ValueError, match="pick"):
         bench.subset(split, 10, tmp_path / "x.json", "last")
 
@@ -96,10 +94,40 @@ def test_scores_are_percent_with_ripeness_from_the_confusion_counts(tmp_path):
 
 
 def test_transfer_bench_skips_cleanly_without_the_data(tmp_path, capsys):
+    transfer = _transfer()
+    out = tmp_path / "t.json"
+    assert transfer.main(["--data", str(tmp_path / "absent"), "--out", str(out)]) == 0
+    assert "skipped" in capsys.readouterr().out and not out.exists()
+
+
+def _transfer():
     spec = importlib.util.spec_from_file_location(
         "bench_laboro_transfer", Path(__file__).resolve().parents[2] / "benchmarks" / "bench_laboro_transfer.py")
     transfer = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(transfer)
-    out = tmp_path / "t.json"
-    assert transfer.main(["--data", str(tmp_path / "absent"), "--out", str(out)]) == 0
-    assert "skipped" in capsys.readouterr().out and not out.exists()
+    return transfer
+
+
+def test_transfer_reuses_a_work_folder_only_with_the_settings_that_made_it(tmp_path):
+    transfer = _transfer()
+    made = {"simulate": ["--seed", "3001"], "train": ["--max-steps", "2000"]}
+    transfer._check_reuse(tmp_path, made)  # new folder: settings recorded
+    (tmp_path / "coco").mkdir()
+    (tmp_path / "coco" / "annotations.json").write_text("{}")
+    transfer._check_reuse(tmp_path, made)  # same settings: reused
+    transfer._check_reuse(tmp_path, {**made, "train": ["--max-steps", "500"]})  # no model yet: training is redone
+    with pytest.raises(SystemExit, match="other simulate settings"):
+        transfer._check_reuse(tmp_path, {**made, "simulate": ["--seed", "1"]})
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "model.safetensors").write_text("")
+    with pytest.raises(SystemExit, match="other train settings"):
+        transfer._check_reuse(tmp_path, made)  # the model was made with --max-steps 500 (recorded above)
+
+
+def test_bad_frame_counts_and_init_models_with_one_name(tmp_path):
+    split = _ordered_split(tmp_path)
+    for n in (0, -3, 41):
+        with pytest.raises(ValueError, match="give 1-40"):
+            bench.subset(split, n, tmp_path / "x.json")
+    assert bench._run_name("init:/a/model.safetensors") != bench._run_name("init:/b/model.safetensors")
+    assert bench._run_name("shipped") == "shipped"
