@@ -37,7 +37,7 @@ __all__ = [
 T = TypeVar("T")
 
 #: Which tracks count as fruit of a sub-region (see :attr:`TrackerConfig.count_rule`).
-CountRule = Literal["centre_line", "all_tracks"]
+CountRule = Literal["centre_line", "row_position", "all_tracks"]
 #: How a track's per-frame qualities become its quality (see :attr:`TrackerConfig.quality_fusion`).
 QualityFusion = Literal["majority", "mean_probs"]
 #: Where the tracker's motion prediction comes from (see :attr:`TrackerConfig.motion`).
@@ -131,8 +131,11 @@ class TrackerConfig:
     #: Which tracks count as fruit of the sub-region. "centre_line": a track whose box centre crosses
     #: the vertical line at count_line_frac of the width during the run (extrapolated at the track's
     #: velocity when the crossing itself was not seen), so contiguous sub-regions of a row never count a
-    #: fruit twice (the simulator's ground-truth rule). "all_tracks": every track (the paper, whose
-    #: runs were counted on their own).
+    #: fruit twice (the simulator's ground-truth rule). "row_position" (beyond the paper): a track whose
+    #: position along the row (odometry + its offset from the principal point x depth / f) lies in the
+    #: stretch the camera's centre travelled during the run; tracks without depth, and runs without
+    #: odometry, fall back to "centre_line". "all_tracks": every track (the paper, whose runs were
+    #: counted on their own).
     count_rule: CountRule = "centre_line"
     #: Position of the counting line as a fraction of the image width.
     count_line_frac: float = 0.5
@@ -172,6 +175,12 @@ class TrackerConfig:
     def motion_on(self) -> bool:
         """Does the tracker predict track positions (any motion source)?"""
         return self.motion != "none"
+
+    @property
+    def needs_odometry(self) -> bool:
+        """Does the tracker read the frames' odometry + depth (motion ``odometry`` / ``auto``, or the
+        ``row_position`` counting rule)?"""
+        return self.motion in ("odometry", "auto") or self.count_rule == "row_position"
 
     @property
     def motion_needs_images(self) -> bool:

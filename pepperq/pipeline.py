@@ -470,9 +470,9 @@ def process_sub_region(
         tracker = make_tracker(tracker_name, tracker_cfg, manifest.frame_size, manifest.direction, len(qualities),
                                frame_rate_hz=manifest.frame_rate_hz)
         run = SequenceRun(tracker, len(qualities), use_images=tracker_cfg.motion_needs_images)
-        # Odometry + depth for motion = "odometry" / "auto" (None: the capture has none; the tracker falls back).
-        cameras = (camera_motions(ref.path, manifest) if tracker_name == "paper"
-                   and tracker_cfg.motion in ("odometry", "auto") else None)
+        # Odometry + depth for motion = "odometry" / "auto" and the row-position counting rule (None: the
+        # capture has none; the tracker falls back).
+        cameras = camera_motions(ref.path, manifest) if tracker_cfg.needs_odometry else None
         source = open_frames(ref.path, manifest, config=capture, root=ref.captures)
         frames_iter = iter(source)
         pending: list[dict[str, np.ndarray]] = []

@@ -253,11 +253,18 @@ class CameraMotion:
             capture's odometry file, interpolated at the frame's timestamp).
         focal_px: the horizontal focal length f_x of the camera, px (the manifest's intrinsics).
         depth_m: (H, W) depth frame in metres (0 or non-finite = no depth there), or ``None``.
+        principal_x_px: the principal point's x c_x, px (the manifest's intrinsics); ``None``: the
+            image's centre.
+        capture_span_m: the stretch of row the capture covers, ``(start, end)`` in ``position_m``'s
+            coordinate (the manifest's ``row_offset_m`` and ``length_m``), the same for every frame of
+            a capture; ``None``: unknown (the counting rule takes the camera's own travel).
     """
 
     position_m: float
     focal_px: float
     depth_m: np.ndarray | None = None
+    principal_x_px: float | None = None
+    capture_span_m: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.position_m):
@@ -266,6 +273,11 @@ class CameraMotion:
             raise ValueError(f"CameraMotion: focal_px must be > 0, got {self.focal_px!r}")
         if self.depth_m is not None and np.asarray(self.depth_m).ndim != 2:
             raise ValueError(f"CameraMotion: depth_m must be (H, W), got shape {np.shape(self.depth_m)}")
+        if self.principal_x_px is not None and not math.isfinite(self.principal_x_px):
+            raise ValueError(f"CameraMotion: principal_x_px must be finite, got {self.principal_x_px!r}")
+        span = self.capture_span_m
+        if span is not None and not (len(span) == 2 and all(math.isfinite(v) for v in span) and span[0] < span[1]):
+            raise ValueError(f"CameraMotion: capture_span_m must be finite (start, end) with start < end, got {span!r}")
 
 
 @runtime_checkable

@@ -36,7 +36,7 @@ def test_load_farm_config(tmp_path):
         ("[tracker]\nmin_track_mean_score_per_quality = [0.5, 0.6]\n",
          "has 2 values but detector.qualities names 3 (green, mixed, red)"),
         ("[tracker]\ncount_rule = 'centre-line'\n",
-         "tracker: count_rule must be 'centre_line' or 'all_tracks', got 'centre-line'"),
+         "tracker: count_rule must be 'centre_line' or 'row_position' or 'all_tracks', got 'centre-line'"),
         ("[tracker]\nquality_fusion = 3\n", "tracker: quality_fusion must be 'majority' or 'mean_probs', got 3"),
         ("[detector]\nvariant = 'multi'\n", "detector: variant must be 'parallel' or 'multiclass', got 'multi'"),
     ],

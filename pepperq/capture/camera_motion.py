@@ -41,13 +41,17 @@ def camera_motions(folder: str | Path, manifest: Manifest, with_depth: bool = Tr
     if odo is None or manifest.intrinsics is None:
         return None
     sign = 1.0 if manifest.direction == "right_to_left" else -1.0
-    fx = float(manifest.intrinsics.fx)
+    fx, cx = float(manifest.intrinsics.fx), float(manifest.intrinsics.cx)
     depth = with_depth and manifest.depth_pattern is not None
+    span = None
+    if manifest.row_offset_m is not None and manifest.length_m is not None:
+        ends = sorted((sign * manifest.row_offset_m, sign * (manifest.row_offset_m + manifest.length_m)))
+        span = (float(ends[0]), float(ends[1]))
 
     def camera(index: int) -> CameraMotion:
         if not 0 <= index < len(odo):
             raise IndexError(f"{odo.path}: no odometry for frame {index} (the file has {len(odo)} frames)")
         d = read_depth_m(folder, index, manifest) if depth else None
-        return CameraMotion(sign * float(odo.x_m[index]), fx, d)
+        return CameraMotion(sign * float(odo.x_m[index]), fx, d, cx, span)
 
     return camera

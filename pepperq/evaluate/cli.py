@@ -144,7 +144,7 @@ def _evaluate_counts(args: argparse.Namespace) -> int:
 
     cfg = _tracker_config(args)
     seqs, q = _sequences(args, with_images=cfg.motion_needs_images,
-                         with_cameras=cfg.motion in ("odometry", "auto"))
+                         with_cameras=cfg.needs_odometry)
     table = evaluate_counts(seqs, cfg, q, tracker=args.tracker, frame_step=args.frame_step, with_mot=args.mot,
                             settings={"detections": args.detections, "split": args.split, "seed": args.seed},
                             mot_min_visible_fraction=args.min_visible_fraction, mot_export_dir=args.mot_export)

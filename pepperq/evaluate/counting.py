@@ -309,7 +309,7 @@ def run_tracker(
                      frame_rate_hz=seq.manifest.frame_rate_hz / frame_step)
     use_images = (cfg.motion_needs_images or getattr(t, "wants_images", False)) and seq.images is not None
     kept = range(0, len(seq.detections), frame_step)
-    cams = seq.cameras if cfg.motion in ("odometry", "auto") and tracker == "paper" else None
+    cams = seq.cameras if cfg.needs_odometry else None  # the baselines use them only to count
     return track_sequence(_kept_frames(seq, kept, use_images, cams), t, len(qualities), use_images=use_images,
                           num_frames=len(kept))
 

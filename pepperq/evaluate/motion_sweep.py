@@ -68,7 +68,7 @@ def count_run(seq: ParallaxSequence, tracker: str, cfg: TrackerConfig) -> tuple[
     """(fruit counted, seconds spent in the tracker) for one run."""
     t = make_tracker(tracker, cfg, seq.frame_size, seq.direction, 3, frame_rate_hz=seq.frame_rate_hz)
     images = cfg.motion_needs_images if tracker == "paper" else bool(getattr(t, "wants_images", False))
-    odometry = tracker == "paper" and cfg.motion in ("odometry", "auto")
+    odometry = cfg.needs_odometry  # the baselines use odometry only to count (row_position)
     frames = [(i, d, seq.image(i) if images else None, seq.camera(i) if odometry else None)
               for i, d in enumerate(seq.detections)]
     t0 = time.perf_counter()

@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 
 from pepperq.track.building import tracks_from_log
-from pepperq.track.count_rule import mark_centre_line_crossings
+from pepperq.track.count_rule import RowPositions, mark_centre_line_crossings, mark_row_positions
 from pepperq.track.tracks import Track
 from pepperq.types import Detections
 
@@ -65,13 +65,18 @@ class BaselineTracker:
         quality_fusion: how a track's per-frame qualities are fused (see :func:`fuse_quality`).
         count_line_x: apply the centre-line counting rule at this x (px) to the tracks, as the
             paper tracker does with ``count_rule="centre_line"``; ``None`` counts every track.
+        new_positions: makes each run's :class:`RowPositions` (e.g. ``functools.partial(RowPositions,
+            direction, width)``): place tracks on the row with the frames' odometry and depth and count
+            those inside the run's span, as the paper tracker does with ``count_rule="row_position"``
+            (the centre-line rule where a track has no position); ``None``: not used.
 
     Raises:
         ValueError: unknown name.
     """
 
     def __init__(self, name: str, frame_rate_hz: float = 15.0, num_qualities: int = 3,
-                 quality_fusion: str = "majority", count_line_x: float | None = None) -> None:
+                 quality_fusion: str = "majority", count_line_x: float | None = None,
+                 new_positions: Callable[[], RowPositions] | None = None) -> None:
         if name not in BASELINES:
             raise ValueError(f"unknown baseline tracker {name!r}; expected one of {sorted(BASELINES)}")
         import supervision as sv  # the trackers package's detection type
@@ -82,6 +87,7 @@ class BaselineTracker:
         self.num_qualities = int(num_qualities)
         self.quality_fusion = quality_fusion
         self.count_line_x = count_line_x
+        self._new_positions = new_positions
         self.wants_images = name in IMAGE_BASELINES
         self.reset()
 
@@ -90,15 +96,17 @@ class BaselineTracker:
         self._frame = 0
         self._rows: list[tuple[np.ndarray, ...]] = []
         self._finished: list[Track] | None = None
+        self._positions = self._new_positions() if self._new_positions is not None else None
 
     def update(self, dets: Detections, image: np.ndarray | None = None, camera=None) -> np.ndarray:
-        """Feed one frame (the image only reaches BoT-SORT's CMC; odometry is not used); returns (N,)
-        int64 track id per detection row, -1 when unassigned."""
-        del camera
+        """Feed one frame (the image only reaches BoT-SORT's CMC; odometry only the row-position counting
+        rule); returns (N,) int64 track id per detection row, -1 when unassigned."""
         if self._finished is not None:
             raise RuntimeError(f"{self.name}: update() called after finish()")
         frame = self._frame
         self._frame += 1
+        if self._positions is not None:
+            self._positions.add(frame, camera)
         n = len(dets)
         out = np.full(n, -1, np.int64)
         sv_dets = self._sv.Detections(
@@ -129,4 +137,6 @@ class BaselineTracker:
                 self._finished = []
             if self.count_line_x is not None:
                 self._finished = mark_centre_line_crossings(self._finished, self._frame, self.count_line_x)
+            if self._positions is not None:
+                self._finished = mark_row_positions(self._finished, self._positions, self._frame)
         return self._finished

@@ -3,19 +3,29 @@
 Sub-regions of a row are contiguous captures, so a fruit seen at the end of one and the start of the
 next would be counted twice by the paper's "every track" rule; the centre-line rule counts a track only
 when its centre crosses the image's vertical centre line during the run (``TrackerConfig.count_rule``).
+
+With odometry, intrinsics and depth (``count_rule = "row_position"``) a track counts when its *position
+along the row* lies inside the stretch the camera's centre travelled during the run. That position is the
+camera's plus the track's offset from the principal point scaled by its depth, ``p + s (c_x - c_0) Z / f``,
+so it is known from a single detection anywhere in the frame: a fruit seen only near an image edge (a fast
+robot, a leaf in front of it while it passed the centre) is placed as well as one seen crossing the line,
+and nothing is extrapolated at a velocity measured over two or three frames.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Sequence
 
 import numpy as np
 
+from pepperq.track.motion import depth_at_boxes
 from pepperq.track.tracks import Track
-from pepperq.types import QualityClasses
+from pepperq.types import CameraMotion, Direction, QualityClasses
 
-__all__ = ["count_by_quality", "mark_centre_line_crossings", "track_velocities_x"]
+__all__ = ["RowPositions", "count_by_quality", "mark_centre_line_crossings", "mark_row_positions",
+           "track_velocities_x"]
 
 
 def _detected_centres(tracks: Sequence[Track]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -86,6 +96,127 @@ def mark_centre_line_crossings(tracks: Sequence[Track], num_frames: int, line_x:
         return []
     counted = _crosses_line(*_detected_centres(tracks), num_frames, line_x)
     return [t if bool(c) == t.counted else dataclasses.replace(t, counted=bool(c)) for t, c in zip(tracks, counted)]
+
+
+class RowPositions:
+    """A run's camera positions along the row, focal lengths, principal points and (subsampled) depth
+    frames, frame by frame: what :func:`mark_row_positions` needs to place each track on the row.
+
+    Args:
+        direction: the manifest's direction (which image side is ahead of the camera).
+        frame_width: px; the principal point when a frame's :class:`CameraMotion` does not give one.
+        depth_step: keep every ``depth_step``-th depth pixel in each direction (4: a 640 x 480 depth
+            frame is 38 kB as float16; the box depth is a median over a 5 x 5 grid inside the box, which a
+            fruit box of 10 px or more still covers).
+    """
+
+    def __init__(self, direction: Direction, frame_width: int, depth_step: int = 4) -> None:
+        self.sign = 1.0 if direction == "right_to_left" else -1.0
+        self.frame_width = int(frame_width)
+        self.depth_step = int(depth_step)
+        self._frame: list[int] = []
+        self._camera: list[tuple[float, float, float]] = []  # position_m, focal_px, principal x px
+        self._depth: dict[int, np.ndarray] = {}
+        self._capture_span: tuple[float, float] | None = None
+
+    def add(self, frame: int, camera: CameraMotion | None) -> None:
+        """Record frame ``frame``'s camera (``None``: a frame without odometry, skipped)."""
+        if camera is None:
+            return
+        c0 = camera.principal_x_px if camera.principal_x_px is not None else 0.5 * self.frame_width
+        if camera.capture_span_m is not None:
+            self._capture_span = (float(camera.capture_span_m[0]), float(camera.capture_span_m[1]))
+        self._frame.append(int(frame))
+        self._camera.append((float(camera.position_m), float(camera.focal_px), float(c0)))
+        if camera.depth_m is not None:
+            k = self.depth_step
+            self._depth[int(frame)] = np.asarray(camera.depth_m)[k // 2::k, k // 2::k].astype(np.float16)
+
+    def __len__(self) -> int:
+        return len(self._frame)
+
+    def span_m(self, num_frames: int) -> tuple[float, float] | None:
+        """The stretch of row the run counts: the capture's own (``CameraMotion.capture_span_m``, from the
+        manifest) when it gives one; else the stretch the camera's centre covered in frames
+        [0, num_frames), from half a frame's travel before frame 0 to half a frame's travel after the
+        last (frames without odometry at either end extrapolated at the nearest frames' speed), the
+        centre-line rule's half-frame margins in metres. ``None`` with fewer than two frames of odometry."""
+        if self._capture_span is not None and self._frame:
+            return self._capture_span
+        if len(self._frame) < 2:
+            return None
+        f = np.asarray(self._frame, np.float64)
+        p = np.asarray([c[0] for c in self._camera])
+        v0 = (p[1] - p[0]) / (f[1] - f[0])
+        v1 = (p[-1] - p[-2]) / (f[-1] - f[-2])
+        start = p[0] - (f[0] + 0.5) * v0
+        end = p[-1] + (num_frames - 1 - f[-1] + 0.5) * v1
+        return (min(start, end), max(start, end))
+
+    def place(self, track: Track) -> tuple[float, float]:
+        """The track's position along the row, m (the travel's coordinate, as ``position_m``), and its
+        depth, m; ``(nan, nan)`` when none of its detected frames has odometry and depth at its box.
+
+        The track's depth is the median over its detected frames (a leaf in front of the fruit in one
+        frame does not move it); the position is the median of the per-frame positions of the detections
+        nearest the principal point (the half of them, at least one), where an error in depth moves the
+        position least.
+        """
+        index = {f: i for i, f in enumerate(self._frame)}
+        rows = [(i, index[int(f)]) for i, f in enumerate(track.frames) if track.detected[i] and int(f) in index]
+        if not rows:
+            return math.nan, math.nan
+        k = self.depth_step
+        z = []
+        for i, j in rows:
+            depth = self._depth.get(self._frame[j])
+            if depth is not None:
+                z.append(float(depth_at_boxes(depth, track.xyxy[i:i + 1].astype(np.float64) / k)[0]))
+        z = np.asarray(z, np.float64)
+        z = z[np.isfinite(z) & (z > 0)]
+        if z.size == 0:
+            return math.nan, math.nan
+        depth_m = float(np.median(z))
+        cam = np.asarray([self._camera[j] for _, j in rows])
+        boxes = track.xyxy[[i for i, _ in rows]].astype(np.float64)
+        offset = 0.5 * (boxes[:, 0] + boxes[:, 2]) - cam[:, 2]
+        near = np.argsort(np.abs(offset), kind="stable")[: max(1, math.ceil(len(rows) / 2))]
+        pos = cam[near, 0] + self.sign * offset[near] * depth_m / cam[near, 1]
+        return float(np.median(pos)), depth_m
+
+    def track_position_m(self, track: Track) -> float:
+        """:meth:`place`'s position alone."""
+        return self.place(track)[0]
+
+    def frames_in_view(self, track: Track, x_range: tuple[float, float]) -> float:
+        """How many of the run's frames with odometry show the track's fruit with its centre inside
+        ``x_range`` (px): the frames a fruit at its place and depth is expected in view, whatever the
+        robot's speed did (a stop keeps it in view; a fast stretch passes it in two frames). NaN without
+        a place (:meth:`place`)."""
+        pos, depth = self.place(track)
+        if not math.isfinite(pos):
+            return math.nan
+        cam = np.asarray(self._camera, np.float64)
+        x = cam[:, 2] + self.sign * (pos - cam[:, 0]) * cam[:, 1] / depth
+        return float(np.count_nonzero((x >= x_range[0]) & (x < x_range[1])))
+
+
+def mark_row_positions(tracks: Sequence[Track], positions: RowPositions, num_frames: int) -> list[Track]:
+    """Set ``counted`` on each track whose position along the row is known: inside the run's span
+    (:meth:`RowPositions.span_m`, start inclusive, end exclusive, so consecutive runs of a row partition
+    it). Tracks without a position (no depth at their boxes) and runs without odometry keep the flag they
+    have (the centre-line rule's)."""
+    span = positions.span_m(num_frames)
+    if span is None or not tracks:
+        return list(tracks)
+    out = []
+    for t in tracks:
+        x = positions.track_position_m(t)
+        if math.isfinite(x):
+            counted = bool(span[0] <= x < span[1])
+            t = t if counted == t.counted else dataclasses.replace(t, counted=counted)
+        out.append(t)
+    return out
 
 
 def count_by_quality(

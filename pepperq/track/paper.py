@@ -37,7 +37,9 @@ Choices where the paper is silent or ambiguous (each pinned by a test in tests/t
   are contiguous captures, so a fruit visible at the end of one and the start of the next would be
   counted twice; the default ``centre_line`` counts a track only when its centre crosses the image's
   vertical centre line during the run (extrapolated at its velocity), which is also the simulator's
-  ground-truth rule. ``all_tracks`` restores the paper's behaviour.
+  ground-truth rule. ``row_position`` places each track on the row with odometry and depth
+  (:func:`~pepperq.track.count_rule.mark_row_positions`) and falls back to the centre line without them.
+  ``all_tracks`` restores the paper's behaviour.
 
 Active tracks are held as arrays; each frame's association is one compiled call
 (:mod:`pepperq.track.kernel`); per-frame history is appended as one block per frame and split into
@@ -56,7 +58,8 @@ import numpy as np
 from pepperq.config import TrackerConfig
 from pepperq.track.boxes import centres_2d
 from pepperq.track.building import filter_tracks, tracks_from_log
-from pepperq.track.count_rule import count_by_quality, mark_centre_line_crossings, track_velocities_x
+from pepperq.track.count_rule import (RowPositions, count_by_quality, mark_centre_line_crossings,
+                                      mark_row_positions, track_velocities_x)
 from pepperq.track.fragments import absorb_parts, second_chance
 from pepperq.track.kernel import associate
 from pepperq.track.motion import CameraMotion, ImageShiftEstimator, TrackMotion
@@ -194,6 +197,8 @@ class PaperTracker:
         self._ids = itertools.count(1)
         self._frame = 0
         self._finished: list[Track] | None = None
+        self._positions = (RowPositions(self.direction, self.frame_size[0]) if self.cfg.count_rule == "row_position"
+                           else None)
         # Active tracks, row-aligned arrays (replaced, never resized in place).
         self._act_ids = np.zeros(0, np.int64)
         self._act_boxes = np.zeros((0, 4), np.float32)  # held (plain) or predicted (compensated) box
@@ -451,6 +456,8 @@ class PaperTracker:
         cfg = self.cfg
         frame = self._frame
         self._frame += 1
+        if self._positions is not None:
+            self._positions.add(frame, camera)
         xyxy = dets.xyxy
         n = xyxy.shape[0]
         if frame == 0:
@@ -578,8 +585,17 @@ class PaperTracker:
             v = np.abs(track_velocities_x(tracks))
             if speed:
                 v = np.clip(v, 0.5 * speed, 2.0 * speed)
-            need = np.ceil(cfg.min_track_visible_frac * np.array([self.expected_visible_frames(x) for x in v]))
-            need = np.maximum(need, 1)
+            expected = np.array([self.expected_visible_frames(x) for x in v])
+            if self._positions is not None and len(self._positions):
+                # With odometry and depth: the frames each track's fruit was in the counting region, from
+                # its place on the row and the camera's travel (a stop or a fast stretch is no guess).
+                width = self.frame_size[0]
+                region = (width * cfg.stop_zone_frac, width * (1.0 - cfg.start_zone_frac))
+                if self.direction == "left_to_right":
+                    region = (width * cfg.start_zone_frac, width * (1.0 - cfg.stop_zone_frac))
+                seen = np.array([self._positions.frames_in_view(t, region) for t in tracks])
+                expected = np.where(np.isfinite(seen), np.maximum(seen, 1.0), expected)
+            need = np.maximum(np.ceil(cfg.min_track_visible_frac * expected), 1)
             tracks = [t for t, k in zip(tracks, need) if t.num_detections >= k]
             return filter_tracks(tracks, 1, limits)
         return filter_tracks(tracks, cfg.min_track_detections, limits)
@@ -615,7 +631,7 @@ class PaperTracker:
                 (frame, ids, boxes, scores, probs, detected, det_row),
                 (self._frame - 1 - b_frame, b_ids, b_row), cfg.backward_min_shared)  # back to forward frame numbers
         self._log = []
-        line_x = self.frame_size[0] * cfg.count_line_frac if cfg.count_rule == "centre_line" else None
+        line_x = self.frame_size[0] * cfg.count_line_frac if cfg.count_rule != "all_tracks" else None
         limits = cfg.mean_score_limits(self.num_qualities)
         if self._speed_free:
             tracks = tracks_from_log(frame, ids, boxes, scores, probs, detected, fusion=cfg.quality_fusion)
@@ -633,6 +649,8 @@ class PaperTracker:
                                      min_detections=cfg.min_track_detections,
                                      min_mean_score=limits, count_line_x=line_x,
                                      num_frames=self._frame)
+        if self._positions is not None:
+            tracks = mark_row_positions(tracks, self._positions, self._frame)
         self._keep(np.zeros(self._act_ids.size, bool))
         self._finished = tracks
         log.debug("tracker finished after %d frames: %d tracks", self._frame, len(tracks))

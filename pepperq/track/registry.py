@@ -7,10 +7,12 @@ Each entry is a factory ``(cfg, frame_size=, direction=, num_qualities=, frame_r
 
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 from pepperq.config import TrackerConfig
 from pepperq.track.baselines import BASELINES, BaselineTracker
+from pepperq.track.count_rule import RowPositions
 from pepperq.track.paper import PaperTracker
 from pepperq.types import Direction, Tracker
 
@@ -29,11 +31,13 @@ def _paper(cfg: TrackerConfig, *, frame_size: tuple[int, int], direction: Direct
 def _baseline(name: str) -> TrackerFactory:
     def make(cfg: TrackerConfig, *, frame_size: tuple[int, int], direction: Direction, num_qualities: int,
              frame_rate_hz: float) -> Tracker:
-        del direction  # the baselines have no start / stop zones
-        # The same counting rule as the paper tracker's, so a comparison is of tracking, not of counting.
-        line = frame_size[0] * cfg.count_line_frac if cfg.count_rule == "centre_line" else None
+        # The same counting rule as the paper tracker's, so a comparison is of tracking, not of counting
+        # (the baselines have no start / stop zones; the direction only places tracks on the row).
+        line = frame_size[0] * cfg.count_line_frac if cfg.count_rule != "all_tracks" else None
+        positions = functools.partial(RowPositions, direction, frame_size[0]) if cfg.count_rule == "row_position" \
+            else None
         return BaselineTracker(name, frame_rate_hz=frame_rate_hz, num_qualities=num_qualities,
-                               quality_fusion=cfg.quality_fusion, count_line_x=line)
+                               quality_fusion=cfg.quality_fusion, count_line_x=line, new_positions=positions)
 
     return make
 

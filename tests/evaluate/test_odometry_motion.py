@@ -86,3 +86,24 @@ def test_bad_odometry_is_an_error_naming_the_file(tmp_path):
         load_sequences(tmp_path / "cap", QualityClasses(), "gt", with_cameras=True)
     # Not asked for (motion without odometry), the capture loads as before.
     assert len(load_sequences(tmp_path / "cap", QualityClasses(), "gt")) == 1
+
+
+@pytest.mark.parametrize("direction,span", [("right_to_left", (2.0, 3.5)), ("left_to_right", (-3.5, -2.0))])
+def test_the_manifest_gives_the_principal_point_and_the_captures_stretch_of_row(tmp_path, direction, span):
+    seq, folder = _capture(tmp_path, direction)
+    m = dataclasses.replace(load_manifest(folder), row_offset_m=2.0, length_m=1.5,
+                            intrinsics=CameraIntrinsics(seq.focal_px, seq.focal_px, 300.0, 240.0))
+    write_manifest(folder, m)
+    cam = camera_motions(folder, load_manifest(folder))(3)
+    assert cam.principal_x_px == 300.0
+    assert cam.capture_span_m == pytest.approx(span)  # in position_m's coordinate, growing along the travel
+    write_manifest(folder, dataclasses.replace(m, row_offset_m=None))
+    assert camera_motions(folder, load_manifest(folder))(3).capture_span_m is None
+
+
+def test_row_position_counts_a_capture_with_odometry(tmp_path):
+    seq, folder = _capture(tmp_path)
+    q = QualityClasses()
+    (s,) = load_sequences(tmp_path / "cap", q, "gt", with_cameras=True, min_visible_fraction=0.0)
+    cfg = dataclasses.replace(CFG, motion="odometry", count_rule="row_position", stop_zone_frac=0.0)
+    assert abs(sum(t.counted for t in run_tracker(s, cfg, q)) - seq.truth_count()) <= 1
