@@ -33,8 +33,10 @@ from pepperq.track.registry import tracker_names
 from pepperq.types import QualityClasses
 
 
-def _tracker_config(args: argparse.Namespace) -> TrackerConfig:
-    cfg = load_farm_config(args.farm_config).tracker if args.farm_config else TrackerConfig()
+def _tracker_config(args: argparse.Namespace, default: TrackerConfig | None = None) -> TrackerConfig:
+    """The tracker settings the command runs: ``--farm-config``'s, else ``default`` (the paper's when
+    ``None``); ``--tracker-json`` replaces them; ``--set`` overrides single fields of the result."""
+    cfg = load_farm_config(args.farm_config).tracker if args.farm_config else (default or TrackerConfig())
     if args.tracker_json:
         path = Path(args.tracker_json)
         try:
@@ -306,9 +308,7 @@ def _motion_sweep(args: argparse.Namespace) -> int:
         _write_json(args.json, {**docs[0], "rows": rows, "max_abs_error_pct": worst, "tracker_seconds": secs,
                                 "joined_from": [str(p) for p in args.from_json]})
         return 0
-    base = SWEEP_TRACKER
-    if args.farm_config or args.tracker_json or args.set:
-        base = _tracker_config(args)
+    base = _tracker_config(args, default=SWEEP_TRACKER)  # --set alone overrides the sweep's own settings
     names = list(args.variants) if args.variants else list(variants(base))
     unknown = sorted(set(names) - set(variants(base)))
     if unknown:

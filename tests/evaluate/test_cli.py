@@ -208,3 +208,17 @@ def test_motion_sweep_table_json_and_join(tmp_path, capsys):
     assert "max |err| %" in capsys.readouterr().out
     assert main(["motion-sweep", "--variants", "kalman"]) == 2
     assert "kalman" in capsys.readouterr().err
+
+
+def test_motion_sweep_set_overrides_the_sweeps_own_settings(tmp_path):
+    """--set alone changes one field of the sweep's settings (it once started from the paper's defaults)."""
+    import dataclasses
+
+    from pepperq.evaluate.motion_sweep import SWEEP_TRACKER
+
+    out = tmp_path / "ms.json"
+    assert main(["motion-sweep", "--speeds", "1.2", "--fps", "10", "--seeds", "0", "--variants", "plain",
+                 "--set", "count_rule=\"row_position\"", "--json", str(out)]) == 0
+    got = json.loads(out.read_text())["tracker_config"]
+    want = json.loads(json.dumps(dataclasses.asdict(dataclasses.replace(SWEEP_TRACKER, count_rule="row_position"))))
+    assert got == want
