@@ -303,10 +303,11 @@ def tracks_table(tracks: Sequence, qualities: QualityClasses, run_id: str, manif
                  num_frames: int, min_detections: int = 1) -> pa.Table:
     """One row per track (schema :data:`pepperq.store.schema.TRACKS`).
 
-    ``position_m`` is the row offset plus the frame in which the box centre is closest to the image
-    centre times metres per frame (``length_m / num_frames``; the manifest has no speed). It is
-    accurate to about half the camera's field of view, and NULL when the manifest lacks
-    ``row_offset_m`` or ``length_m``.
+    ``position_m`` is the track's place on the row from odometry + depth when the tracker placed it
+    (``count_rule = "row_position"``: ``Track.row_x_m``, to a few cm); else the row offset plus the frame
+    in which the box centre is closest to the image centre times metres per frame (``length_m /
+    num_frames``; the manifest has no speed), accurate to about half the camera's field of view, and
+    NULL when the manifest lacks ``row_offset_m`` or ``length_m``.
 
     Args:
         tracks: :class:`pepperq.track.Track` objects.
@@ -331,7 +332,9 @@ def tracks_table(tracks: Sequence, qualities: QualityClasses, run_id: str, manif
         wh = seen[:, 2:] - seen[:, :2]
         scores = np.asarray(t.scores, np.float32)[det] if det.any() else np.zeros(1, np.float32)
         frames_seen = np.asarray(t.frames)[det] if det.any() else np.asarray(t.frames)
-        if m_per_frame is not None:
+        if getattr(t, "row_x_m", None) is not None:  # placed by odometry + depth (count_rule "row_position")
+            position = float(t.row_x_m)
+        elif m_per_frame is not None:
             centre_frame = int(frames_seen[int(np.argmin(np.abs(cx - cx_mid)))])
             position = float(manifest.row_offset_m + centre_frame * m_per_frame)
         else:

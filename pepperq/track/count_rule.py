@@ -204,8 +204,8 @@ class RowPositions:
 def mark_row_positions(tracks: Sequence[Track], positions: RowPositions, num_frames: int) -> list[Track]:
     """Set ``counted`` on each track whose position along the row is known: inside the run's span
     (:meth:`RowPositions.span_m`, start inclusive, end exclusive, so consecutive runs of a row partition
-    it). Tracks without a position (no depth at their boxes) and runs without odometry keep the flag they
-    have (the centre-line rule's)."""
+    it), and ``row_x_m`` to that position in the capture's odometry coordinate. Tracks without a position
+    (no depth at their boxes) and runs without odometry keep the flag they have (the centre-line rule's)."""
     span = positions.span_m(num_frames)
     if span is None or not tracks:
         return list(tracks)
@@ -213,8 +213,7 @@ def mark_row_positions(tracks: Sequence[Track], positions: RowPositions, num_fra
     for t in tracks:
         x = positions.track_position_m(t)
         if math.isfinite(x):
-            counted = bool(span[0] <= x < span[1])
-            t = t if counted == t.counted else dataclasses.replace(t, counted=counted)
+            t = dataclasses.replace(t, counted=bool(span[0] <= x < span[1]), row_x_m=positions.sign * x)
         out.append(t)
     return out
 

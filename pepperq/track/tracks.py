@@ -29,6 +29,9 @@ class Track:
         quality: fused final quality index.
         quality_votes: (K,) int64 number of detected frames whose argmax quality is each class.
         counted: whether the track counts as a fruit of this run (``TrackerConfig.count_rule``).
+        row_x_m: where along the row the fruit is, m, in the capture's odometry coordinate (``x_m`` of
+            ``odometry.csv``, growing towards the image's right edge), when the ``row_position`` rule
+            placed it (:func:`pepperq.track.count_rule.mark_row_positions`); else ``None``.
     """
 
     track_id: int
@@ -42,6 +45,7 @@ class Track:
     quality: int
     quality_votes: np.ndarray
     counted: bool = True
+    row_x_m: float | None = None
 
     def __post_init__(self) -> None:
         f = self.frames.shape[0]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import datetime as dt
 
 import numpy as np
 import pytest
@@ -94,6 +95,7 @@ def test_a_fast_near_fruit_seen_twice_is_counted_where_the_centre_line_guesses_w
     marked = mark_row_positions(tracks, rp, 12)
     assert [t.counted for t in marked] == [True, True, True, True]
     assert rp.track_position_m(near) == pytest.approx(0.17, abs=1e-3)
+    assert marked[-1].row_x_m == pytest.approx(0.17, abs=1e-3)
     # Just past the span's end (0.23 m): not counted.
     outside = _track(10, [10, 11], [_image_x(0.235, q, 0.6) for q in p[10:]])
     assert not mark_row_positions([outside], rp, 12)[0].counted
@@ -163,3 +165,21 @@ def test_the_paper_tracker_without_cameras_counts_as_the_centre_line():
         runs.append([x.counted for x in track_sequence([(i, d, None) for i, d in enumerate(seq.detections)], t, 3,
                                                        num_frames=seq.num_frames)])
     assert runs[0] == runs[1]
+
+
+def test_the_track_store_gets_the_place_on_the_row():
+    """tracks.position_m is the row-position rule's place (odometry x_m), else the frame-count estimate."""
+    from pepperq.capture.manifest import Manifest
+    from pepperq.pipeline import tracks_table
+    from pepperq.types import QualityClasses
+
+    p = 0.05 * np.arange(20)
+    rp = _positions(_cameras(p), "left_to_right")
+    t = _track(1, [4, 5, 6], [_image_x(0.4, p[f], sign=-1.0) for f in (4, 5, 6)])
+    (placed,) = mark_row_positions([t], rp, 20)
+    assert placed.row_x_m == pytest.approx(-0.4, abs=1e-3)  # x_m grows towards the image's right edge
+    m = Manifest(frame_rate_hz=10.0, frame_size=(W, H), direction="left_to_right", start_time=dt.datetime(2026, 12, 1),
+                 source_kind="frames", source_path="{index:06d}.jpg", num_frames=20, row_offset_m=0.0, length_m=1.0)
+    table = tracks_table([placed, t], QualityClasses(), "run", m, 20).to_pylist()
+    assert table[0]["position_m"] == pytest.approx(-0.4, abs=1e-3)
+    assert table[1]["position_m"] == pytest.approx(6 * 1.0 / 20)  # frame 6 is the nearest the centre
