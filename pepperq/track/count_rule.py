@@ -155,50 +155,72 @@ class RowPositions:
 
     def place(self, track: Track) -> tuple[float, float]:
         """The track's position along the row, m (the travel's coordinate, as ``position_m``), and its
-        depth, m; ``(nan, nan)`` when none of its detected frames has odometry and depth at its box.
+        depth, m; ``(nan, nan)`` when none of its detected frames has odometry and depth at its box
+        (:meth:`place_all` of one track)."""
+        pos, depth = self.place_all([track])
+        return float(pos[0]), float(depth[0])
 
-        The track's depth is the median over its detected frames (a leaf in front of the fruit in one
-        frame does not move it); the position is the median of the per-frame positions of the detections
+    def place_all(self, tracks: Sequence[Track]) -> tuple[np.ndarray, np.ndarray]:
+        """(T,) positions along the row (m, the travel's coordinate, as ``position_m``) and (T,) depths (m)
+        of the tracks; NaN for a track none of whose detected frames has odometry and depth at its box.
+
+        A track's depth is the median over its detected frames (a leaf in front of the fruit in one
+        frame does not move it); its position is the median of the per-frame positions of the detections
         nearest the principal point (the half of them, at least one), where an error in depth moves the
-        position least.
+        position least. The depth frames are read once per frame for every track's boxes in it.
         """
-        index = {f: i for i, f in enumerate(self._frame)}
-        rows = [(i, index[int(f)]) for i, f in enumerate(track.frames) if track.detected[i] and int(f) in index]
-        if not rows:
-            return math.nan, math.nan
+        n = len(tracks)
+        pos, depth = np.full(n, np.nan), np.full(n, np.nan)
+        if n == 0 or not self._frame:
+            return pos, depth
+        frames = [t.frames[t.detected] for t in tracks]
+        seg = np.repeat(np.arange(n), [f.size for f in frames])
+        f = np.concatenate(frames).astype(np.int64)
+        boxes = np.concatenate([t.xyxy[t.detected] for t in tracks]).astype(np.float64).reshape(-1, 4)
+        index = np.full(max(self._frame) + 1, -1, np.int64)
+        index[np.asarray(self._frame)] = np.arange(len(self._frame))
+        j = np.where((f >= 0) & (f < index.size), index[np.clip(f, 0, index.size - 1)], -1)
+        keep = j >= 0
+        seg, f, boxes, j = seg[keep], f[keep], boxes[keep], j[keep]
+        z = np.full(f.size, np.nan)
         k = self.depth_step
-        z = []
-        for i, j in rows:
-            depth = self._depth.get(self._frame[j])
-            if depth is not None:
-                z.append(float(depth_at_boxes(depth, track.xyxy[i:i + 1].astype(np.float64) / k)[0]))
-        z = np.asarray(z, np.float64)
-        z = z[np.isfinite(z) & (z > 0)]
-        if z.size == 0:
-            return math.nan, math.nan
-        depth_m = float(np.median(z))
-        cam = np.asarray([self._camera[j] for _, j in rows])
-        boxes = track.xyxy[[i for i, _ in rows]].astype(np.float64)
+        for frame in np.unique(f):
+            d = self._depth.get(int(frame))
+            if d is not None:
+                rows = np.flatnonzero(f == frame)
+                z[rows] = depth_at_boxes(d, boxes[rows] / k)
+        cam = np.asarray(self._camera, np.float64)[j] if j.size else np.zeros((0, 3))
         offset = 0.5 * (boxes[:, 0] + boxes[:, 2]) - cam[:, 2]
-        near = np.argsort(np.abs(offset), kind="stable")[: max(1, math.ceil(len(rows) / 2))]
-        pos = cam[near, 0] + self.sign * offset[near] * depth_m / cam[near, 1]
-        return float(np.median(pos)), depth_m
+        order = np.lexsort((np.abs(offset), seg))  # by track, nearest the principal point first
+        starts = np.searchsorted(seg[order], np.arange(n))
+        ends = np.searchsorted(seg[order], np.arange(n), side="right")
+        for t in range(n):
+            rows = order[starts[t]:ends[t]]
+            zt = z[rows]
+            zt = zt[np.isfinite(zt) & (zt > 0)]
+            if rows.size == 0 or zt.size == 0:
+                continue
+            depth[t] = np.median(zt)
+            near = rows[: max(1, math.ceil(rows.size / 2))]
+            pos[t] = np.median(cam[near, 0] + self.sign * offset[near] * depth[t] / cam[near, 1])
+        return pos, depth
 
     def track_position_m(self, track: Track) -> float:
         """:meth:`place`'s position alone."""
         return self.place(track)[0]
 
-    def frames_in_view(self, track: Track, x_range: tuple[float, float]) -> float:
-        """How many of the run's frames with odometry show the track's fruit with its centre inside
+    def frames_in_view(self, tracks: Sequence[Track], x_range: tuple[float, float]) -> np.ndarray:
+        """(T,) how many of the run's frames with odometry show each track's fruit with its centre inside
         ``x_range`` (px): the frames a fruit at its place and depth is expected in view, whatever the
-        robot's speed did (a stop keeps it in view; a fast stretch passes it in two frames). NaN without
-        a place (:meth:`place`)."""
-        pos, depth = self.place(track)
-        if not math.isfinite(pos):
-            return math.nan
+        robot's speed did (a stop keeps it in view; a fast stretch passes it in two frames). NaN for a
+        track without a place (:meth:`place_all`)."""
+        pos, depth = self.place_all(tracks)
+        out = np.full(len(tracks), np.nan)
         cam = np.asarray(self._camera, np.float64)
-        x = cam[:, 2] + self.sign * (pos - cam[:, 0]) * cam[:, 1] / depth
-        return float(np.count_nonzero((x >= x_range[0]) & (x < x_range[1])))
+        for t in np.flatnonzero(np.isfinite(pos)):
+            x = cam[:, 2] + self.sign * (pos[t] - cam[:, 0]) * cam[:, 1] / depth[t]
+            out[t] = np.count_nonzero((x >= x_range[0]) & (x < x_range[1]))
+        return out
 
 
 def mark_row_positions(tracks: Sequence[Track], positions: RowPositions, num_frames: int) -> list[Track]:
@@ -210,10 +232,9 @@ def mark_row_positions(tracks: Sequence[Track], positions: RowPositions, num_fra
     if span is None or not tracks:
         return list(tracks)
     out = []
-    for t in tracks:
-        x = positions.track_position_m(t)
+    for t, x in zip(tracks, positions.place_all(tracks)[0]):
         if math.isfinite(x):
-            t = dataclasses.replace(t, counted=bool(span[0] <= x < span[1]), row_x_m=positions.sign * x)
+            t = dataclasses.replace(t, counted=bool(span[0] <= x < span[1]), row_x_m=float(positions.sign * x))
         out.append(t)
     return out
 

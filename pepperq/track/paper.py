@@ -593,7 +593,7 @@ class PaperTracker:
                 region = (width * cfg.stop_zone_frac, width * (1.0 - cfg.start_zone_frac))
                 if self.direction == "left_to_right":
                     region = (width * cfg.start_zone_frac, width * (1.0 - cfg.stop_zone_frac))
-                seen = np.array([self._positions.frames_in_view(t, region) for t in tracks])
+                seen = self._positions.frames_in_view(tracks, region)
                 expected = np.where(np.isfinite(seen), np.maximum(seen, 1.0), expected)
             need = np.maximum(np.ceil(cfg.min_track_visible_frac * expected), 1)
             tracks = [t for t, k in zip(tracks, need) if t.num_detections >= k]

@@ -116,9 +116,9 @@ def test_frames_in_view_follow_the_robot_through_a_stop():
     t = _track(1, [10, 11], [_image_x(0.5, p[10])] * 2)
     x = _image_x(0.5, p)
     expected = np.count_nonzero((x >= 64) & (x < 576))
-    assert rp.frames_in_view(t, (64, 576)) == expected
+    assert rp.frames_in_view([t], (64, 576))[0] == expected
     assert expected >= 15  # the ten stopped frames and the pass either side
-    assert np.isnan(_positions([CameraMotion(0.0, F, None, C0)] * 3).frames_in_view(t, (0, W)))
+    assert np.isnan(_positions([CameraMotion(0.0, F, None, C0)] * 3).frames_in_view([t], (0, W))[0])
 
 
 SPEED_FREE = TrackerConfig(min_match_iou=0.2, merge_iou=0.3, boundary_containment=0.9, start_zone_frac=0.1,
@@ -153,7 +153,7 @@ def test_the_baselines_count_by_row_position_too():
     by_hand = mark_row_positions(mark_centre_line_crossings(tracks, seq.num_frames, seq.frame_size[0] / 2), rp,
                                  seq.num_frames)
     assert [x.counted for x in tracks] == [x.counted for x in by_hand]
-    assert any(rp.frames_in_view(x, (0, seq.frame_size[0])) > 0 for x in tracks)
+    assert (rp.frames_in_view(tracks, (0, seq.frame_size[0])) > 0).any()
 
 
 def test_the_paper_tracker_without_cameras_counts_as_the_centre_line():
