@@ -75,11 +75,11 @@ def main() -> int:
     speed_free = dict(gate_distance=1.0, absorb_fragments=0.8, min_track_visible_frac=0.15, min_track_detections=1,
                       max_unseen_visible_frac=0.15)
 
-    def run_motion(source: str, paper_settings: bool = False):
-        cfg = TrackerConfig() if paper_settings else TrackerConfig(motion=source, **speed_free)
+    def run_motion(source: str, paper_settings: bool = False, count_rule: str = "centre_line"):
+        cfg = TrackerConfig() if paper_settings else TrackerConfig(motion=source, count_rule=count_rule, **speed_free)
         t = PaperTracker(cfg, frame_size=prow.frame_size)
         imgs = cfg.motion_needs_images
-        cams = source in ("odometry", "auto")
+        cams = cfg.needs_odometry
         for i, d in enumerate(p_dets):
             t.update(d, p_images[i] if imgs else None, p_cams[i] if cams else None)
         return len(t.finish())
@@ -101,6 +101,10 @@ def main() -> int:
         "parallax: bytetrack": lambda: run_baseline_parallax(ByteTrackTracker),
         "parallax: paper, paper's settings": lambda: run_motion("none", paper_settings=True),
         **{f"parallax: paper motion={m}": (lambda m=m: run_motion(m)) for m in sources},
+        # The row-position counting rule reads odometry + depth (each frame's depth subsampled and kept).
+        "parallax: paper motion=none, count_rule=row_position": lambda: run_motion("none", count_rule="row_position"),
+        "parallax: paper motion=odometry, count_rule=row_position":
+            lambda: run_motion("odometry", count_rule="row_position"),
     }
     warnings.simplefilter("ignore")
     run_paper(TrackerConfig())  # compile (or load) the Numba kernels outside the timed rounds
@@ -124,6 +128,9 @@ def main() -> int:
           f"load average {os.getloadavg()[0]:.1f}")
     byte_p = results["parallax: bytetrack"]["seconds"]
     motion_ratios = {m: byte_p / results[f"parallax: paper motion={m}"]["seconds"] for m in sources}
+    for m in ("none", "odometry"):
+        key = f"parallax: paper motion={m}, count_rule=row_position"
+        motion_ratios[f"{m}, count_rule=row_position"] = byte_p / results[key]["seconds"]
     motion_ratios["none, paper's settings (no gating / fragments / speed-free limits)"] = \
         byte_p / results["parallax: paper, paper's settings"]["seconds"]
     print(f"parallax row ({prow.num_frames} frames, {np.mean([len(d) for d in p_dets]):.1f} detections/frame): "

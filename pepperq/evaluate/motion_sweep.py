@@ -33,10 +33,14 @@ STOP_S = 1.0
 #: Travel of each run along the row, px at the reference depth (about 4 frame widths).
 TRAVEL_PX = 2400.0
 
-#: The speed-free settings the sweep runs the paper tracker with (no farm tuned them; see the README).
+#: The speed-free settings the sweep runs the paper tracker with (no farm's counts tuned them; see the README).
+#: Tracks are placed on the row by odometry + depth where the run has them (``row_position``, the centre line
+#: otherwise), so no stop zone is needed to keep a fruit leaving the frame from counting twice: with the stop
+#: zone a fast robot's fruit seen only near the left edge started no track (renderer-2 farm seed 1507, 1.5 fruit
+#: widths per frame, ground-truth boxes, odometry: -25.0 % with the centre line and the zone, +0.8 % without).
 SWEEP_TRACKER = TrackerConfig(
-    min_match_iou=0.2, merge_iou=0.3, boundary_containment=0.9, start_zone_frac=0.1, stop_zone_frac=0.15,
-    max_unseen_frames=3, max_unseen_visible_frac=0.15, min_score=0.5, count_rule="centre_line",
+    min_match_iou=0.2, merge_iou=0.3, boundary_containment=0.9, start_zone_frac=0.1, stop_zone_frac=0.0,
+    max_unseen_frames=3, max_unseen_visible_frac=0.15, min_score=0.5, count_rule="row_position",
     gate_distance=1.0, absorb_fragments=0.8, min_track_visible_frac=0.15, min_track_detections=1,
 )
 

@@ -218,7 +218,7 @@ def test_motion_sweep_set_overrides_the_sweeps_own_settings(tmp_path):
 
     out = tmp_path / "ms.json"
     assert main(["motion-sweep", "--speeds", "1.2", "--fps", "10", "--seeds", "0", "--variants", "plain",
-                 "--set", "count_rule=\"row_position\"", "--json", str(out)]) == 0
+                 "--set", "min_score=0.45", "--json", str(out)]) == 0
     got = json.loads(out.read_text())["tracker_config"]
-    want = json.loads(json.dumps(dataclasses.asdict(dataclasses.replace(SWEEP_TRACKER, count_rule="row_position"))))
+    want = json.loads(json.dumps(dataclasses.asdict(dataclasses.replace(SWEEP_TRACKER, min_score=0.45))))
     assert got == want
