@@ -139,6 +139,11 @@ class TrackerConfig:
     count_rule: CountRule = "centre_line"
     #: Position of the counting line as a fraction of the image width.
     count_line_frac: float = 0.5
+    #: With "row_position": a track that starts at most 3 frames after another ended, its place on the row
+    #: within this many fruit widths of the other's, at the same height in the image and the same depth, is
+    #: the same fruit (the tracker lost it between frames: a fast robot, a leaf) and the two are joined
+    #: before counting; 0: off. (0.5 widths, or no frame limit, joined neighbouring fruit on slow rows.)
+    row_merge_widths: float = 0.25
     #: Offline re-linking after the run (beyond the paper): join a track that ended to one that
     #: started at most this many frames later near its predicted position; 0 disables it (paper).
     relink_max_gap_frames: int = 0
@@ -220,6 +225,7 @@ class TrackerConfig:
         _check_range(src, "relink_max_overlap_frames", self.relink_max_overlap_frames, 0, 10000)
         _check_range(src, "backward_min_shared", self.backward_min_shared, 0, 10000)
         _check_range(src, "count_line_frac", self.count_line_frac, 0.0, 1.0)
+        _check_range(src, "row_merge_widths", self.row_merge_widths, 0.0, 5.0)
         _check_choice(src, "count_rule", self.count_rule, CountRule)
         _check_choice(src, "quality_fusion", self.quality_fusion, QualityFusion)
         _check_choice(src, "motion", self.motion, MotionSource)

@@ -17,7 +17,8 @@ from typing import Callable
 import numpy as np
 
 from pepperq.track.building import tracks_from_log
-from pepperq.track.count_rule import RowPositions, mark_centre_line_crossings, mark_row_positions
+from pepperq.track.count_rule import mark_centre_line_crossings
+from pepperq.track.row_position import RowPositions, mark_row_positions
 from pepperq.track.tracks import Track
 from pepperq.types import Detections
 
@@ -69,6 +70,8 @@ class BaselineTracker:
             direction, width)``): place tracks on the row with the frames' odometry and depth and count
             those inside the run's span, as the paper tracker does with ``count_rule="row_position"``
             (the centre-line rule where a track has no position); ``None``: not used.
+        row_merge_widths: with ``new_positions``, join tracks that are one fruit by their place (see
+            :func:`mark_row_positions`); 0: off.
 
     Raises:
         ValueError: unknown name.
@@ -76,7 +79,7 @@ class BaselineTracker:
 
     def __init__(self, name: str, frame_rate_hz: float = 15.0, num_qualities: int = 3,
                  quality_fusion: str = "majority", count_line_x: float | None = None,
-                 new_positions: Callable[[], RowPositions] | None = None) -> None:
+                 new_positions: Callable[[], RowPositions] | None = None, row_merge_widths: float = 0.0) -> None:
         if name not in BASELINES:
             raise ValueError(f"unknown baseline tracker {name!r}; expected one of {sorted(BASELINES)}")
         import supervision as sv  # the trackers package's detection type
@@ -88,6 +91,7 @@ class BaselineTracker:
         self.quality_fusion = quality_fusion
         self.count_line_x = count_line_x
         self._new_positions = new_positions
+        self.row_merge_widths = float(row_merge_widths)
         self.wants_images = name in IMAGE_BASELINES
         self.reset()
 
@@ -138,5 +142,6 @@ class BaselineTracker:
             if self.count_line_x is not None:
                 self._finished = mark_centre_line_crossings(self._finished, self._frame, self.count_line_x)
             if self._positions is not None:
-                self._finished = mark_row_positions(self._finished, self._positions, self._frame)
+                self._finished = mark_row_positions(self._finished, self._positions, self._frame,
+                                                    self.row_merge_widths, self.quality_fusion)
         return self._finished

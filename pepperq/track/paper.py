@@ -38,7 +38,7 @@ Choices where the paper is silent or ambiguous (each pinned by a test in tests/t
   counted twice; the default ``centre_line`` counts a track only when its centre crosses the image's
   vertical centre line during the run (extrapolated at its velocity), which is also the simulator's
   ground-truth rule. ``row_position`` places each track on the row with odometry and depth
-  (:func:`~pepperq.track.count_rule.mark_row_positions`) and falls back to the centre line without them.
+  (:func:`~pepperq.track.row_position.mark_row_positions`) and falls back to the centre line without them.
   ``all_tracks`` restores the paper's behaviour.
 
 Active tracks are held as arrays; each frame's association is one compiled call
@@ -58,12 +58,12 @@ import numpy as np
 from pepperq.config import TrackerConfig
 from pepperq.track.boxes import centres_2d
 from pepperq.track.building import filter_tracks, tracks_from_log
-from pepperq.track.count_rule import (RowPositions, count_by_quality, mark_centre_line_crossings,
-                                      mark_row_positions, track_velocities_x)
+from pepperq.track.count_rule import count_by_quality, mark_centre_line_crossings, track_velocities_x
 from pepperq.track.fragments import absorb_parts, second_chance
 from pepperq.track.kernel import associate
 from pepperq.track.motion import CameraMotion, ImageShiftEstimator, TrackMotion
 from pepperq.track.relink import merge_forward_backward, relink_tracks
+from pepperq.track.row_position import RowPositions, mark_row_positions
 from pepperq.track.tracks import Track, fuse_quality
 from pepperq.types import DIRECTIONS, Detections, Direction
 
@@ -650,7 +650,7 @@ class PaperTracker:
                                      min_mean_score=limits, count_line_x=line_x,
                                      num_frames=self._frame)
         if self._positions is not None:
-            tracks = mark_row_positions(tracks, self._positions, self._frame)
+            tracks = mark_row_positions(tracks, self._positions, self._frame, cfg.row_merge_widths, cfg.quality_fusion)
         self._keep(np.zeros(self._act_ids.size, bool))
         self._finished = tracks
         log.debug("tracker finished after %d frames: %d tracks", self._frame, len(tracks))

@@ -12,7 +12,7 @@ from typing import Callable
 
 from pepperq.config import TrackerConfig
 from pepperq.track.baselines import BASELINES, BaselineTracker
-from pepperq.track.count_rule import RowPositions
+from pepperq.track.row_position import RowPositions
 from pepperq.track.paper import PaperTracker
 from pepperq.types import Direction, Tracker
 
@@ -37,7 +37,8 @@ def _baseline(name: str) -> TrackerFactory:
         positions = functools.partial(RowPositions, direction, frame_size[0]) if cfg.count_rule == "row_position" \
             else None
         return BaselineTracker(name, frame_rate_hz=frame_rate_hz, num_qualities=num_qualities,
-                               quality_fusion=cfg.quality_fusion, count_line_x=line, new_positions=positions)
+                               quality_fusion=cfg.quality_fusion, count_line_x=line, new_positions=positions,
+                               row_merge_widths=cfg.row_merge_widths)
 
     return make
 

@@ -22,7 +22,7 @@ from pepperq.track.building import tracks_from_log
 from pepperq.track.tracks import Track
 from pepperq.types import Direction
 
-__all__ = ["merge_forward_backward", "relink_tracks", "track_velocities"]
+__all__ = ["join_chains", "merge_forward_backward", "relink_tracks", "track_velocities"]
 
 log = logging.getLogger(__name__)
 
@@ -132,9 +132,25 @@ def relink_tracks(tracks: Sequence[Track], cfg: TrackerConfig, direction: Direct
     if not tail_used.any():
         return list(tracks)
 
-    # Walk chains from their heads; every chain gets the id of its first track.
+    joined = np.flatnonzero(tail_used)
+    linked = join_chains(tracks, next_of, cfg.quality_fusion, overlapping=bool(np.any(gap[joined, next_of[joined]] <= 0)))
+    log.debug("re-linking joined %d fragments: %d -> %d tracks", int(tail_used.sum()), n, len(linked))
+    return linked
+
+
+def join_chains(tracks: Sequence[Track], next_of: np.ndarray, fusion: str, overlapping: bool = False) -> list[Track]:
+    """Join chains of tracks into one track each: ``next_of[i]`` is the track joined after ``tracks[i]``
+    (-1: none; each track at most once as a successor). Every chain gets its first track's id and one
+    history; its quality is re-fused over all its frames with ``fusion``. ``overlapping``: some joined
+    tracks share frames (one row per frame is kept, see :func:`one_row_per_frame`).
+
+    Returns:
+        list[Track] sorted by track_id.
+    """
+    heads = np.ones(len(tracks), bool)
+    heads[next_of[next_of >= 0]] = False
     rows_frame, rows_id, rows_box, rows_score, rows_probs, rows_det = [], [], [], [], [], []
-    for start in np.flatnonzero(~head_used):
+    for start in np.flatnonzero(heads):
         i = start
         new_id = tracks[start].track_id
         while i != -1:
@@ -148,12 +164,9 @@ def relink_tracks(tracks: Sequence[Track], cfg: TrackerConfig, direction: Direct
             i = next_of[i]
     rows = (np.concatenate(rows_frame), np.concatenate(rows_id), np.concatenate(rows_box),
             np.concatenate(rows_score), np.concatenate(rows_probs), np.concatenate(rows_det))
-    joined = np.flatnonzero(tail_used)
-    if np.any(gap[joined, next_of[joined]] <= 0):  # overlapping fragments share frames
+    if overlapping:
         rows = one_row_per_frame(*rows)
-    linked = tracks_from_log(*rows, fusion=cfg.quality_fusion)
-    log.debug("re-linking joined %d fragments: %d -> %d tracks", int(tail_used.sum()), n, len(linked))
-    return linked
+    return tracks_from_log(*rows, fusion=fusion)
 
 
 def merge_forward_backward(

@@ -1,0 +1,229 @@
+"""Counting by place on the row (``TrackerConfig.count_rule = "row_position"``, beyond the paper).
+
+With odometry, intrinsics and depth a track counts when its *position along the row* lies inside the
+stretch of row the run covers. That position is the camera's plus the track's offset from the principal
+point scaled by its depth, ``p + s (c_x - c_0) Z / f``, so it is known from a single detection anywhere in
+the frame: a fruit seen only near an image edge (a fast robot, a leaf in front of it while it passed the
+centre) is placed as well as one seen crossing the centre line, and nothing is extrapolated at a velocity
+measured over two or three frames. Two tracks at one place that were never seen in the same frame are one
+fruit the tracker lost between frames, and are joined before counting.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import numpy as np
+
+from pepperq.track.motion import depth_at_boxes
+from pepperq.track.relink import join_chains
+from pepperq.track.tracks import Track
+from pepperq.types import CameraMotion, Direction
+
+__all__ = ["RowPositions", "mark_row_positions"]
+
+
+class RowPositions:
+    """A run's camera positions along the row, focal lengths, principal points and (subsampled) depth
+    frames, frame by frame: what :func:`mark_row_positions` needs to place each track on the row.
+
+    Args:
+        direction: the manifest's direction (which image side is ahead of the camera).
+        frame_width: px; the principal point when a frame's :class:`CameraMotion` does not give one.
+        depth_step: keep every ``depth_step``-th depth pixel in each direction (4: a 640 x 480 depth
+            frame is 38 kB as float16; the box depth is a median over a 5 x 5 grid inside the box, which a
+            fruit box of 10 px or more still covers).
+    """
+
+    def __init__(self, direction: Direction, frame_width: int, depth_step: int = 4) -> None:
+        self.sign = 1.0 if direction == "right_to_left" else -1.0
+        self.frame_width = int(frame_width)
+        self.depth_step = int(depth_step)
+        self._frame: list[int] = []
+        self._camera: list[tuple[float, float, float]] = []  # position_m, focal_px, principal x px
+        self._depth: dict[int, np.ndarray] = {}
+        self._capture_span: tuple[float, float] | None = None
+
+    def add(self, frame: int, camera: CameraMotion | None) -> None:
+        """Record frame ``frame``'s camera (``None``: a frame without odometry, skipped)."""
+        if camera is None:
+            return
+        c0 = camera.principal_x_px if camera.principal_x_px is not None else 0.5 * self.frame_width
+        if camera.capture_span_m is not None:
+            self._capture_span = (float(camera.capture_span_m[0]), float(camera.capture_span_m[1]))
+        self._frame.append(int(frame))
+        self._camera.append((float(camera.position_m), float(camera.focal_px), float(c0)))
+        if camera.depth_m is not None:
+            k = self.depth_step
+            self._depth[int(frame)] = np.asarray(camera.depth_m)[k // 2::k, k // 2::k].astype(np.float16)
+
+    def __len__(self) -> int:
+        return len(self._frame)
+
+    @property
+    def focal_px(self) -> float:
+        """The run's (median) horizontal focal length, px; NaN before the first frame."""
+        return float(np.median([c[1] for c in self._camera])) if self._camera else math.nan
+
+    def span_m(self, num_frames: int) -> tuple[float, float] | None:
+        """The stretch of row the run counts: the capture's own (``CameraMotion.capture_span_m``, from the
+        manifest) when it gives one; else the stretch the camera's centre covered in frames
+        [0, num_frames), from half a frame's travel before frame 0 to half a frame's travel after the
+        last (frames without odometry at either end extrapolated at the nearest frames' speed), the
+        centre-line rule's half-frame margins in metres. ``None`` with fewer than two frames of odometry."""
+        if self._capture_span is not None and self._frame:
+            return self._capture_span
+        if len(self._frame) < 2:
+            return None
+        f = np.asarray(self._frame, np.float64)
+        p = np.asarray([c[0] for c in self._camera])
+        v0 = (p[1] - p[0]) / (f[1] - f[0])
+        v1 = (p[-1] - p[-2]) / (f[-1] - f[-2])
+        start = p[0] - (f[0] + 0.5) * v0
+        end = p[-1] + (num_frames - 1 - f[-1] + 0.5) * v1
+        return (min(start, end), max(start, end))
+
+    def place(self, track: Track) -> tuple[float, float]:
+        """The track's position along the row, m (the travel's coordinate, as ``position_m``), and its
+        depth, m; ``(nan, nan)`` when none of its detected frames has odometry and depth at its box
+        (:meth:`place_all` of one track)."""
+        pos, depth = self.place_all([track])
+        return float(pos[0]), float(depth[0])
+
+    def place_all(self, tracks: Sequence[Track]) -> tuple[np.ndarray, np.ndarray]:
+        """(T,) positions along the row (m, the travel's coordinate, as ``position_m``) and (T,) depths (m)
+        of the tracks; NaN for a track none of whose detected frames has odometry and depth at its box.
+
+        A track's depth is the median over its detected frames (a leaf in front of the fruit in one
+        frame does not move it); its position is the median of the per-frame positions of the detections
+        nearest the principal point (the half of them, at least one), where an error in depth moves the
+        position least, leaving out boxes cut by the image's edge when it has others. The depth frames are
+        read once per frame for every track's boxes in it.
+        """
+        n = len(tracks)
+        pos, depth = np.full(n, np.nan), np.full(n, np.nan)
+        if n == 0 or not self._frame:
+            return pos, depth
+        frames = [t.frames[t.detected] for t in tracks]
+        seg = np.repeat(np.arange(n), [f.size for f in frames])
+        f = np.concatenate(frames).astype(np.int64)
+        boxes = np.concatenate([t.xyxy[t.detected] for t in tracks]).astype(np.float64).reshape(-1, 4)
+        index = np.full(max(self._frame) + 1, -1, np.int64)
+        index[np.asarray(self._frame)] = np.arange(len(self._frame))
+        j = np.where((f >= 0) & (f < index.size), index[np.clip(f, 0, index.size - 1)], -1)
+        keep = j >= 0
+        seg, f, boxes, j = seg[keep], f[keep], boxes[keep], j[keep]
+        z = np.full(f.size, np.nan)
+        k = self.depth_step
+        for frame in np.unique(f):
+            d = self._depth.get(int(frame))
+            if d is not None:
+                rows = np.flatnonzero(f == frame)
+                z[rows] = depth_at_boxes(d, boxes[rows] / k)
+        cam = np.asarray(self._camera, np.float64)[j] if j.size else np.zeros((0, 3))
+        offset = 0.5 * (boxes[:, 0] + boxes[:, 2]) - cam[:, 2]
+        # A box cut by the image's edge has its centre off the fruit's: such boxes place a track only when
+        # it has no other.
+        cut = (boxes[:, 0] <= 0.5) | (boxes[:, 2] >= self.frame_width - 0.5)
+        order = np.lexsort((np.abs(offset), cut, seg))  # by track, whole boxes nearest the principal point first
+        starts = np.searchsorted(seg[order], np.arange(n))
+        ends = np.searchsorted(seg[order], np.arange(n), side="right")
+        for t in range(n):
+            rows = order[starts[t]:ends[t]]
+            zt = z[rows]
+            zt = zt[np.isfinite(zt) & (zt > 0)]
+            if rows.size == 0 or zt.size == 0:
+                continue
+            depth[t] = np.median(zt)
+            whole = rows[~cut[rows]]
+            rows = whole if whole.size else rows
+            near = rows[: max(1, math.ceil(rows.size / 2))]
+            pos[t] = np.median(cam[near, 0] + self.sign * offset[near] * depth[t] / cam[near, 1])
+        return pos, depth
+
+    def track_position_m(self, track: Track) -> float:
+        """:meth:`place`'s position alone."""
+        return self.place(track)[0]
+
+    def frames_in_view(self, tracks: Sequence[Track], x_range: tuple[float, float]) -> np.ndarray:
+        """(T,) how many of the run's frames with odometry show each track's fruit with its centre inside
+        ``x_range`` (px): the frames a fruit at its place and depth is expected in view, whatever the
+        robot's speed did (a stop keeps it in view; a fast stretch passes it in two frames). NaN for a
+        track without a place (:meth:`place_all`)."""
+        pos, depth = self.place_all(tracks)
+        out = np.full(len(tracks), np.nan)
+        cam = np.asarray(self._camera, np.float64)
+        for t in np.flatnonzero(np.isfinite(pos)):
+            x = cam[:, 2] + self.sign * (pos[t] - cam[:, 0]) * cam[:, 1] / depth[t]
+            out[t] = np.count_nonzero((x >= x_range[0]) & (x < x_range[1]))
+        return out
+
+
+def _same_place_successors(tracks: Sequence[Track], pos: np.ndarray, depth: np.ndarray, focal_px: float,
+                           merge_widths: float, max_gap_frames: int = 3) -> np.ndarray:
+    """(T,) the track each track's fruit continues as (-1: none): B after A when B starts 1 to
+    ``max_gap_frames`` frames after A ended, their places on the row are within ``merge_widths`` fruit widths (box width x depth / f, the two
+    tracks' mean), their box centres at the same height in the image (within half a box height) and
+    their depths within 20 %; pairs taken greedily, nearest first, each track once as either end."""
+    n = len(tracks)
+    nxt = np.full(n, -1, np.int64)
+    if n < 2:
+        return nxt
+    first = np.array([t.first_frame for t in tracks])
+    last = np.array([t.last_frame for t in tracks])
+    det = [t.xyxy[t.detected].astype(np.float64) for t in tracks]
+    w = np.array([np.median(b[:, 2] - b[:, 0]) for b in det])
+    h = np.array([np.median(b[:, 3] - b[:, 1]) for b in det])
+    cy = np.array([np.median(0.5 * (b[:, 1] + b[:, 3])) for b in det])
+    width_m = w * depth / focal_px
+    allowed = merge_widths * 0.5 * (width_m[:, None] + width_m[None, :])
+    dpos = np.abs(pos[:, None] - pos[None, :])
+    gap = first[None, :] - last[:, None]
+    cand = ((gap >= 1) & (gap <= max_gap_frames) & (dpos <= allowed)
+            & (np.abs(cy[:, None] - cy[None, :]) <= 0.25 * (h[:, None] + h[None, :]))
+            & (np.abs(depth[:, None] - depth[None, :]) <= 0.2 * np.minimum(depth[:, None], depth[None, :])))
+    a, b = np.nonzero(cand)
+    tail = np.zeros(n, bool)
+    head = np.zeros(n, bool)
+    for j in np.argsort(dpos[a, b] / np.maximum(allowed[a, b], 1e-12), kind="stable"):
+        if not (tail[a[j]] or head[b[j]]):
+            tail[a[j]] = head[b[j]] = True
+            nxt[a[j]] = b[j]
+    return nxt
+
+
+def mark_row_positions(tracks: Sequence[Track], positions: RowPositions, num_frames: int,
+                       merge_widths: float = 0.0, fusion: str = "majority") -> list[Track]:
+    """Set ``counted`` on each track whose position along the row is known: inside the run's span
+    (:meth:`RowPositions.span_m`, start inclusive, end exclusive, so consecutive runs of a row partition
+    it), and ``row_x_m`` to that position in the capture's odometry coordinate. Tracks without a position
+    (no depth at their boxes) and runs without odometry keep the flag they have (the centre-line rule's).
+
+    With ``merge_widths`` > 0, placed tracks that are one fruit by their place (one starts at most 3 frames
+    after the other ended, places within ``merge_widths`` fruit widths, same image height and depth) are
+    first joined into one
+    track (:func:`pepperq.track.relink.join_chains`, quality re-fused with ``fusion``): a fruit the
+    tracker lost between two frames counts once, whatever the speed.
+    """
+    span = positions.span_m(num_frames)
+    if span is None or not tracks:
+        return list(tracks)
+    tracks = list(tracks)
+    pos, depth = positions.place_all(tracks)
+    placed = np.flatnonzero(np.isfinite(pos))
+    if merge_widths > 0 and placed.size > 1:
+        nxt = _same_place_successors([tracks[i] for i in placed], pos[placed], depth[placed], positions.focal_px,
+                                     merge_widths)
+        if (nxt >= 0).any():
+            joined = join_chains([tracks[i] for i in placed], nxt, fusion)
+            rest = [t for i, t in enumerate(tracks) if not np.isfinite(pos[i])]
+            tracks = sorted(joined + rest, key=lambda t: t.track_id)
+            pos, depth = positions.place_all(tracks)
+    out = []
+    for t, x in zip(tracks, pos):
+        if math.isfinite(x):
+            t = dataclasses.replace(t, counted=bool(span[0] <= x < span[1]), row_x_m=float(positions.sign * x))
+        out.append(t)
+    return out
