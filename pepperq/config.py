@@ -139,10 +139,10 @@ class TrackerConfig:
     count_rule: CountRule = "centre_line"
     #: Position of the counting line as a fraction of the image width.
     count_line_frac: float = 0.5
-    #: With "row_position": a track that starts at most 3 frames after another ended, its place on the row
-    #: within this many fruit widths of the other's, at the same height in the image and the same depth, is
-    #: the same fruit (the tracker lost it between frames: a fast robot, a leaf) and the two are joined
-    #: before counting; 0: off. (0.5 widths, or no frame limit, joined neighbouring fruit on slow rows.)
+    #: With "row_position": a track that starts after another ended, while that one's fruit is still in
+    #: view, its place on the row within this many fruit widths of the other's, at the same height in the
+    #: image and the same depth, is the same fruit (lost behind a leaf, or between two frames of a fast
+    #: robot): the two are joined before the tracks are confirmed and counted; 0: off.
     row_merge_widths: float = 0.25
     #: Offline re-linking after the run (beyond the paper): join a track that ended to one that
     #: started at most this many frames later near its predicted position; 0 disables it (paper).

@@ -38,10 +38,13 @@ TRAVEL_PX = 2400.0
 #: otherwise), so no stop zone is needed to keep a fruit leaving the frame from counting twice: with the stop
 #: zone a fast robot's fruit seen only near the left edge started no track (renderer-2 farm seed 1507, 1.5 fruit
 #: widths per frame, ground-truth boxes, odometry: -25.0 % with the centre line and the zone, +0.8 % without).
+#: Tracks at one place are joined before confirmation (``row_merge_widths``), after which a fruit needs only a
+#: tenth of its expected frames (``min_track_visible_frac`` 0.15 -> 0.1 on the same farm: -2.2 / -3.1 / -1.6 %
+#: -> +0.7 / 0.0 / -1.2 % at 0.2 / 1.0 / 1.5 fruit widths per frame).
 SWEEP_TRACKER = TrackerConfig(
     min_match_iou=0.2, merge_iou=0.3, boundary_containment=0.9, start_zone_frac=0.1, stop_zone_frac=0.0,
     max_unseen_frames=3, max_unseen_visible_frac=0.15, min_score=0.5, count_rule="row_position",
-    gate_distance=1.0, absorb_fragments=0.8, min_track_visible_frac=0.15, min_track_detections=1,
+    gate_distance=1.0, absorb_fragments=0.8, min_track_visible_frac=0.1, min_track_detections=1,
 )
 
 

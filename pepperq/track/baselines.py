@@ -18,7 +18,7 @@ import numpy as np
 
 from pepperq.track.building import tracks_from_log
 from pepperq.track.count_rule import mark_centre_line_crossings
-from pepperq.track.row_position import RowPositions, mark_row_positions
+from pepperq.track.row_position import RowPositions, join_same_place, mark_row_positions
 from pepperq.track.tracks import Track
 from pepperq.types import Detections
 
@@ -142,6 +142,6 @@ class BaselineTracker:
             if self.count_line_x is not None:
                 self._finished = mark_centre_line_crossings(self._finished, self._frame, self.count_line_x)
             if self._positions is not None:
-                self._finished = mark_row_positions(self._finished, self._positions, self._frame,
-                                                    self.row_merge_widths, self.quality_fusion)
+                joined = join_same_place(self._finished, self._positions, self.row_merge_widths, self.quality_fusion)
+                self._finished = mark_row_positions(joined, self._positions, self._frame)
         return self._finished

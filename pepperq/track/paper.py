@@ -63,7 +63,7 @@ from pepperq.track.fragments import absorb_parts, second_chance
 from pepperq.track.kernel import associate
 from pepperq.track.motion import CameraMotion, ImageShiftEstimator, TrackMotion
 from pepperq.track.relink import merge_forward_backward, relink_tracks
-from pepperq.track.row_position import RowPositions, mark_row_positions
+from pepperq.track.row_position import RowPositions, join_same_place, mark_row_positions
 from pepperq.track.tracks import Track, fuse_quality
 from pepperq.types import DIRECTIONS, Detections, Direction
 
@@ -633,15 +633,18 @@ class PaperTracker:
         self._log = []
         line_x = self.frame_size[0] * cfg.count_line_frac if cfg.count_rule != "all_tracks" else None
         limits = cfg.mean_score_limits(self.num_qualities)
-        if self._speed_free:
+        relink = cfg.relink_max_gap_frames > 0 or cfg.relink_max_overlap_frames > 0
+        joining = self._positions is not None and cfg.row_merge_widths > 0
+        if self._speed_free or relink or joining:
             tracks = tracks_from_log(frame, ids, boxes, scores, probs, detected, fusion=cfg.quality_fusion)
-            tracks = self._speed_free_finish(tracks, limits)
-            if line_x is not None:
-                tracks = mark_centre_line_crossings(tracks, self._frame, line_x)
-        elif cfg.relink_max_gap_frames > 0 or cfg.relink_max_overlap_frames > 0:
-            tracks = tracks_from_log(frame, ids, boxes, scores, probs, detected, fusion=cfg.quality_fusion)
-            tracks = relink_tracks(tracks, cfg, direction=self.direction)
-            tracks = filter_tracks(tracks, cfg.min_track_detections, limits)
+            if joining:  # before confirmation: a fruit lost behind a leaf is confirmed on all its detections
+                tracks = join_same_place(tracks, self._positions, cfg.row_merge_widths, cfg.quality_fusion)
+            if self._speed_free:
+                tracks = self._speed_free_finish(tracks, limits)
+            else:
+                if relink:
+                    tracks = relink_tracks(tracks, cfg, direction=self.direction)
+                tracks = filter_tracks(tracks, cfg.min_track_detections, limits)
             if line_x is not None:
                 tracks = mark_centre_line_crossings(tracks, self._frame, line_x)
         else:
@@ -650,7 +653,7 @@ class PaperTracker:
                                      min_mean_score=limits, count_line_x=line_x,
                                      num_frames=self._frame)
         if self._positions is not None:
-            tracks = mark_row_positions(tracks, self._positions, self._frame, cfg.row_merge_widths, cfg.quality_fusion)
+            tracks = mark_row_positions(tracks, self._positions, self._frame)
         self._keep(np.zeros(self._act_ids.size, bool))
         self._finished = tracks
         log.debug("tracker finished after %d frames: %d tracks", self._frame, len(tracks))

@@ -22,7 +22,7 @@ from pepperq.track.relink import join_chains
 from pepperq.track.tracks import Track
 from pepperq.types import CameraMotion, Direction
 
-__all__ = ["RowPositions", "mark_row_positions"]
+__all__ = ["RowPositions", "join_same_place", "mark_row_positions"]
 
 
 class RowPositions:
@@ -123,10 +123,18 @@ class RowPositions:
                 rows = np.flatnonzero(f == frame)
                 z[rows] = depth_at_boxes(d, boxes[rows] / k)
         cam = np.asarray(self._camera, np.float64)[j] if j.size else np.zeros((0, 3))
-        offset = 0.5 * (boxes[:, 0] + boxes[:, 2]) - cam[:, 2]
-        # A box cut by the image's edge has its centre off the fruit's: such boxes place a track only when
-        # it has no other.
-        cut = (boxes[:, 0] <= 0.5) | (boxes[:, 2] >= self.frame_width - 0.5)
+        # A box cut by the image's edge has its centre off the fruit's: its centre is put half a fruit width
+        # in from its inner edge (the width from its height, at the run's width / height ratio of whole
+        # boxes), and it places a track only when the track has no whole box.
+        cut_left, cut_right = boxes[:, 0] <= 0.5, boxes[:, 2] >= self.frame_width - 0.5
+        cut = cut_left | cut_right
+        wh = boxes[:, 2:] - boxes[:, :2]
+        whole = ~cut & (wh[:, 1] > 0)
+        ratio = float(np.median(wh[whole, 0] / wh[whole, 1])) if whole.any() else 1.0
+        half = 0.5 * np.maximum(ratio * wh[:, 1], wh[:, 0])
+        centre = np.where(cut_left & ~cut_right, boxes[:, 2] - half,
+                          np.where(cut_right & ~cut_left, boxes[:, 0] + half, 0.5 * (boxes[:, 0] + boxes[:, 2])))
+        offset = centre - cam[:, 2]
         order = np.lexsort((np.abs(offset), cut, seg))  # by track, whole boxes nearest the principal point first
         starts = np.searchsorted(seg[order], np.arange(n))
         ends = np.searchsorted(seg[order], np.arange(n), side="right")
@@ -162,11 +170,12 @@ class RowPositions:
 
 
 def _same_place_successors(tracks: Sequence[Track], pos: np.ndarray, depth: np.ndarray, focal_px: float,
-                           merge_widths: float, max_gap_frames: int = 3) -> np.ndarray:
+                           merge_widths: float, max_gap_frames: np.ndarray, depth_tol: float = 0.2) -> np.ndarray:
     """(T,) the track each track's fruit continues as (-1: none): B after A when B starts 1 to
-    ``max_gap_frames`` frames after A ended, their places on the row are within ``merge_widths`` fruit widths (box width x depth / f, the two
-    tracks' mean), their box centres at the same height in the image (within half a box height) and
-    their depths within 20 %; pairs taken greedily, nearest first, each track once as either end."""
+    ``max_gap_frames[A]`` frames after A ended (the frames A's fruit is in view: both are parts of one
+    pass), their places on the row are within ``merge_widths`` fruit widths (box width x depth / f, the
+    wider track's), their box centres at the same height in the image (within half a box height) and
+    their depths within ``depth_tol``; pairs taken greedily, nearest first, each track once as either end."""
     n = len(tracks)
     nxt = np.full(n, -1, np.int64)
     if n < 2:
@@ -178,12 +187,13 @@ def _same_place_successors(tracks: Sequence[Track], pos: np.ndarray, depth: np.n
     h = np.array([np.median(b[:, 3] - b[:, 1]) for b in det])
     cy = np.array([np.median(0.5 * (b[:, 1] + b[:, 3])) for b in det])
     width_m = w * depth / focal_px
-    allowed = merge_widths * 0.5 * (width_m[:, None] + width_m[None, :])
+    allowed = merge_widths * np.maximum(width_m[:, None], width_m[None, :])  # a box cut by an edge is narrower
     dpos = np.abs(pos[:, None] - pos[None, :])
     gap = first[None, :] - last[:, None]
-    cand = ((gap >= 1) & (gap <= max_gap_frames) & (dpos <= allowed)
+    max_gap = np.nan_to_num(np.asarray(max_gap_frames, np.float64), nan=0.0)[:, None]
+    cand = ((gap >= 1) & (gap <= max_gap) & (dpos <= allowed)
             & (np.abs(cy[:, None] - cy[None, :]) <= 0.25 * (h[:, None] + h[None, :]))
-            & (np.abs(depth[:, None] - depth[None, :]) <= 0.2 * np.minimum(depth[:, None], depth[None, :])))
+            & (np.abs(depth[:, None] - depth[None, :]) <= depth_tol * np.minimum(depth[:, None], depth[None, :])))
     a, b = np.nonzero(cand)
     tail = np.zeros(n, bool)
     head = np.zeros(n, bool)
@@ -194,35 +204,41 @@ def _same_place_successors(tracks: Sequence[Track], pos: np.ndarray, depth: np.n
     return nxt
 
 
-def mark_row_positions(tracks: Sequence[Track], positions: RowPositions, num_frames: int,
-                       merge_widths: float = 0.0, fusion: str = "majority") -> list[Track]:
+def join_same_place(tracks: Sequence[Track], positions: RowPositions, merge_widths: float,
+                    fusion: str = "majority") -> list[Track]:
+    """Join placed tracks that are one fruit by their place: one starts after the other ended, within the
+    frames the fruit is in view, their places within ``merge_widths`` fruit widths, at the same image
+    height and depth (:func:`pepperq.track.relink.join_chains`, quality re-fused with ``fusion``). A
+    fruit the tracker lost behind a leaf or between two frames of a fast robot is then one track, counted
+    once and confirmed on all its detections. Tracks without a place are kept as they are.
+    """
+    tracks = list(tracks)
+    if merge_widths <= 0 or len(tracks) < 2 or not len(positions):
+        return tracks
+    pos, depth = positions.place_all(tracks)
+    placed = np.flatnonzero(np.isfinite(pos))
+    if placed.size < 2:
+        return tracks
+    sub = [tracks[i] for i in placed]
+    in_view = positions.frames_in_view(sub, (0.0, positions.frame_width))
+    nxt = _same_place_successors(sub, pos[placed], depth[placed], positions.focal_px, merge_widths, in_view)
+    if not (nxt >= 0).any():
+        return tracks
+    rest = [t for i, t in enumerate(tracks) if not np.isfinite(pos[i])]
+    return sorted(join_chains(sub, nxt, fusion) + rest, key=lambda t: t.track_id)
+
+
+def mark_row_positions(tracks: Sequence[Track], positions: RowPositions, num_frames: int) -> list[Track]:
     """Set ``counted`` on each track whose position along the row is known: inside the run's span
     (:meth:`RowPositions.span_m`, start inclusive, end exclusive, so consecutive runs of a row partition
     it), and ``row_x_m`` to that position in the capture's odometry coordinate. Tracks without a position
     (no depth at their boxes) and runs without odometry keep the flag they have (the centre-line rule's).
-
-    With ``merge_widths`` > 0, placed tracks that are one fruit by their place (one starts at most 3 frames
-    after the other ended, places within ``merge_widths`` fruit widths, same image height and depth) are
-    first joined into one
-    track (:func:`pepperq.track.relink.join_chains`, quality re-fused with ``fusion``): a fruit the
-    tracker lost between two frames counts once, whatever the speed.
     """
     span = positions.span_m(num_frames)
     if span is None or not tracks:
         return list(tracks)
-    tracks = list(tracks)
-    pos, depth = positions.place_all(tracks)
-    placed = np.flatnonzero(np.isfinite(pos))
-    if merge_widths > 0 and placed.size > 1:
-        nxt = _same_place_successors([tracks[i] for i in placed], pos[placed], depth[placed], positions.focal_px,
-                                     merge_widths)
-        if (nxt >= 0).any():
-            joined = join_chains([tracks[i] for i in placed], nxt, fusion)
-            rest = [t for i, t in enumerate(tracks) if not np.isfinite(pos[i])]
-            tracks = sorted(joined + rest, key=lambda t: t.track_id)
-            pos, depth = positions.place_all(tracks)
     out = []
-    for t, x in zip(tracks, pos):
+    for t, x in zip(tracks, positions.place_all(tracks)[0]):
         if math.isfinite(x):
             t = dataclasses.replace(t, counted=bool(span[0] <= x < span[1]), row_x_m=float(positions.sign * x))
         out.append(t)

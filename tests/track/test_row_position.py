@@ -12,7 +12,7 @@ from pepperq.config import TrackerConfig
 from pepperq.simulate.detections import parallax_sequence
 from pepperq.track import PaperTracker
 from pepperq.track.count_rule import mark_centre_line_crossings
-from pepperq.track.row_position import RowPositions, mark_row_positions
+from pepperq.track.row_position import RowPositions, join_same_place, mark_row_positions
 from pepperq.track.registry import make_tracker
 from pepperq.track.sequence import track_sequence
 from pepperq.track.tracks import Track
@@ -186,23 +186,27 @@ def test_the_track_store_gets_the_place_on_the_row():
     assert table[1]["position_m"] == pytest.approx(6 * 1.0 / 20)  # frame 6 is the nearest the centre
 
 
-def test_tracks_lost_between_frames_at_one_place_are_one_fruit():
-    """A fruit the tracker lost for a frame (two tracks, 2 frames apart, one place, height and depth) counts
-    once; a fruit above it, one a fruit width along, and one seen again 5 frames later stay their own."""
+def test_tracks_lost_behind_a_leaf_at_one_place_are_one_fruit():
+    """A fruit the tracker lost for a while (two tracks of one pass, one place, height and depth) is one
+    track; a fruit above it, one a fruit width along and one behind it (another depth) stay their own."""
     p = 0.02 * np.arange(30)
-    rp = _positions(_cameras(p))
+    near, far = np.full((H, W), 0.5, np.float32), np.full((H, W), 0.65, np.float32)
+    rp = _positions([CameraMotion(float(q), F, far if 14 <= i < 18 else near, C0) for i, q in enumerate(p)])
 
-    def at(track_id, x, frames, y=200.0):
-        t = _track(track_id, frames, [_image_x(x, p[f]) for f in frames])
-        return dataclasses.replace(t, xyxy=t.xyxy + np.float32([0, y - 200.0, 0, y - 200.0]))
+    def at(track_id, x, frames, y=200.0, z=0.5):
+        t = _track(track_id, frames, [_image_x(x, p[f], z) for f in frames])
+        return dataclasses.replace(t, xyxy=t.xyxy + np.float32([0, y - 220.0, 0, y - 220.0]))
 
-    a, b = at(1, 0.3, range(8, 12)), at(2, 0.302, range(14, 18))  # lost for frames 12-13
-    above = at(3, 0.3, range(14, 18), y=300.0)
-    along = at(4, 0.3 + 0.04, range(14, 18))  # a fruit width (40 px at 0.5 m = 0.04 m) along
-    later = at(5, 0.3, range(23, 26))  # 5 frames after b ended
-    out = mark_row_positions([a, b, above, along, later], rp, 30, merge_widths=0.25)
+    a, b = at(1, 0.3, range(8, 12)), at(2, 0.302, range(20, 24))  # lost for frames 12-19
+    above = at(3, 0.3, range(24, 28), y=100.0)
+    along = at(4, 0.3 + 0.04, range(24, 28))  # a fruit width (40 px at 0.5 m = 0.04 m) along
+    behind = at(5, 0.3, range(14, 18), z=0.65)  # between a and b, at a's place and height, further back
+    tracks = [a, b, above, along, behind]
+    assert rp.place(behind) == pytest.approx((0.3, 0.65), abs=1e-3)
+    out = join_same_place(tracks, rp, 0.25)
     assert [t.track_id for t in out] == [1, 3, 4, 5]
-    assert out[0].frames.tolist() == list(range(8, 18)) and out[0].num_detections == 8
-    assert not out[0].detected[4:6].any()  # the frames it was lost
-    assert out[0].row_x_m == pytest.approx(0.301, abs=2e-3)
-    assert len(mark_row_positions([a, b, above, along, later], rp, 30, merge_widths=0.0)) == 5
+    assert out[0].frames.tolist() == list(range(8, 24)) and out[0].num_detections == 8
+    assert not out[0].detected[4:12].any()  # the frames it was lost
+    (first,) = mark_row_positions(out[:1], rp, 30)
+    assert first.row_x_m == pytest.approx(0.301, abs=2e-3)
+    assert len(join_same_place(tracks, rp, 0.0)) == 5
