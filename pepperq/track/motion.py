@@ -26,8 +26,8 @@ import numpy as np
 from pepperq.track.shift import shift_modes
 from pepperq.types import CameraMotion
 
-__all__ = ["CameraMotion", "ImageShiftEstimator", "TrackMotion", "box_flow", "depth_at_boxes", "estimate_shift",
-           "odometry_shifts"]
+__all__ = ["CameraMotion", "ImageShiftEstimator", "TrackMotion", "box_flow", "box_sample_grid", "depth_at_boxes",
+           "estimate_shift", "median_valid", "odometry_shifts"]
 
 log = logging.getLogger(__name__)
 
@@ -107,20 +107,33 @@ def depth_at_boxes(depth: np.ndarray, boxes: np.ndarray) -> np.ndarray:
 
     The middle half and the median keep a leaf across a box's edge from setting its depth.
     """
-    m = boxes.shape[0]
-    out = np.full(m, np.nan)
-    if m == 0:
-        return out
-    h, w = depth.shape
+    if boxes.shape[0] == 0:
+        return np.full(0, np.nan)
+    ys, xs = box_sample_grid(boxes, *depth.shape)
+    return median_valid(depth[ys[:, :, None], xs[:, None, :]].reshape(boxes.shape[0], -1))
+
+
+def box_sample_grid(boxes: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 5) rows and (M, 5) columns of a 5 x 5 grid inside the middle half of each box, clipped to the
+    image (the samples of :func:`depth_at_boxes`)."""
     t = (np.arange(5) + 0.5) / 5.0 * 0.5 + 0.25
     cx = boxes[:, 0:1] + (boxes[:, 2:3] - boxes[:, 0:1]) * t[None, :]
     cy = boxes[:, 1:2] + (boxes[:, 3:4] - boxes[:, 1:2]) * t[None, :]
-    xs = np.clip(np.rint(cx).astype(np.int64), 0, w - 1)
-    ys = np.clip(np.rint(cy).astype(np.int64), 0, h - 1)
-    samples = depth[ys[:, :, None], xs[:, None, :]].reshape(m, -1).astype(np.float64)
-    samples[~np.isfinite(samples) | (samples <= 0)] = np.nan
-    valid = np.isfinite(samples).any(axis=1)
-    out[valid] = np.nanmedian(samples[valid], axis=1)
+    xs = np.clip(np.rint(cx).astype(np.int64), 0, width - 1)
+    ys = np.clip(np.rint(cy).astype(np.int64), 0, height - 1)
+    return ys, xs
+
+
+def median_valid(samples: np.ndarray) -> np.ndarray:
+    """(M,) the median of each row's finite, positive samples; NaN for a row with none. (np.nanmedian is
+    ~40x slower on many small rows: here the row is sorted with the invalid ones last.)"""
+    samples = np.asarray(samples, np.float64).copy()
+    out = np.full(samples.shape[0], np.nan)
+    samples[~np.isfinite(samples) | (samples <= 0)] = np.inf
+    samples.sort(axis=1)
+    k = np.isfinite(samples).sum(axis=1)
+    rows = np.flatnonzero(k > 0)
+    out[rows] = 0.5 * (samples[rows, (k[rows] - 1) // 2] + samples[rows, k[rows] // 2])
     return out
 
 

@@ -17,12 +17,28 @@ from typing import Sequence
 
 import numpy as np
 
-from pepperq.track.motion import depth_at_boxes
+from pepperq.track.motion import box_sample_grid, depth_at_boxes, median_valid
 from pepperq.track.relink import join_chains
 from pepperq.track.tracks import Track
 from pepperq.types import CameraMotion, Direction
 
-__all__ = ["RowPositions", "join_same_place", "mark_row_positions"]
+__all__ = ["RowPositions", "group_median", "join_same_place", "mark_row_positions"]
+
+
+def group_median(values: np.ndarray, groups: np.ndarray, n: int) -> np.ndarray:
+    """(n,) the median of ``values`` in each group ``0..n-1`` (NaN for an empty group), in one sort."""
+    out = np.full(n, np.nan)
+    if values.size == 0:
+        return out
+    order = np.lexsort((values, groups))
+    v, g = values[order], groups[order]
+    count = np.bincount(g, minlength=n)
+    start = np.cumsum(count) - count
+    has = count > 0
+    lo = v[start[has] + (count[has] - 1) // 2]
+    hi = v[start[has] + count[has] // 2]
+    out[has] = 0.5 * (lo + hi)
+    return out
 
 
 class RowPositions:
@@ -45,6 +61,7 @@ class RowPositions:
         self._camera: list[tuple[float, float, float]] = []  # position_m, focal_px, principal x px
         self._depth: dict[int, np.ndarray] = {}
         self._capture_span: tuple[float, float] | None = None
+        self._stack: tuple | None = None  # (depth frames stacked, frame -> index, array), rebuilt when one is added
 
     def add(self, frame: int, camera: CameraMotion | None) -> None:
         """Record frame ``frame``'s camera (``None``: a frame without odometry, skipped)."""
@@ -66,6 +83,33 @@ class RowPositions:
     def focal_px(self) -> float:
         """The run's (median) horizontal focal length, px; NaN before the first frame."""
         return float(np.median([c[1] for c in self._camera])) if self._camera else math.nan
+
+    def _box_depths(self, frames: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """(R,) each box's depth in its frame (:func:`~pepperq.track.motion.depth_at_boxes` on the kept
+        depth frames, all boxes in one gather); NaN where the frame has no depth."""
+        z = np.full(frames.size, np.nan)
+        if not self._depth or frames.size == 0:
+            return z
+        if self._stack is None or self._stack[0] != len(self._depth):
+            keys = sorted(self._depth)
+            shapes = {self._depth[f].shape for f in keys}
+            if len(shapes) > 1:  # depth frames of several sizes: one by one
+                self._stack = (len(self._depth), None, None)
+            else:
+                self._stack = (len(self._depth), {f: i for i, f in enumerate(keys)},
+                               np.stack([self._depth[f] for f in keys]))
+        _, index, stack = self._stack
+        if stack is None:
+            for frame in np.unique(frames):
+                if int(frame) in self._depth:
+                    rows = frames == frame
+                    z[rows] = depth_at_boxes(self._depth[int(frame)], boxes[rows] / self.depth_step)
+            return z
+        d = np.array([index.get(int(f), -1) for f in frames], np.int64)
+        rows = np.flatnonzero(d >= 0)
+        ys, xs = box_sample_grid(boxes[rows] / self.depth_step, stack.shape[1], stack.shape[2])
+        z[rows] = median_valid(stack[d[rows, None, None], ys[:, :, None], xs[:, None, :]].reshape(rows.size, -1))
+        return z
 
     def span_m(self, num_frames: int) -> tuple[float, float] | None:
         """The stretch of row the run counts: the capture's own (``CameraMotion.capture_span_m``, from the
@@ -103,9 +147,8 @@ class RowPositions:
         read once per frame for every track's boxes in it.
         """
         n = len(tracks)
-        pos, depth = np.full(n, np.nan), np.full(n, np.nan)
         if n == 0 or not self._frame:
-            return pos, depth
+            return np.full(n, np.nan), np.full(n, np.nan)
         frames = [t.frames[t.detected] for t in tracks]
         seg = np.repeat(np.arange(n), [f.size for f in frames])
         f = np.concatenate(frames).astype(np.int64)
@@ -115,13 +158,7 @@ class RowPositions:
         j = np.where((f >= 0) & (f < index.size), index[np.clip(f, 0, index.size - 1)], -1)
         keep = j >= 0
         seg, f, boxes, j = seg[keep], f[keep], boxes[keep], j[keep]
-        z = np.full(f.size, np.nan)
-        k = self.depth_step
-        for frame in np.unique(f):
-            d = self._depth.get(int(frame))
-            if d is not None:
-                rows = np.flatnonzero(f == frame)
-                z[rows] = depth_at_boxes(d, boxes[rows] / k)
+        z = self._box_depths(f, boxes)
         cam = np.asarray(self._camera, np.float64)[j] if j.size else np.zeros((0, 3))
         # A box cut by the image's edge has its centre off the fruit's: its centre is put half a fruit width
         # in from its inner edge (the width from its height, at the run's width / height ratio of whole
@@ -135,32 +172,33 @@ class RowPositions:
         centre = np.where(cut_left & ~cut_right, boxes[:, 2] - half,
                           np.where(cut_right & ~cut_left, boxes[:, 0] + half, 0.5 * (boxes[:, 0] + boxes[:, 2])))
         offset = centre - cam[:, 2]
-        order = np.lexsort((np.abs(offset), cut, seg))  # by track, whole boxes nearest the principal point first
-        starts = np.searchsorted(seg[order], np.arange(n))
-        ends = np.searchsorted(seg[order], np.arange(n), side="right")
-        for t in range(n):
-            rows = order[starts[t]:ends[t]]
-            zt = z[rows]
-            zt = zt[np.isfinite(zt) & (zt > 0)]
-            if rows.size == 0 or zt.size == 0:
-                continue
-            depth[t] = np.median(zt)
-            whole = rows[~cut[rows]]
-            rows = whole if whole.size else rows
-            near = rows[: max(1, math.ceil(rows.size / 2))]
-            pos[t] = np.median(cam[near, 0] + self.sign * offset[near] * depth[t] / cam[near, 1])
+        # The track's depth: the median of its valid box depths.
+        valid = np.isfinite(z) & (z > 0)
+        depth = group_median(z[valid], seg[valid], n)
+        # Its position: the median over its whole boxes nearest the principal point (the half of them, at
+        # least one; all its boxes when none is whole).
+        order = np.lexsort((np.abs(offset), cut, seg))
+        count = np.bincount(seg, minlength=n)
+        n_whole = np.bincount(seg, weights=~cut, minlength=n).astype(np.int64)
+        use = np.where(n_whole > 0, np.ceil(n_whole / 2), np.ceil(count / 2)).astype(np.int64)
+        rank = np.empty(order.size, np.int64)
+        rank[order] = np.arange(order.size) - (np.cumsum(count) - count)[seg[order]]
+        near = (rank < use[seg]) & np.isfinite(depth[seg])
+        est = cam[near, 0] + self.sign * offset[near] * depth[seg[near]] / cam[near, 1]
+        pos = group_median(est, seg[near], n)
         return pos, depth
 
     def track_position_m(self, track: Track) -> float:
         """:meth:`place`'s position alone."""
         return self.place(track)[0]
 
-    def frames_in_view(self, tracks: Sequence[Track], x_range: tuple[float, float]) -> np.ndarray:
+    def frames_in_view(self, tracks: Sequence[Track], x_range: tuple[float, float],
+                       places: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """(T,) how many of the run's frames with odometry show each track's fruit with its centre inside
         ``x_range`` (px): the frames a fruit at its place and depth is expected in view, whatever the
         robot's speed did (a stop keeps it in view; a fast stretch passes it in two frames). NaN for a
-        track without a place (:meth:`place_all`)."""
-        pos, depth = self.place_all(tracks)
+        track without a place. ``places``: the tracks' :meth:`place_all`, when already known."""
+        pos, depth = places if places is not None else self.place_all(tracks)
         out = np.full(len(tracks), np.nan)
         cam = np.asarray(self._camera, np.float64)
         for t in np.flatnonzero(np.isfinite(pos)):
@@ -182,10 +220,11 @@ def _same_place_successors(tracks: Sequence[Track], pos: np.ndarray, depth: np.n
         return nxt
     first = np.array([t.first_frame for t in tracks])
     last = np.array([t.last_frame for t in tracks])
-    det = [t.xyxy[t.detected].astype(np.float64) for t in tracks]
-    w = np.array([np.median(b[:, 2] - b[:, 0]) for b in det])
-    h = np.array([np.median(b[:, 3] - b[:, 1]) for b in det])
-    cy = np.array([np.median(0.5 * (b[:, 1] + b[:, 3])) for b in det])
+    b = np.concatenate([t.xyxy[t.detected] for t in tracks]).astype(np.float64).reshape(-1, 4)
+    seg = np.repeat(np.arange(n), [t.num_detections for t in tracks])
+    w = group_median(b[:, 2] - b[:, 0], seg, n)
+    h = group_median(b[:, 3] - b[:, 1], seg, n)
+    cy = group_median(0.5 * (b[:, 1] + b[:, 3]), seg, n)
     width_m = w * depth / focal_px
     allowed = merge_widths * np.maximum(width_m[:, None], width_m[None, :])  # a box cut by an edge is narrower
     dpos = np.abs(pos[:, None] - pos[None, :])
@@ -220,7 +259,7 @@ def join_same_place(tracks: Sequence[Track], positions: RowPositions, merge_widt
     if placed.size < 2:
         return tracks
     sub = [tracks[i] for i in placed]
-    in_view = positions.frames_in_view(sub, (0.0, positions.frame_width))
+    in_view = positions.frames_in_view(sub, (0.0, positions.frame_width), (pos[placed], depth[placed]))
     nxt = _same_place_successors(sub, pos[placed], depth[placed], positions.focal_px, merge_widths, in_view)
     if not (nxt >= 0).any():
         return tracks
