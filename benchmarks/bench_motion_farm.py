@@ -32,18 +32,6 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
-def _config(args):
-    from pepperq.config import TrackerConfig, from_mapping, load_farm_config
-    from pepperq.evaluate.motion_sweep import SWEEP_TRACKER
-
-    cfg = load_farm_config(args.farm_config).tracker if args.farm_config else SWEEP_TRACKER
-    over = {}
-    for item in args.set or ():
-        key, _, value = item.partition("=")
-        over[key.strip()] = json.loads(value)
-    return from_mapping(TrackerConfig, {**dataclasses.asdict(cfg), **over}, "--set") if over else cfg
-
-
 def _detector(args):
     if args.detections != "model":
         return None
@@ -62,16 +50,35 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--detections-cache", default=None, help="with --detections model: keep detections here")
     p.add_argument("--farm-config", default=None, help="tracker settings from this farm TOML (default: the sweep's)")
-    p.add_argument("--set", action="append", metavar="KEY=JSON", help="override one tracker setting")
+    p.add_argument("--tracker-json", default=None, help="tune-tracker JSON output (its best_config)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override one tracker setting, as pepperq evaluate-counts --set (TOML value)")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
 
+    from pepperq.config import ConfigError
+    from pepperq.evaluate.cli import tracker_config
     from pepperq.evaluate.counting import capture_qualities, load_sequences, run_tracker
-    from pepperq.evaluate.motion_sweep import variants
+    from pepperq.evaluate.motion_sweep import SWEEP_TRACKER, variants
 
     farm = Path(args.farm)
-    index = json.loads((farm / "index.json").read_text(encoding="utf-8"))
-    base = _config(args)
+    try:
+        index = json.loads((farm / "index.json").read_text(encoding="utf-8"))
+        cells = index["cells"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        p.error(f"{farm / 'index.json'}: not a make_motion_farm.py index ({exc})")
+    known = [c["name"] for c in cells]
+    missing = sorted(set(args.cells or ()) - set(known))
+    if missing:
+        p.error(f"--cells: {missing} not in {farm / 'index.json'} (it has {known})")
+    absent = [str(farm / c["captures"]) for c in cells if (not args.cells or c["name"] in args.cells)
+              and not (farm / c["captures"]).is_dir()]
+    if absent:
+        p.error(f"{farm / 'index.json'} lists cells whose captures are not there: {absent}")
+    try:
+        base = tracker_config(args, default=SWEEP_TRACKER)
+    except ConfigError as exc:
+        p.error(str(exc))
     cols = variants(base)
     names = list(args.variants) if args.variants else ["plain", "detections", "odometry", "auto", "bytetrack",
                                                        "botsort"]
@@ -88,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"count error % total (mean |sub-region| %), {args.detections} boxes; settings: "
           f"{'farm config' if args.farm_config else 'SWEEP_TRACKER'} {args.set or ''}")
     print(head)
-    for cell in index["cells"]:
+    for cell in cells:
         if args.cells and cell["name"] not in args.cells:
             continue
         path = farm / cell["captures"]

@@ -33,7 +33,7 @@ from pepperq.track.registry import tracker_names
 from pepperq.types import QualityClasses
 
 
-def _tracker_config(args: argparse.Namespace, default: TrackerConfig | None = None) -> TrackerConfig:
+def tracker_config(args: argparse.Namespace, default: TrackerConfig | None = None) -> TrackerConfig:
     """The tracker settings the command runs: ``--farm-config``'s, else ``default`` (the paper's when
     ``None``); ``--tracker-json`` replaces them; ``--set`` overrides single fields of the result."""
     cfg = load_farm_config(args.farm_config).tracker if args.farm_config else (default or TrackerConfig())
@@ -144,7 +144,7 @@ def _sequences(args: argparse.Namespace, with_images: bool = False, with_cameras
 def _evaluate_counts(args: argparse.Namespace) -> int:
     from pepperq.evaluate.counting import evaluate_counts
 
-    cfg = _tracker_config(args)
+    cfg = tracker_config(args)
     seqs, q = _sequences(args, with_images=cfg.motion_needs_images,
                          with_cameras=cfg.needs_odometry)
     table = evaluate_counts(seqs, cfg, q, tracker=args.tracker, frame_step=args.frame_step, with_mot=args.mot,
@@ -169,7 +169,7 @@ def _tune(args: argparse.Namespace) -> int:
     from pepperq.evaluate.counting import (DEFAULT_MEAN_SCORE_VALUES, evaluate_counts, tune_mean_score_per_quality,
                                            tune_tracker)
 
-    base = _tracker_config(args)
+    base = tracker_config(args)
     train, q = _sequences(args)
     best, results = tune_tracker(train, base, q, TUNING_GRIDS[args.grid], workers=args.workers)
     print(f"train split: {len(train)} sub-regions; {len(results)} grid points ({args.grid} grid)")
@@ -202,7 +202,7 @@ def _tune(args: argparse.Namespace) -> int:
 def _compare(args: argparse.Namespace) -> int:
     from pepperq.evaluate.counting import evaluate_counts
 
-    cfg = _tracker_config(args)
+    cfg = tracker_config(args)
     seqs, q = _sequences(args)
     rows = []
     for name in args.trackers:
@@ -243,7 +243,7 @@ def _per_rate(cfg: TrackerConfig, step: int) -> TrackerConfig:
 def _sweep(args: argparse.Namespace) -> int:
     from pepperq.evaluate.counting import evaluate_counts
 
-    cfg = _tracker_config(args)
+    cfg = tracker_config(args)
     variants = {
         "plain": dataclasses.replace(cfg, motion="none"),
         "compensated": dataclasses.replace(cfg, motion=cfg.motion if cfg.motion_on else "phase"),
@@ -308,7 +308,7 @@ def _motion_sweep(args: argparse.Namespace) -> int:
         _write_json(args.json, {**docs[0], "rows": rows, "max_abs_error_pct": worst, "tracker_seconds": secs,
                                 "joined_from": [str(p) for p in args.from_json]})
         return 0
-    base = _tracker_config(args, default=SWEEP_TRACKER)  # --set alone overrides the sweep's own settings
+    base = tracker_config(args, default=SWEEP_TRACKER)  # --set alone overrides the sweep's own settings
     names = list(args.variants) if args.variants else list(variants(base))
     unknown = sorted(set(names) - set(variants(base)))
     if unknown:
@@ -334,7 +334,7 @@ def _motion_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-_HAND_COUNTS_PARTS = hand_counts_cli.CliParts(_tracker_config, _detector, _qualities, _write_json)
+_HAND_COUNTS_PARTS = hand_counts_cli.CliParts(tracker_config, _detector, _qualities, _write_json)
 
 
 def register(subparsers) -> None:

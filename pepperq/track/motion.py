@@ -127,7 +127,7 @@ def box_sample_grid(boxes: np.ndarray, height: int, width: int) -> tuple[np.ndar
 def median_valid(samples: np.ndarray) -> np.ndarray:
     """(M,) the median of each row's finite, positive samples; NaN for a row with none. (np.nanmedian is
     ~40x slower on many small rows: here the row is sorted with the invalid ones last.)"""
-    samples = np.asarray(samples, np.float64).copy()
+    samples = np.array(samples, np.float64)  # a copy: sorted in place below
     out = np.full(samples.shape[0], np.nan)
     samples[~np.isfinite(samples) | (samples <= 0)] = np.inf
     samples.sort(axis=1)

@@ -5,8 +5,9 @@ stretch of row the run covers. That position is the camera's plus the track's of
 point scaled by its depth, ``p + s (c_x - c_0) Z / f``, so it is known from a single detection anywhere in
 the frame: a fruit seen only near an image edge (a fast robot, a leaf in front of it while it passed the
 centre) is placed as well as one seen crossing the centre line, and nothing is extrapolated at a velocity
-measured over two or three frames. Two tracks at one place that were never seen in the same frame are one
-fruit the tracker lost between frames, and are joined before counting.
+measured over two or three frames. Two tracks at one place, the second starting after the first ended while
+its fruit was still in view, are one fruit the tracker lost (a leaf, a fast robot), and are joined before the
+tracks are confirmed and counted.
 """
 
 from __future__ import annotations
@@ -91,13 +92,14 @@ class RowPositions:
         if not self._depth or frames.size == 0:
             return z
         if self._stack is None or self._stack[0] != len(self._depth):
-            keys = sorted(self._depth)
-            shapes = {self._depth[f].shape for f in keys}
+            keys = np.array(sorted(self._depth), np.int64)
+            shapes = {self._depth[int(f)].shape for f in keys}
             if len(shapes) > 1:  # depth frames of several sizes: one by one
                 self._stack = (len(self._depth), None, None)
             else:
-                self._stack = (len(self._depth), {f: i for i, f in enumerate(keys)},
-                               np.stack([self._depth[f] for f in keys]))
+                index = np.full(int(keys[-1]) + 1, -1, np.int64)
+                index[keys] = np.arange(keys.size)
+                self._stack = (len(self._depth), index, np.stack([self._depth[int(f)] for f in keys]))
         _, index, stack = self._stack
         if stack is None:
             for frame in np.unique(frames):
@@ -105,7 +107,8 @@ class RowPositions:
                     rows = frames == frame
                     z[rows] = depth_at_boxes(self._depth[int(frame)], boxes[rows] / self.depth_step)
             return z
-        d = np.array([index.get(int(f), -1) for f in frames], np.int64)
+        inside = (frames >= 0) & (frames < index.size)
+        d = np.where(inside, index[np.clip(frames, 0, index.size - 1)], -1)
         rows = np.flatnonzero(d >= 0)
         ys, xs = box_sample_grid(boxes[rows] / self.depth_step, stack.shape[1], stack.shape[2])
         z[rows] = median_valid(stack[d[rows, None, None], ys[:, :, None], xs[:, None, :]].reshape(rows.size, -1))
@@ -188,10 +191,6 @@ class RowPositions:
         pos = group_median(est, seg[near], n)
         return pos, depth
 
-    def track_position_m(self, track: Track) -> float:
-        """:meth:`place`'s position alone."""
-        return self.place(track)[0]
-
     def frames_in_view(self, tracks: Sequence[Track], x_range: tuple[float, float],
                        places: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """(T,) how many of the run's frames with odometry show each track's fruit with its centre inside
@@ -200,10 +199,12 @@ class RowPositions:
         track without a place. ``places``: the tracks' :meth:`place_all`, when already known."""
         pos, depth = places if places is not None else self.place_all(tracks)
         out = np.full(len(tracks), np.nan)
+        placed = np.flatnonzero(np.isfinite(pos))
+        if placed.size == 0 or not self._camera:
+            return out
         cam = np.asarray(self._camera, np.float64)
-        for t in np.flatnonzero(np.isfinite(pos)):
-            x = cam[:, 2] + self.sign * (pos[t] - cam[:, 0]) * cam[:, 1] / depth[t]
-            out[t] = np.count_nonzero((x >= x_range[0]) & (x < x_range[1]))
+        x = cam[None, :, 2] + self.sign * (pos[placed, None] - cam[None, :, 0]) * cam[None, :, 1] / depth[placed, None]
+        out[placed] = np.count_nonzero((x >= x_range[0]) & (x < x_range[1]), axis=1)
         return out
 
 

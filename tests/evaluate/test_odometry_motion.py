@@ -106,4 +106,7 @@ def test_row_position_counts_a_capture_with_odometry(tmp_path):
     q = QualityClasses()
     (s,) = load_sequences(tmp_path / "cap", q, "gt", with_cameras=True, min_visible_fraction=0.0)
     cfg = dataclasses.replace(CFG, motion="odometry", count_rule="row_position", stop_zone_frac=0.0)
-    assert abs(sum(t.counted for t in run_tracker(s, cfg, q)) - seq.truth_count()) <= 1
+    tracks = run_tracker(s, cfg, q)
+    assert abs(sum(t.counted for t in tracks) - seq.truth_count()) <= 1
+    # The odometry, intrinsics and depth PNGs reached the counting rule: every track has its place on the row.
+    assert tracks and all(t.row_x_m is not None for t in tracks)

@@ -63,7 +63,7 @@ def test_place_recovers_the_fruit_position_from_any_part_of_the_frame():
     # left_to_right: the image's left side is ahead of the camera.
     rp = _positions(_cameras(p), "left_to_right")
     t = _track(1, [4, 5, 6], [_image_x(0.4, p[f], sign=-1.0) for f in (4, 5, 6)])
-    assert rp.track_position_m(t) == pytest.approx(0.4, abs=1e-3)
+    assert rp.place(t)[0] == pytest.approx(0.4, abs=1e-3)
 
 
 def test_span_is_the_captures_own_when_given_else_the_travel_with_half_frame_margins():
@@ -95,7 +95,7 @@ def test_a_fast_near_fruit_seen_twice_is_counted_where_the_centre_line_guesses_w
     rp = _positions(cams)
     marked = mark_row_positions(tracks, rp, 12)
     assert [t.counted for t in marked] == [True, True, True, True]
-    assert rp.track_position_m(near) == pytest.approx(0.17, abs=1e-3)
+    assert rp.place(near)[0] == pytest.approx(0.17, abs=1e-3)
     assert marked[-1].row_x_m == pytest.approx(0.17, abs=1e-3)
     # Just past the span's end (0.23 m): not counted.
     outside = _track(10, [10, 11], [_image_x(0.235, q, 0.6) for q in p[10:]])
@@ -131,7 +131,10 @@ SPEED_FREE = TrackerConfig(min_match_iou=0.2, merge_iou=0.3, boundary_containmen
 def _count(seq, cfg, tracker="paper"):
     t = make_tracker(tracker, cfg, seq.frame_size, seq.direction, 3, frame_rate_hz=seq.frame_rate_hz)
     frames = [(i, d, None, seq.camera(i)) for i, d in enumerate(seq.detections)]
-    return sum(tr.counted for tr in track_sequence(frames, t, 3, num_frames=seq.num_frames))
+    tracks = track_sequence(frames, t, 3, num_frames=seq.num_frames)
+    if cfg.count_rule == "row_position":
+        assert all(tr.row_x_m is not None for tr in tracks)  # every track was placed, none fell back
+    return sum(tr.counted for tr in tracks)
 
 
 @pytest.mark.parametrize("speed", [0.3, 1.4])
@@ -154,6 +157,7 @@ def test_the_baselines_count_by_row_position_too():
     by_hand = mark_row_positions(mark_centre_line_crossings(tracks, seq.num_frames, seq.frame_size[0] / 2), rp,
                                  seq.num_frames)
     assert [x.counted for x in tracks] == [x.counted for x in by_hand]
+    assert tracks and all(x.row_x_m is not None for x in tracks)  # placed by the baseline's own finish()
     assert (rp.frames_in_view(tracks, (0, seq.frame_size[0])) > 0).any()
 
 
@@ -210,3 +214,29 @@ def test_tracks_lost_behind_a_leaf_at_one_place_are_one_fruit():
     (first,) = mark_row_positions(out[:1], rp, 30)
     assert first.row_x_m == pytest.approx(0.301, abs=2e-3)
     assert len(join_same_place(tracks, rp, 0.0)) == 5
+
+
+def test_a_stop_does_not_drop_the_fruit_passed_at_speed():
+    """The robot passes 8 fruit at 150 px a frame (each in view 4 frames), then stands for 30 frames in front
+    of 10 more. Tracks of >= 3 detections are then mostly the standing ones, so a run speed measured from the
+    tracks reads ~0 and the speed-free confirmation would ask for dozens of detections; counted by place,
+    each fruit's frames in view come from the odometry and every fruit inside the stretch counts."""
+    from pepperq.types import Detections
+
+    steps = np.concatenate([np.full(12, 0.15), np.zeros(30)])
+    p = np.concatenate([[0.0], np.cumsum(steps)])  # 43 frames, camera from 0 to 1.8 m
+    fruit = np.concatenate([0.15 + 0.15 * np.arange(8), 1.55 + 0.06 * np.arange(10)])  # along the row, m; at 0.5 m
+    y = np.where(np.arange(fruit.size) % 2 == 0, 150.0, 330.0)
+    depth = np.full((H, W), 0.5, np.float32)
+    frames = []
+    for i, q in enumerate(p):
+        cx = _image_x(fruit, q)
+        seen = (cx > 20) & (cx < W - 20)
+        boxes = np.column_stack([cx - 20, y - 20, cx + 20, y + 20])[seen]
+        dets = Detections(boxes, np.ones(len(boxes)), np.tile(np.float32([0, 0, 1]), (len(boxes), 1)))
+        frames.append((i, dets, None, CameraMotion(float(q), F, depth, C0, (0.0, 2.0))))
+    inside = fruit[fruit < 2.0]  # the capture's stretch is [0, 2) m
+    cfg = dataclasses.replace(SPEED_FREE, count_rule="row_position", start_zone_frac=0.0)
+    t = PaperTracker(cfg, frame_size=(W, H))
+    tracks = track_sequence(frames, t, 3, num_frames=len(frames))
+    assert sorted(round(x.row_x_m, 2) for x in tracks if x.counted) == sorted(np.round(inside, 2).tolist())
