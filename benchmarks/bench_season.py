@@ -9,8 +9,8 @@ and refresh are timed, so the result shows whether a night gets slower as the se
 least-squares slope over the nights, and the first vs last 10 nights).
 
 At the end every documented query is timed on a fresh read-only connection (as ``pepperq sql``
-opens it): the views (sql/01_tables.sql, sql/02_summaries.sql), the named query
-(sql/queries/night_counts_by_row.sql), each report macro (sql/report_*.sql), the whole report data
+opens it; results fetched as Arrow, as pepperq reads them): the views (sql/01_tables.sql,
+sql/02_summaries.sql), the named query (sql/queries/night_counts_by_row.sql), each report macro (sql/report_*.sql), the whole report data
 load (``pepperq.report.queries.load_night_data``), the report's transitions as it computes them
 (``report_transition_fruit`` + numpy), the full report (``build_night_reports``, no PDF) and ``pepperq sql``
 itself (in-process). Target: each < 1 s. Each timing also has the process's CPU time and the load average:
@@ -107,7 +107,9 @@ def time_queries(store: TrackStore, night: str, start: str, repeats: int, out_di
             try:
                 for f in sorted(store.sql_dir.glob("report_*.sql")):
                     con.execute(f.read_text(encoding="utf-8"))
-                return len(con.execute(sql, params).fetchall() if params else con.execute(sql).fetchall())
+                # Fetched as Arrow, as pepperq reads every query (pepperq sql, the report): Python tuples would
+                # time the interpreter's object building (0.5 M of them for report_transition_fruit: ~1.4 s).
+                return (con.execute(sql, params) if params else con.execute(sql)).to_arrow_table().num_rows
             finally:
                 con.close()
         return run

@@ -38,6 +38,8 @@ _VALIDATED = ("SELECT date, row, sub_region, model_name, model_version, tracker_
               "sum(hand_count)::BIGINT AS hand, sum(estimated)::BIGINT AS estimated "
               "FROM count_validation GROUP BY ALL HAVING count(estimated) = count(*)")
 
+_ANY_HAND_COUNT = "SELECT 1 FROM hand_counts LIMIT 1"
+
 
 def _rows(con, sql: str, params: list[Any] | None = None) -> list[dict[str, Any]]:
     cur = con.execute(sql, params or [])
@@ -57,7 +59,8 @@ def farm_validation(con, date: dt.date) -> dict[str, FarmValidation]:
     if not tonight:
         return {}
     try:
-        validated = _rows(con, _VALIDATED)
+        # Most stores have no hand counts yet: then the join over the season's estimates is not run.
+        validated = _rows(con, _VALIDATED) if con.execute(_ANY_HAND_COUNT).fetchone() else []
     except Exception as exc:  # duckdb.CatalogException: a store refreshed before sql/03_hand_counts.sql existed
         if "count_validation" not in str(exc):
             raise

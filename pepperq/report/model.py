@@ -10,7 +10,9 @@ order from least to most ripe); nothing here assumes three classes.
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import re
+from collections import defaultdict
 from dataclasses import dataclass, field
 
 from pepperq.config import LabourConfig
@@ -271,6 +273,30 @@ class NightReportData:
                 raise ValueError(f"transition in {t.row}: qualities must be in 0..{k - 1}")
         if self.generated_at is not None and self.generated_at.tzinfo is None:
             raise ValueError("generated_at must be timezone-aware")
+
+    def sub_regions_in(self, row: str) -> tuple[SubRegionNight, ...]:
+        """Tonight's sub-regions of ``row``, in :attr:`sub_regions` order."""
+        return self._by_row[0].get(row, ())
+
+    def history_of(self, row: str) -> tuple[HistoryPoint, ...]:
+        """The history points of ``row``'s sub-regions, in :attr:`history` order."""
+        return self._by_row[1].get(row, ())
+
+    def positions_in(self, row: str) -> tuple[FruitPosition, ...]:
+        """Tonight's counted fruit along ``row``, in :attr:`positions` order."""
+        return self._by_row[2].get(row, ())
+
+    @functools.cached_property
+    def _by_row(self) -> tuple[dict[str, tuple], dict[str, tuple], dict[str, tuple]]:
+        # Grouped once: the pages look up every row, and a farm's night has ~100 rows x ~170 fruit.
+        # (cached_property writes the instance __dict__ directly, so it works on a frozen dataclass.)
+        def group(items) -> dict[str, tuple]:
+            out: dict[str, list] = defaultdict(list)
+            for item in items:
+                out[item.row].append(item)
+            return {row: tuple(v) for row, v in out.items()}
+
+        return group(self.sub_regions), group(self.history), group(self.positions)
 
     @property
     def rows(self) -> tuple[str, ...]:

@@ -228,11 +228,12 @@ def row_trend(data: NightReportData, row: str | None = None) -> tuple[TrendPoint
     """
     k = len(data.qualities)
     nights: dict[dt.date, list] = defaultdict(list)
-    for h in data.history:
-        if (row is None or h.row == row) and h.date <= data.date:
+    for h in data.history if row is None else data.history_of(row):
+        if h.date <= data.date:
             nights[h.date].append(h.counts)
     if data.date not in nights:
-        tonight = [s.counts for s in data.sub_regions if s.status == STATUS_OK and (row is None or s.row == row)]
+        subs = data.sub_regions if row is None else data.sub_regions_in(row)
+        tonight = [s.counts for s in subs if s.status == STATUS_OK]
         if tonight:
             nights[data.date] = tonight
     out = []

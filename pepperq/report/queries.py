@@ -37,7 +37,8 @@ from pepperq.report.transitions import match_transitions
 from pepperq.resources import sql_dir
 from pepperq.types import QualityClasses, validate_name
 
-__all__ = ["REPORT_QUERIES", "load_night_data", "report_sql_dir", "report_transitions", "run_report_query"]
+__all__ = ["REPORT_QUERIES", "load_night_data", "report_columns", "report_sql_dir", "report_transitions",
+           "run_report_query"]
 
 log = logging.getLogger(__name__)
 
@@ -58,8 +59,17 @@ def report_sql_dir() -> Path:
     return sql_dir()
 
 
-def _define_macros(con, sql_dir: Path) -> None:
+def _define_macros(con, sql_dir: Path, *, missing_only: bool = False) -> None:
+    """Define the report macros from ``sql_dir`` (``missing_only``: those the connection does not have yet;
+    a store's reader connection has the ones of the store's ``sql/``, see :meth:`TrackStore.connect`)."""
+    have: set[str] = set()
+    if missing_only:
+        have = {r[0] for r in con.execute(
+            "SELECT DISTINCT function_name FROM duckdb_functions() WHERE function_type = 'table_macro' "
+            "AND list_contains(?, function_name)", [list(REPORT_QUERIES)]).fetchall()}
     for name in REPORT_QUERIES:
+        if name in have:
+            continue
         path = sql_dir / f"{name}.sql"
         try:
             con.execute(path.read_text(encoding="utf-8"))
@@ -85,6 +95,13 @@ def run_report_query(con, name: str, params: list[Any]) -> list[dict[str, Any]]:
     cur = _call(con, name, params)
     cols = [d[0] for d in cur.description]
     return [dict(zip(cols, r)) for r in cur.fetchall()]
+
+
+def report_columns(con, name: str, params: list[Any], columns: tuple[str, ...]) -> dict[str, list[Any]]:
+    """Call report macro ``name`` with bound ``params``; returns ``columns`` as Python lists (through Arrow:
+    several times cheaper than a dict per row for the report's ~17 k fruit and counts)."""
+    table = _call(con, name, params).to_arrow_table()
+    return {c: table.column(c).to_pylist() for c in columns}
 
 
 def report_transitions(con, start: dt.date, night: dt.date, tolerance_m: float,
@@ -226,7 +243,7 @@ def load_night_data(
     rows = _query_night(store, date, date - dt.timedelta(days=history_days), farm.labour.ripening_match_tolerance_m)
     qualities = _qualities_from_runs(rows.runs, farm)
     qi = _quality_index(qualities)
-    per_slice = _counts_per_slice(rows.counts, len(qualities), qi)
+    per_slice = _counts_per_slice(rows.counts, qualities, qi)
     capture_info = _capture_info(Path(captures), date, qualities) if captures is not None else {}
     subs = [_sub_region_night(r, per_slice.get((date, r["row"], r["sub_region"]), [0] * len(qualities)),
                               rows.unusable.get((r["row"], r["sub_region"]), ""),
@@ -242,11 +259,7 @@ def load_night_data(
         row_length_m=farm.row_length_m,
         sub_regions=tuple(subs),
         history=tuple(HistoryPoint(day, row, sr, tuple(c)) for (day, row, sr), c in sorted(per_slice.items())),
-        positions=tuple(
-            FruitPosition(row=p["row"], sub_region=p["sub_region"], position_m=float(p["position_m"]),
-                          quality=qi(p["quality_name"], "tracks"))
-            for p in rows.positions
-        ),
+        positions=_positions(rows.positions, qi),
         transitions=tuple(
             Transition(row=t["row"], from_quality=qi(t["from_quality"], "tracks"),
                        to_quality=qi(t["to_quality"], "tracks"), fruit=int(t["fruit"]), days=float(t["days"]))
@@ -266,9 +279,9 @@ class _NightRows:
     """What the report's queries return for one night (rows as dicts, see ``sql/report_*.sql``)."""
 
     runs: list[dict[str, Any]]
-    counts: list[dict[str, Any]]
+    counts: dict[str, list[Any]]  # columns
     expected: list[dict[str, Any]]
-    positions: list[dict[str, Any]]
+    positions: dict[str, list[Any]]  # columns
     transitions: list[dict[str, Any]]
     unusable: dict[tuple[str, str], str]
     refused: tuple[RefusedFolder, ...]
@@ -281,12 +294,14 @@ def _query_night(store, date: dt.date, start: dt.date, tolerance_m: float) -> _N
     # Every query reads only the window's nights, so only those are pinned (a season's other files stay shut).
     con = store.connect(snapshot=True, nights=(start, date))
     try:
-        _define_macros(con, report_sql_dir())
+        _define_macros(con, report_sql_dir(), missing_only=True)
         return _NightRows(
             runs=run_report_query(con, "report_sub_regions", [date]),
-            counts=run_report_query(con, "report_counts", [start, date]),
+            counts=report_columns(con, "report_counts", [start, date],
+                                  ("date", "row", "sub_region", "quality_name", "count")),
             expected=run_report_query(con, "report_expected", [start, date]),
-            positions=run_report_query(con, "report_positions", [date]),
+            positions=report_columns(con, "report_positions", [date],
+                                     ("row", "sub_region", "position_m", "quality_name")),
             # The ripening estimate needs fruit per row x gap x change, not per night (~30x fewer objects).
             transitions=report_transitions(con, start, date, float(tolerance_m), per_night=False),
             unusable=_unusable_notes(run_report_query(con, "report_unusable", [date])),
@@ -320,13 +335,27 @@ def _quality_index(qualities: QualityClasses) -> Callable[[str, str], int]:
     return qi
 
 
-def _counts_per_slice(counts_rows: list[dict[str, Any]], k: int,
+def _indices(names: list[str], qi: Callable[[str, str], int], where: str) -> list[int]:
+    """``qi`` of every name, looked up once per distinct name."""
+    index = {name: qi(name, where) for name in set(names)}
+    return [index[n] for n in names]
+
+
+def _counts_per_slice(counts: dict[str, list[Any]], qualities: QualityClasses,
                       qi: Callable[[str, str], int]) -> dict[tuple[dt.date, str, str], list[int]]:
-    """The ``k`` per-quality counts of every (date, row, sub-region) in the history window."""
+    """The per-quality counts of every (date, row, sub-region) in the history window."""
+    k = len(qualities)
     per_slice: dict[tuple[dt.date, str, str], list[int]] = defaultdict(lambda: [0] * k)
-    for r in counts_rows:
-        per_slice[(r["date"], r["row"], r["sub_region"])][qi(r["quality_name"], "counts")] += int(r["count"])
+    for day, row, sr, q, n in zip(counts["date"], counts["row"], counts["sub_region"],
+                                  _indices(counts["quality_name"], qi, "counts"), counts["count"]):
+        per_slice[(day, row, sr)][q] += int(n)
     return per_slice
+
+
+def _positions(columns: dict[str, list[Any]], qi: Callable[[str, str], int]) -> tuple[FruitPosition, ...]:
+    return tuple(FruitPosition(row=row, sub_region=sr, position_m=float(x), quality=q)
+                 for row, sr, x, q in zip(columns["row"], columns["sub_region"], columns["position_m"],
+                                          _indices(columns["quality_name"], qi, "tracks")))
 
 
 def _sub_region_night(r: dict[str, Any], counts: list[int], unusable_note: str, info: dict) -> SubRegionNight:

@@ -236,14 +236,15 @@ def _charts(ctx: ReportContext) -> dict[str, Any]:
     lane_order = list(range(len(names)))[::-1]  # ripest lane on top
     for r in ctx.rows:
         trend = row_trend(d, r.row)
-        subs = [s for s in d.sub_regions if s.row == r.row]
+        subs = d.sub_regions_in(r.row)
         not_counted = [
             (s.row_offset_m, s.row_offset_m + s.length_m, f"{s.sub_region} not counted")
             for s in subs
             if s.status != STATUS_OK and s.row_offset_m is not None and s.length_m is not None
         ]
         ends = [s.row_offset_m + s.length_m for s in subs if s.row_offset_m is not None and s.length_m is not None]
-        pts = [(p.position_m, lane_order.index(p.quality)) for p in d.positions if p.row == r.row]
+        lane_of = {q: lane for lane, q in enumerate(lane_order)}
+        pts = [(p.position_m, lane_of[p.quality]) for p in d.positions_in(r.row)]
         # The row's extent from its sub-regions when the captures say so, else the configured row length.
         length = max(ends + [x for x, _ in pts]) if ends else max([d.row_length_m] + [x for x, _ in pts])
         out["rows"][r.row] = {
@@ -292,7 +293,7 @@ def _common(ctx: ReportContext, link_mode: str) -> dict[str, Any]:
         row_status=lambda r: row_status_sentences(ctx, r),
         row_refused=lambda row: _row_refused(d, row),
         crew=farm_crew(ctx),
-        row_subs=lambda row: sorted((s for s in d.sub_regions if s.row == row), key=lambda s: natural_key(s.sub_region)),
+        row_subs=lambda row: sorted(d.sub_regions_in(row), key=lambda s: natural_key(s.sub_region)),
     )
 
 
@@ -320,7 +321,7 @@ def row_status_sentences(ctx: ReportContext, r: RowSummary) -> list[str]:
         out.append(f"All {n} sub-regions of this row were counted.")
     else:
         out.append(f"{len(r.ok)} of {n} sub-regions were counted; the row's totals cover those only.")
-    subs = {s.sub_region: s for s in ctx.data.sub_regions if s.row == r.row}
+    subs = {s.sub_region: s for s in ctx.data.sub_regions_in(r.row)}
     for name in r.failed + r.missing:
         s = subs[name]
         out.append(f"{name}: {'failed' if s.status == 'failed' else 'missing'} — {s.message or 'no reason recorded'}.")

@@ -6,7 +6,7 @@ import math
 import pytest
 
 from pepperq.config import ConfigError, LabourConfig
-from pepperq.report.model import HistoryPoint, NightReportData, SubRegionNight, Transition
+from pepperq.report.model import FruitPosition, HistoryPoint, NightReportData, SubRegionNight, Transition
 from pepperq.report.plan import (
     count_band,
     estimate_ripening,
@@ -96,6 +96,22 @@ def test_trend_adds_tonight_and_sums_sub_regions():
     trend = row_trend(data([ok("r", "a", (0, 1, 1))], history), "r")
     assert [(p.date, p.counts, p.sub_regions) for p in trend] == [
         (D - dt.timedelta(days=1), (3, 0, 0), 2), (D, (0, 1, 1), 1)]
+
+
+def test_per_row_lookups_give_each_rows_own_items_in_order():
+    y = D - dt.timedelta(days=1)
+    subs = [ok("r2", "a", (1, 0, 0)), ok("r1", "b", (0, 1, 0)), ok("r2", "b", (0, 0, 1))]
+    history = [HistoryPoint(y, "r1", "b", (1, 1, 1)), HistoryPoint(y, "r2", "a", (2, 0, 0)),
+               HistoryPoint(y, "r2", "b", (0, 2, 0))]
+    positions = [FruitPosition("r2", "b", 3.0, 2), FruitPosition("r1", "b", 1.0, 0), FruitPosition("r2", "a", 0.5, 1)]
+    d = data(subs, history, positions=tuple(positions))
+    assert d.sub_regions_in("r2") == (subs[0], subs[2]) and d.sub_regions_in("r1") == (subs[1],)
+    assert d.history_of("r2") == (history[1], history[2]) and d.history_of("r1") == (history[0],)
+    assert d.positions_in("r2") == (positions[0], positions[2]) and d.positions_in("r1") == (positions[1],)
+    assert d.sub_regions_in("r3") == d.history_of("r3") == d.positions_in("r3") == ()
+    # the row's trend sums only its own sub-regions
+    assert [p.counts for p in row_trend(d, "r2")] == [(2, 2, 0), (1, 0, 1)]
+    assert [p.counts for p in row_trend(d, None)] == [(3, 3, 1), (1, 1, 1)]
 
 
 def test_forecast_spreads_ripening_uniformly_over_each_class():
