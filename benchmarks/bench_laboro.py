@@ -201,15 +201,41 @@ def table(doc: dict) -> str:
     return "\n".join(lines)
 
 
+CURVE_START, CURVE_END = "<!-- laboro-curve:start -->", "<!-- laboro-curve:end -->"
+
+
+def curve_table(doc: dict) -> str:
+    """The learning curve: per backbone x recipe x seed of randomly picked frames, the final model's F1 and
+    ripeness accuracy at each number of training frames (one column per N; "all" = the whole split)."""
+    runs = [r for r in doc["runs"] if r.get("pick") == "random" and r.get("model")]
+    sizes = sorted({int(r["frames"]) for r in runs if str(r["frames"]).isdigit()}) + (
+        ["all"] if any(not str(r["frames"]).isdigit() for r in runs) else [])
+    lines = ["| backbone | recipe | seed | " + " | ".join(f"{n} frames" for n in sizes) + " |",
+             "|---|---|---|" + "---|" * len(sizes)]
+    groups: dict[tuple, dict] = {}
+    for r in runs:
+        n = int(r["frames"]) if str(r["frames"]).isdigit() else "all"
+        groups.setdefault((str(r["backbone"]), r.get("recipe", "readme"), r["seed"]), {})[n] = r["model"]
+    for (backbone, recipe, seed), by_n in sorted(groups.items(), key=lambda kv: tuple(map(str, kv[0]))):
+        cells = [f"{by_n[n]['best_f1']} / {by_n[n]['ripeness_accuracy']} %" if n in by_n else "" for n in sizes]
+        lines.append(f"| {backbone} | {recipe} | {seed} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _fill(text: str, start: str, end: str, body: str, card: Path) -> str:
+    if start not in text or end not in text:
+        raise ValueError(f"{card}: no {start} ... {end} markers to fill")
+    head, rest = text.split(start, 1)
+    _, tail = rest.split(end, 1)
+    return f"{head}{start}\n{body}\n{end}{tail}"
+
+
 def write_card(results: Path, card: Path = CARD) -> None:
-    """Replace the table between the card's laboro-table markers with :func:`table` of ``results``."""
-    text = card.read_text(encoding="utf-8")
-    if CARD_START not in text or CARD_END not in text:
-        raise ValueError(f"{card}: no {CARD_START} ... {CARD_END} markers to fill")
-    head, rest = text.split(CARD_START, 1)
-    _, tail = rest.split(CARD_END, 1)
-    body = table(json.loads(results.read_text(encoding="utf-8")))
-    card.write_text(f"{head}{CARD_START}\n{body}\n{CARD_END}{tail}", encoding="utf-8")
+    """Replace the tables between the card's laboro-table and laboro-curve markers with :func:`table` and
+    :func:`curve_table` of ``results``."""
+    doc = json.loads(results.read_text(encoding="utf-8"))
+    text = _fill(card.read_text(encoding="utf-8"), CARD_START, CARD_END, table(doc), card)
+    card.write_text(_fill(text, CURVE_START, CURVE_END, curve_table(doc), card), encoding="utf-8")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,7 +6,9 @@ drops, odometry and depth frames). Each column counts every cell's sub-regions w
 (``--detections model``); the paper tracker plain and with each motion source runs one speed-free setting
 (:data:`pepperq.evaluate.motion_sweep.SWEEP_TRACKER`, or ``--farm-config`` / ``--set``), the baselines are
 ``trackers``' defaults counted by the same rule. Per cell and column: the count against the truth (total
-error %) and the mean |error| over the sub-regions.
+error %), the mean |error| over the sub-regions, and the fruit it got wrong
+(:mod:`pepperq.evaluate.fruit_errors`: second tracks of a fruit, fruit with no counted track, counted tracks of
+no counted fruit; printed as the third number, the total can hide them by cancelling).
 
     nice -n 10 .venv/bin/python benchmarks/make_motion_farm.py --out FARM --seed 2212 --rows 2 --sub-regions 2
     nice -n 5 .venv/bin/python benchmarks/bench_motion_farm.py --farm FARM --json benchmarks/results/motion_farm.json
@@ -59,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     from pepperq.config import ConfigError
     from pepperq.evaluate.cli import tracker_config
     from pepperq.evaluate.counting import capture_qualities, load_sequences, run_tracker
+    from pepperq.evaluate.fruit_errors import FruitErrors, fruit_errors
     from pepperq.evaluate.motion_sweep import SWEEP_TRACKER, variants
 
     farm = Path(args.farm)
@@ -91,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
            "farm": str(farm), "farm_spec": index.get("spec"), "detections": args.detections,
            "tracker_config": json.loads(json.dumps(dataclasses.asdict(base))), "variants": names, "cells": [],
            "load_average_before": os.getloadavg()}
-    head = f"{'cell':<13}{'truth':>6}" + "".join(f"{n:>16}" for n in names)
+    head = f"{'cell':<13}{'truth':>6}" + "".join(f"{n:>19}" for n in names)
     print(f"count error % total (mean |sub-region| %), {args.detections} boxes; settings: "
           f"{'farm config' if args.farm_config else 'SWEEP_TRACKER'} {args.set or ''}")
     print(head)
@@ -106,28 +109,33 @@ def main(argv: list[str] | None = None) -> int:
         truth = [len(s.ground_truth.counted_ids) for s in seqs]
         row = {"cell": cell["name"], "speed_fw_per_frame": cell["speed_fw_per_frame"], "fps": cell["fps"],
                "truth": int(sum(truth)), "sub_regions": len(seqs), "counts": {}, "error_pct": {},
-               "mean_abs_sub_region_error_pct": {}, "tracker_seconds": {}}
+               "mean_abs_sub_region_error_pct": {}, "fruit_errors": {}, "tracker_seconds": {}}
         for name in names:
             tracker, cfg = cols[name]
             t0 = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # the baselines' deprecation chatter
-                est = [sum(1 for t in run_tracker(s, cfg, q, tracker=tracker) if t.counted) for s in seqs]
+                runs = [run_tracker(s, cfg, q, tracker=tracker) for s in seqs]
             row["tracker_seconds"][name] = round(time.perf_counter() - t0, 2)
+            est = [sum(1 for t in tracks if t.counted) for tracks in runs]
+            row["fruit_errors"][name] = sum((fruit_errors(s.ground_truth, tracks) for s, tracks in zip(seqs, runs)),
+                                            FruitErrors()).as_dict()
             row["counts"][name] = int(sum(est))
             row["error_pct"][name] = round(100.0 * (sum(est) - sum(truth)) / max(sum(truth), 1), 2)
             row["mean_abs_sub_region_error_pct"][name] = round(float(np.mean(
                 [100.0 * abs(e - g) / max(g, 1) for e, g in zip(est, truth)])), 2)
         doc["cells"].append(row)
         print(f"{row['cell']:<13}{row['truth']:>6}" + "".join(
-            f"{row['error_pct'][n]:>+9.1f} ({row['mean_abs_sub_region_error_pct'][n]:>4.1f})" for n in names),
-            flush=True)
+            f"{row['error_pct'][n]:>+8.1f} ({row['mean_abs_sub_region_error_pct'][n]:>4.1f}) {row['fruit_errors'][n]['wrong']:>3}"
+            for n in names), flush=True)
         if args.json:
             Path(args.json).write_text(json.dumps(doc, indent=2))
     worst = {n: max(abs(r["error_pct"][n]) for r in doc["cells"]) for n in names} if doc["cells"] else {}
     doc["max_abs_error_pct"] = worst
+    doc["wrong_fruit"] = {n: sum(r["fruit_errors"][n]["wrong"] for r in doc["cells"]) for n in names}
     doc["load_average_after"] = os.getloadavg()
-    print(f"{'max |err| %':<19}" + "".join(f"{worst[n]:>16.1f}" for n in names))
+    print(f"{'max |err| %':<19}" + "".join(f"{worst[n]:>19.1f}" for n in names))
+    print(f"{'wrong fruit':<19}" + "".join(f"{doc['wrong_fruit'][n]:>19d}" for n in names))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(doc, indent=2))

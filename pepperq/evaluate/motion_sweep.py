@@ -40,11 +40,17 @@ TRAVEL_PX = 2400.0
 #: widths per frame, ground-truth boxes, odometry: -25.0 % with the centre line and the zone, +0.8 % without).
 #: Tracks at one place are joined before confirmation (``row_merge_widths``), after which a fruit needs only a
 #: tenth of its expected frames (``min_track_visible_frac`` 0.15 -> 0.1 on the same farm: -2.2 / -3.1 / -1.6 %
-#: -> +0.7 / 0.0 / -1.2 % at 0.2 / 1.0 / 1.5 fruit widths per frame).
+#: -> +0.7 / 0.0 / -1.2 % at 0.2 / 1.0 / 1.5 fruit widths per frame). The join, the confirmation and the gap limit
+#: were then chosen together on the same farm by the fruit each setting gets wrong (:mod:`.fruit_errors`: second
+#: tracks of one fruit + fruit with no counted track, which a total hides by cancelling): ``row_merge_widths``
+#: 0.25 -> 0.6, ``min_track_visible_frac`` 0.1 -> 0.06, ``max_unseen_visible_frac`` 0.15 -> 0.25: 35 -> 18 wrong
+#: fruit on its three cells (0.2, 1.0, 1.5 fruit widths per frame at 10 fps, 783 fruit, odometry). The held farms'
+#: figures (``benchmarks/bench_motion_farm.py``) are in the README.
 SWEEP_TRACKER = TrackerConfig(
     min_match_iou=0.2, merge_iou=0.3, boundary_containment=0.9, start_zone_frac=0.1, stop_zone_frac=0.0,
-    max_unseen_frames=3, max_unseen_visible_frac=0.15, min_score=0.5, count_rule="row_position",
-    gate_distance=1.0, absorb_fragments=0.8, min_track_visible_frac=0.1, min_track_detections=1,
+    max_unseen_frames=3, max_unseen_visible_frac=0.25, min_score=0.5, count_rule="row_position",
+    gate_distance=1.0, absorb_fragments=0.8, min_track_visible_frac=0.06, min_track_detections=1,
+    row_merge_widths=0.6,
 )
 
 

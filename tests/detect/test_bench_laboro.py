@@ -27,16 +27,32 @@ def test_card_table_is_rewritten_from_the_results(tmp_path):
     results = tmp_path / "laboro.json"
     results.write_text(json.dumps({"runs": [ROW, {**ROW, "recipe": "readme", "model": {**ROW["model"], "f1_equal_pr": 30.1}}]}))
     card = tmp_path / "card.md"
-    card.write_text(f"# card\n{bench.CARD_START}\nold table\n{bench.CARD_END}\nafter\n")
+    card.write_text(f"# card\n{bench.CARD_START}\nold table\n{bench.CARD_END}\nmiddle\n"
+                    f"{bench.CURVE_START}\nold curve\n{bench.CURVE_END}\nafter\n")
     bench.write_card(results, card)
     text = card.read_text()
-    assert "old table" not in text and text.endswith(f"{bench.CARD_END}\nafter\n")
+    assert "old table" not in text and "old curve" not in text and text.endswith(f"{bench.CURVE_END}\nafter\n")
+    assert f"{bench.CARD_END}\nmiddle\n{bench.CURVE_START}" in text
     rows = [x for x in text.splitlines() if x.startswith("| efficientnet")]
     assert len(rows) == 2 and "| few-shot | 10 | first | 0 | 12 | 130 | model | 51.2 | 52.0 | 60.0 / 45.3 | 83.4 |" in rows[0]
     assert "| readme |" in rows[1] and "| 30.1 |" in rows[1]
     card.write_text("# no markers\n")
     with pytest.raises(ValueError, match="markers"):
         bench.write_card(results, card)
+
+
+def test_learning_curve_has_a_column_per_frame_count_and_a_row_per_backbone_recipe_seed():
+    def run(frames, f1, seed=0, recipe="few-shot_1500", pick="random"):
+        return {**ROW, "frames": frames, "seed": seed, "recipe": recipe, "pick": pick,
+                "model": {**ROW["model"], "best_f1": f1, "ripeness_accuracy": 90.0}}
+
+    doc = {"runs": [run(25, 60.0), run(5, 40.0), run("all", 70.0), run(10, 50.0, seed=1),
+                    run(10, 99.9, pick="first")]}  # first-N runs are not on the curve
+    lines = bench.curve_table(doc).splitlines()
+    assert lines[0] == "| backbone | recipe | seed | 5 frames | 10 frames | 25 frames | all frames |"
+    assert lines[2] == "| efficientnet_lite0_fpn | few-shot_1500 | 0 | 40.0 / 90.0 % |  | 60.0 / 90.0 % | 70.0 / 90.0 % |"
+    assert lines[3] == "| efficientnet_lite0_fpn | few-shot_1500 | 1 |  | 50.0 / 90.0 % |  |  |"
+    assert len(lines) == 4
 
 
 def _ordered_split(tmp_path, n=40):
