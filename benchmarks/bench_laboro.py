@@ -50,7 +50,7 @@ RECIPES: dict[str, list[str]] = {
                          "--batch-size", "4", "--epochs", "400", "--val-fraction", "0", "--min-size", "576",
                          "--max-size", "768"],
     # pepperq train --recipe few-shot (pepperq/detect/recipes.py): what the README recommends.
-    "few-shot": ["--recipe", "few-shot"],
+    "few-shot": ["--recipe", "few-shot"],  # 600 steps in the runs before 2026-12-22, 1500 since (its "steps")
     # The same at a larger network input (small fruit: Laboro's 768x1024 photos at 576 px instead of 384).
     "few-shot_576": ["--recipe", "few-shot", "--min-size", "576", "--max-size", "768"],
     # The same with a short frozen-backbone phase and warm-up (for short budgets: ~120 steps on a busy CPU).
