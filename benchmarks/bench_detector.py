@@ -3,7 +3,11 @@
 Each (model, threads, batch) case runs in its own subprocess so peak memory (ru_maxrss) is per case.
 Writes benchmarks/results/detector.json. Usage:
 
-    .venv/bin/python benchmarks/bench_detector.py [--model M.safetensors] [--iters 30] [--threads 1 2]
+    .venv/bin/python benchmarks/bench_detector.py [--model M.safetensors ...] [--iters 30] [--threads 1 2]
+        [--out FILE]
+
+Several ``--model`` files are timed in the same run, interleaved with the baseline (``shipped`` names the
+shipped model): compare the backbones by the ratios of one run, not across runs on a shared machine.
 
 The torchvision baseline is untrained (weights=None): it returns up to 100 low-score boxes per frame,
 so its post-processing does the most work it can; the shipped model is trained.
@@ -83,7 +87,9 @@ def _child(kind: str, model_path: str | None, threads: int, batch: int, iters: i
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--model", default=None, help="pepperq model (default: the shipped one)")
+    ap.add_argument("--model", nargs="+", default=["shipped"],
+                    help="pepperq model files ('shipped': the shipped model; default: it alone)")
+    ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument("--iters", type=int, default=30)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 2, 4])
@@ -93,28 +99,32 @@ def main() -> int:
         kind, model, threads, batch, iters = args.child
         print(json.dumps(_child(kind, None if model == "-" else model, int(threads), int(batch), int(iters))))
         return 0
+    models = [("pepperq", "-" if m == "shipped" else m, "pepperq" if m == "shipped" else f"pepperq:{Path(m).name}")
+              for m in args.model] + [("torchvision", "-", "torchvision")]
     cases = []
-    for kind in ("pepperq", "torchvision"):
-        for threads in args.threads:
-            for batch in args.batches:
+    for threads in args.threads:  # models interleaved per (threads, batch): the neighbours' load hits them alike
+        for batch in args.batches:
+            for kind, model, key in models:
                 iters = max(3, args.iters // batch) if kind == "pepperq" else max(3, args.iters // (2 * batch))
-                cmd = [sys.executable, __file__, "--child", kind, args.model or "-", str(threads), str(batch), str(iters)]
+                cmd = [sys.executable, __file__, "--child", kind, model, str(threads), str(batch), str(iters)]
                 res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
                 if res.returncode != 0:
                     print(res.stderr, file=sys.stderr)
                     return 1
-                case = json.loads(res.stdout.strip().splitlines()[-1])
+                case = {"key": key, **json.loads(res.stdout.strip().splitlines()[-1])}
                 cases.append(case)
-                print(f"{case['model'][:60]:60s} threads={threads} batch={batch}: {case['fps']:.1f} fps, "
+                print(f"{case['model'][:70]:70s} threads={threads} batch={batch}: {case['fps']:.1f} fps, "
                       f"peak RSS {case['peak_rss_mb']:.0f} MB")
     summary = {}
-    for kind in ("pepperq", "torchvision"):
-        mine = [c for c in cases if c["model"].startswith(kind)]
+    for _, _, key in models:
+        mine = [c for c in cases if c["key"] == key]
         b1 = max((c for c in mine if c["batch"] == 1), key=lambda c: c["fps"])
         best = max(mine, key=lambda c: c["fps"])
-        summary[kind] = {"model": b1["model"], "fps_batch1": round(b1["fps"], 2), "threads_batch1": b1["threads"],
-                         "fps_best": round(best["fps"], 2), "best_batch": best["batch"], "best_threads": best["threads"],
-                         "peak_rss_mb": round(max(c["peak_rss_mb"] for c in mine), 1)}
+        one = [c for c in mine if c["batch"] == 1 and c["threads"] == 1]
+        summary[key] = {"model": b1["model"], "fps_batch1": round(b1["fps"], 2), "threads_batch1": b1["threads"],
+                        "fps_batch1_1thread": round(one[0]["fps"], 2) if one else None,
+                        "fps_best": round(best["fps"], 2), "best_batch": best["batch"], "best_threads": best["threads"],
+                        "peak_rss_mb": round(max(c["peak_rss_mb"] for c in mine), 1)}
     doc = {
         "benchmark": "detector throughput, 640x480 BGR frames, CPU",
         "command": "python benchmarks/bench_detector.py " + " ".join(sys.argv[1:]),
@@ -125,10 +135,10 @@ def main() -> int:
         "summary": summary,
         "cases": cases,
     }
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps(doc, indent=2))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(doc, indent=2))
     print(json.dumps(summary, indent=2))
-    print(f"-> {OUT}")
+    print(f"-> {args.out}")
     return 0
 
 

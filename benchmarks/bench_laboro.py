@@ -205,8 +205,9 @@ CURVE_START, CURVE_END = "<!-- laboro-curve:start -->", "<!-- laboro-curve:end -
 
 
 def curve_table(doc: dict) -> str:
-    """The learning curve: per backbone x recipe x seed of randomly picked frames, the final model's F1 and
-    ripeness accuracy at each number of training frames (one column per N; "all" = the whole split)."""
+    """The learning curve: per backbone x recipe x seed of randomly picked frames, the final model's best F1,
+    ripeness accuracy and training steps at each number of training frames (one column per N; "all" = the
+    whole split). A run stopped by its time limit shows fewer steps than its recipe's budget."""
     runs = [r for r in doc["runs"] if r.get("pick") == "random" and r.get("model")]
     sizes = sorted({int(r["frames"]) for r in runs if str(r["frames"]).isdigit()}) + (
         ["all"] if any(not str(r["frames"]).isdigit() for r in runs) else [])
@@ -215,9 +216,11 @@ def curve_table(doc: dict) -> str:
     groups: dict[tuple, dict] = {}
     for r in runs:
         n = int(r["frames"]) if str(r["frames"]).isdigit() else "all"
-        groups.setdefault((str(r["backbone"]), r.get("recipe", "readme"), r["seed"]), {})[n] = r["model"]
+        groups.setdefault((str(r["backbone"]), r.get("recipe", "readme"), r["seed"]), {})[n] = {
+            **r["model"], "steps": r.get("steps", "?")}
     for (backbone, recipe, seed), by_n in sorted(groups.items(), key=lambda kv: tuple(map(str, kv[0]))):
-        cells = [f"{by_n[n]['best_f1']} / {by_n[n]['ripeness_accuracy']} %" if n in by_n else "" for n in sizes]
+        cells = [f"{by_n[n]['best_f1']} / {by_n[n]['ripeness_accuracy']} % ({by_n[n]['steps']})" if n in by_n else ""
+                 for n in sizes]
         lines.append(f"| {backbone} | {recipe} | {seed} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -50,8 +50,9 @@ def test_learning_curve_has_a_column_per_frame_count_and_a_row_per_backbone_reci
                     run(10, 99.9, pick="first")]}  # first-N runs are not on the curve
     lines = bench.curve_table(doc).splitlines()
     assert lines[0] == "| backbone | recipe | seed | 5 frames | 10 frames | 25 frames | all frames |"
-    assert lines[2] == "| efficientnet_lite0_fpn | few-shot_1500 | 0 | 40.0 / 90.0 % |  | 60.0 / 90.0 % | 70.0 / 90.0 % |"
-    assert lines[3] == "| efficientnet_lite0_fpn | few-shot_1500 | 1 |  | 50.0 / 90.0 % |  |  |"
+    assert lines[2] == ("| efficientnet_lite0_fpn | few-shot_1500 | 0 | 40.0 / 90.0 % (130) |  | 60.0 / 90.0 % (130) "
+                        "| 70.0 / 90.0 % (130) |")
+    assert lines[3] == "| efficientnet_lite0_fpn | few-shot_1500 | 1 |  | 50.0 / 90.0 % (130) |  |  |"
     assert len(lines) == 4
 
 
