@@ -13,6 +13,7 @@ import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, Literal, Mapping, TypeVar
 
 __all__ = [
@@ -275,6 +276,16 @@ class DetectorConfig:
         _check_range(src, "detections_per_img", self.detections_per_img, 1, 10000)
 
 
+#: The default ``LabourConfig.days_to_ready``: a sweet pepper's days from green, and from mixed, to red.
+PEPPER_DAYS_TO_READY: Mapping[str, float] = MappingProxyType({"green": 14.0, "mixed": 4.0})
+
+#: Keys of earlier pepperq versions and what replaced them (a farm TOML still holding one is refused with this).
+RENAMED_KEYS: Mapping[str, str] = MappingProxyType({
+    "days_green_to_red": "days_to_ready = {green = 14, mixed = 4} (days per quality class of the model)",
+    "days_mixed_to_red": "days_to_ready = {green = 14, mixed = 4} (days per quality class of the model)",
+})
+
+
 @dataclass(frozen=True)
 class LabourConfig:
     """Labour-planning parameters printed on the report."""
@@ -282,14 +293,13 @@ class LabourConfig:
     picking_rate_fruit_per_worker_hour: float = 250.0
     mean_fruit_mass_kg: float = 0.2
     shift_hours: float = 8.0
-    #: Days until a mixed fruit is harvest-ready (red), and a green one.
-    days_mixed_to_red: float = 4.0
-    days_green_to_red: float = 14.0
     #: The harvest-ready quality class; "" means the last (ripest) class of the crop.
     harvest_ready_quality: str = ""
-    #: Days from turning into a class until harvest-ready, for crops whose classes are not
-    #: green/mixed/red (e.g. ``days_to_ready = {unripe = 6}``); overrides the two keys above for those names.
-    days_to_ready: Mapping[str, float] = field(default_factory=dict, hash=False)
+    #: Days from turning into each quality class (the model's class names) until harvest-ready, e.g.
+    #: ``days_to_ready = {green = 14, mixed = 4}`` (the default, sweet pepper's) or ``{unripe = 6}`` for a
+    #: tomato model with unripe / ripe; a table given replaces the default as a whole. A class without a
+    #: value is printed "not set" and takes only the ripening seen between nights.
+    days_to_ready: Mapping[str, float] = field(default_factory=lambda: dict(PEPPER_DAYS_TO_READY), hash=False)
     #: Days ahead the labour report forecasts harvest-ready fruit.
     forecast_days: int = 7
     #: Weight of the configured ripening times against the ripening seen between nights, in fruit-days
@@ -315,8 +325,6 @@ class LabourConfig:
         _check_range(src, "picking_rate_fruit_per_worker_hour", self.picking_rate_fruit_per_worker_hour, 1e-6, None)
         _check_range(src, "mean_fruit_mass_kg", self.mean_fruit_mass_kg, 1e-6, 10.0)
         _check_range(src, "shift_hours", self.shift_hours, 0.1, 24.0)
-        _check_range(src, "days_mixed_to_red", self.days_mixed_to_red, 0.0, 365.0)
-        _check_range(src, "days_green_to_red", self.days_green_to_red, 0.0, 365.0)
 
 
 @dataclass(frozen=True)
@@ -367,6 +375,9 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], source: str = "config") 
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
+    renamed = [k for k in unknown if k in RENAMED_KEYS]
+    if renamed:
+        raise ConfigError(f"{source}: key {renamed[0]!r} was replaced: use {RENAMED_KEYS[renamed[0]]}")
     if unknown:
         raise ConfigError(f"{source}: unknown key(s) {unknown}; expected some of {sorted(fields)}")
     kwargs: dict[str, Any] = {}

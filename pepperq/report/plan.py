@@ -10,7 +10,7 @@ import math
 from collections import defaultdict
 from dataclasses import dataclass
 
-from pepperq.config import LabourConfig
+from pepperq.config import PEPPER_DAYS_TO_READY, LabourConfig
 from pepperq.report.model import STATUS_FAILED, STATUS_MISSING, STATUS_OK, NightReportData, natural_key
 from pepperq.types import QualityClasses
 
@@ -270,8 +270,7 @@ class RipeningEstimate:
 
 
 def _configured_days_to_ready(qualities: QualityClasses, ready: int, labour: LabourConfig) -> list[float | None]:
-    named = {"green": labour.days_green_to_red, "mixed": labour.days_mixed_to_red}
-    named.update(labour.days_to_ready)
+    named = labour.days_to_ready
     out: list[float | None] = []
     for i, name in enumerate(qualities.names):
         if i >= ready:
@@ -325,7 +324,9 @@ def estimate_ripening(data: NightReportData) -> RipeningEstimate:
         observed_moved=tuple(moved),
         days_to_ready=tuple(to_ready),
         missing=missing,
-        unknown_keys=tuple(sorted(set(labour.days_to_ready) - set(q.names))),
+        # The default (a pepper's green / mixed) is no typo of a crop with other classes.
+        unknown_keys=() if labour.days_to_ready == PEPPER_DAYS_TO_READY else tuple(
+            sorted(set(labour.days_to_ready) - set(q.names))),
     )
 
 

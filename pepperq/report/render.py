@@ -339,7 +339,6 @@ def parameters(d: NightReportData) -> list[tuple[str, str, str]]:
     """(parameter, value, meaning) lines printed on the labour page (every planning parameter)."""
     lab = d.labour
     q = d.qualities.names
-    days_named = {"green": lab.days_green_to_red, "mixed": lab.days_mixed_to_red, **lab.days_to_ready}
     lines = [
         ("picking_rate_fruit_per_worker_hour", fmt_num(lab.picking_rate_fruit_per_worker_hour, 0),
          "fruit one worker picks in an hour"),
@@ -349,11 +348,8 @@ def parameters(d: NightReportData) -> list[tuple[str, str, str]]:
          "the quality that is picked"),
     ]
     for i, name in enumerate(q[: d.harvest_ready]):
-        value = days_named.get(name)
-        key = {"green": "days_green_to_red", "mixed": "days_mixed_to_red"}.get(name, f"days_to_ready.{name}")
-        if name in lab.days_to_ready:
-            key = f"days_to_ready.{name}"
-        lines.append((key, fmt_num(value, 1) if value is not None else "not set",
+        value = lab.days_to_ready.get(name)
+        lines.append((f"days_to_ready.{name}", fmt_num(value, 1) if value is not None else "not set",
                       f"days from turning {name} to {q[d.harvest_ready]}"))
     lines += [
         ("forecast_days", str(lab.forecast_days), "days ahead forecast"),

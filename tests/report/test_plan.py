@@ -155,6 +155,26 @@ def test_crop_with_its_own_classes_and_configured_ripening():
     assert forecast_ready((4, 2, 6, 1), 2, missing.days, 3) is None
     with pytest.raises(ValueError, match="not one of the crop's quality classes"):
         harvest_ready_index(q, LabourConfig(harvest_ready_quality="red"))
+    # The default days (a pepper's green / mixed) are no typo for this crop; a given table's strangers are.
+    assert missing.unknown_keys == ()
+    typo = estimate_ripening(data([ok("r", "a", (4, 2, 6, 1))], qualities=q, ready=2,
+                                  labour=LabourConfig(harvest_ready_quality="ripe", days_to_ready={"unrpe": 9})))
+    assert typo.unknown_keys == ("unrpe",) and typo.missing == ("unripe", "turning")
+
+
+def test_days_to_ready_default_is_a_peppers_and_a_given_table_replaces_it():
+    assert dict(LabourConfig().days_to_ready) == {"green": 14.0, "mixed": 4.0}
+    rip = estimate_ripening(data([ok("r", "a", (1, 1, 1))], labour=LabourConfig(days_to_ready={"mixed": 5})))
+    assert rip.days_to_ready == (None, 5.0, 0.0) and rip.missing == ("green",)
+
+
+def test_farm_toml_with_a_replaced_labour_key_names_the_file_and_the_new_key(tmp_path):
+    from pepperq.config import load_farm_config
+
+    path = tmp_path / "farm.toml"
+    path.write_text("[labour]\ndays_green_to_red = 12\n")
+    with pytest.raises(ConfigError, match=r"farm\.toml.*days_green_to_red.*was replaced: use days_to_ready"):
+        load_farm_config(path)
 
 
 def test_labour_config_refuses_bad_ripening_tables():

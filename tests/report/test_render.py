@@ -112,7 +112,7 @@ def test_csv_tables_match_the_model():
     assert labour[0]["row"] == "row-2" and labour[0]["red_fruit"] == "40"
     assert float(labour[0]["worker_hours"]) == pytest.approx(40 / 250)
     params = {r["parameter"]: r["value"] for r in csv.DictReader(io.StringIO(tables["parameters.csv"]))}
-    assert params["shift_hours"] == "8.0" and params["days_green_to_red"] == "14.0"
+    assert params["shift_hours"] == "8.0" and params["days_to_ready.green"] == "14.0"
     gt = list(csv.DictReader(io.StringIO(tables["ground_truth.csv"])))
     combined = [g for g in gt if g["row"] == "Combined"]
     assert combined[0]["total"] == "81" and combined[1]["total"] == "84"
