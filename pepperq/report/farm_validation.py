@@ -39,6 +39,7 @@ _VALIDATED = ("SELECT date, row, sub_region, model_name, model_version, tracker_
               "FROM count_validation GROUP BY ALL HAVING count(estimated) = count(*)")
 
 _ANY_HAND_COUNT = "SELECT 1 FROM hand_counts LIMIT 1"
+_VIEWS = "SELECT view_name FROM duckdb_views() WHERE list_contains(['hand_counts', 'count_validation'], view_name)"
 
 
 def _rows(con, sql: str, params: list[Any] | None = None) -> list[dict[str, Any]]:
@@ -58,13 +59,10 @@ def farm_validation(con, date: dt.date) -> dict[str, FarmValidation]:
         tonight[r["model_name"] or ""].add((r["model_version"] or "", settings_hash_of_record(r["tracker_params"])))
     if not tonight:
         return {}
-    try:
-        # Most stores have no hand counts yet: then the join over the season's estimates is not run.
-        validated = _rows(con, _VALIDATED) if con.execute(_ANY_HAND_COUNT).fetchone() else []
-    except Exception as exc:  # duckdb.CatalogException: a store refreshed before sql/03_hand_counts.sql existed
-        if "count_validation" not in str(exc):
-            raise
-        validated = []
+    # A store refreshed before sql/03_hand_counts.sql existed has neither view; most stores have no hand counts
+    # yet: in both cases the join over the season's estimates is not run.
+    has_views = len(con.execute(_VIEWS).fetchall()) == 2
+    validated = _rows(con, _VALIDATED) if has_views and con.execute(_ANY_HAND_COUNT).fetchone() else []
     pairs: dict[str, list[tuple[int, int]]] = defaultdict(list)
     for r in validated:
         name = r["model_name"] or ""

@@ -93,3 +93,17 @@ def test_no_card_and_no_hand_counts_is_not_measured(farm) -> None:
     root, store, _, _ = farm
     m = load_night_data(store, N3, models_dir=root / "no-cards").models[0]
     assert m.count_error_pct is None and m.basis == ""
+
+
+def test_a_store_without_the_hand_count_views_gives_no_validation() -> None:
+    """A database refreshed before sql/03_hand_counts.sql existed: tonight's models, no farm figure, no error."""
+    import duckdb
+
+    from pepperq.report.farm_validation import farm_validation
+
+    con = duckdb.connect(":memory:")
+    con.execute("CREATE VIEW runs AS SELECT DATE '2026-12-01' AS date, 'ok' AS status, 'sim-model' AS model_name, "
+                "'v1' AS model_version, '{}' AS tracker_params")
+    found = farm_validation(con, dt.date(2026, 12, 1))
+    assert list(found) == ["sim-model"] and found["sim-model"].summary is None
+    assert farm_validation(con, dt.date(2026, 12, 2)) == {}
