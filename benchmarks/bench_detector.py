@@ -99,7 +99,9 @@ def main() -> int:
         kind, model, threads, batch, iters = args.child
         print(json.dumps(_child(kind, None if model == "-" else model, int(threads), int(batch), int(iters))))
         return 0
-    models = [("pepperq", "-" if m == "shipped" else m, "pepperq" if m == "shipped" else f"pepperq:{Path(m).name}")
+    if len(set(args.model)) != len(args.model):
+        ap.error(f"--model names a file twice: {args.model}")
+    models = [("pepperq", "-" if m == "shipped" else m, "pepperq" if m == "shipped" else f"pepperq:{m}")
               for m in args.model] + [("torchvision", "-", "torchvision")]
     cases = []
     for threads in args.threads:  # models interleaved per (threads, batch): the neighbours' load hits them alike

@@ -279,13 +279,6 @@ class DetectorConfig:
 #: The default ``LabourConfig.days_to_ready``: a sweet pepper's days from green, and from mixed, to red.
 PEPPER_DAYS_TO_READY: Mapping[str, float] = MappingProxyType({"green": 14.0, "mixed": 4.0})
 
-#: Keys of earlier pepperq versions and what replaced them (a farm TOML still holding one is refused with this).
-RENAMED_KEYS: Mapping[str, str] = MappingProxyType({
-    "days_green_to_red": "days_to_ready = {green = 14, mixed = 4} (days per quality class of the model)",
-    "days_mixed_to_red": "days_to_ready = {green = 14, mixed = 4} (days per quality class of the model)",
-})
-
-
 @dataclass(frozen=True)
 class LabourConfig:
     """Labour-planning parameters printed on the report."""
@@ -325,6 +318,16 @@ class LabourConfig:
         _check_range(src, "picking_rate_fruit_per_worker_hour", self.picking_rate_fruit_per_worker_hour, 1e-6, None)
         _check_range(src, "mean_fruit_mass_kg", self.mean_fruit_mass_kg, 1e-6, 10.0)
         _check_range(src, "shift_hours", self.shift_hours, 0.1, 24.0)
+
+
+#: Keys of earlier pepperq versions, per table, and what replaced them (a farm TOML still holding one is
+#: refused with this).
+RENAMED_KEYS: Mapping[type, Mapping[str, str]] = MappingProxyType({
+    LabourConfig: MappingProxyType({
+        "days_green_to_red": "days_to_ready = {green = 14, mixed = 4} (days per quality class of the model)",
+        "days_mixed_to_red": "days_to_ready = {green = 14, mixed = 4} (days per quality class of the model)",
+    }),
+})
 
 
 @dataclass(frozen=True)
@@ -375,9 +378,9 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], source: str = "config") 
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
-    renamed = [k for k in unknown if k in RENAMED_KEYS]
+    renamed = [k for k in unknown if k in RENAMED_KEYS.get(cls, {})]
     if renamed:
-        raise ConfigError(f"{source}: key {renamed[0]!r} was replaced: use {RENAMED_KEYS[renamed[0]]}")
+        raise ConfigError(f"{source}: key {renamed[0]!r} was replaced: use {RENAMED_KEYS[cls][renamed[0]]}")
     if unknown:
         raise ConfigError(f"{source}: unknown key(s) {unknown}; expected some of {sorted(fields)}")
     kwargs: dict[str, Any] = {}

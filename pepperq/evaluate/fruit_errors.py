@@ -54,8 +54,10 @@ class FruitErrors:
 
 def track_fruit(gt: GroundTruth, tracks: Sequence[Track], min_iou: float = 0.3) -> list[int | None]:
     """Per track, the fruit id its detected boxes overlap (IoU > ``min_iou``) in the most frames; ``None``: none.
+    A tie goes to the fruit the track overlapped first.
 
-    One IoU matrix per frame, between the detected boxes of every track in that frame and the frame's truth.
+    One IoU matrix per frame, between the detected boxes of every track in that frame and the frame's truth;
+    the votes are then counted in one pass over all (track, fruit) pairs.
     """
     frames, boxes, owner = [], [], []
     for i, t in enumerate(tracks):
@@ -64,21 +66,35 @@ def track_fruit(gt: GroundTruth, tracks: Sequence[Track], min_iou: float = 0.3) 
             frames.append(np.asarray(t.frames)[det])
             boxes.append(np.asarray(t.xyxy, np.float64)[det])
             owner.append(np.full(int(det.sum()), i))
-    votes: list[Counter] = [Counter() for _ in tracks]
-    if frames:
-        f_all, b_all, o_all = np.concatenate(frames), np.concatenate(boxes), np.concatenate(owner)
-        order = np.argsort(f_all, kind="stable")
-        f_all, b_all, o_all = f_all[order], b_all[order], o_all[order]
-        starts = np.flatnonzero(np.r_[True, f_all[1:] != f_all[:-1]])
-        for s, e in zip(starts, np.r_[starts[1:], len(f_all)]):
-            rows = gt.frame_rows(int(f_all[s]))
-            if rows.size == 0:
-                continue
-            iou = iou_matrix(b_all[s:e], gt.xyxy[rows].astype(np.float64))
-            best = iou.argmax(axis=1)
-            for k in np.flatnonzero(iou[np.arange(e - s), best] > min_iou):
-                votes[int(o_all[s + k])][int(gt.fruit_id[rows[best[k]]])] += 1
-    return [v.most_common(1)[0][0] if v else None for v in votes]
+    out: list[int | None] = [None] * len(tracks)
+    if not frames:
+        return out
+    f_all, b_all, o_all = np.concatenate(frames), np.concatenate(boxes), np.concatenate(owner)
+    order = np.argsort(f_all, kind="stable")
+    f_all, b_all, o_all = f_all[order], b_all[order], o_all[order]
+    starts = np.flatnonzero(np.r_[True, f_all[1:] != f_all[:-1]])
+    vote_owner, vote_fruit = [], []
+    for s, e in zip(starts, np.r_[starts[1:], len(f_all)]):
+        rows = gt.frame_rows(int(f_all[s]))
+        if rows.size == 0:
+            continue
+        iou = iou_matrix(b_all[s:e], gt.xyxy[rows].astype(np.float64))
+        best = iou.argmax(axis=1)
+        hit = iou[np.arange(e - s), best] > min_iou  # NaN boxes never vote
+        vote_owner.append(o_all[s:e][hit])
+        vote_fruit.append(gt.fruit_id[rows[best[hit]]])
+    if not vote_owner:
+        return out
+    owners, fruit = np.concatenate(vote_owner), np.concatenate(vote_fruit).astype(np.int64)
+    if owners.size == 0:
+        return out
+    # Distinct (track, fruit) pairs with their vote count and first vote (votes are in frame order).
+    pairs, first, count = np.unique(np.stack([owners, fruit], axis=1), axis=0, return_index=True, return_counts=True)
+    pick = np.lexsort((first, -count, pairs[:, 0]))  # per track: most votes, then earliest
+    chosen = pick[np.r_[True, pairs[pick, 0][1:] != pairs[pick, 0][:-1]]]
+    for track, f in pairs[chosen].tolist():
+        out[track] = f
+    return out
 
 
 def fruit_errors(gt: GroundTruth, tracks: Iterable[Track], min_iou: float = 0.3) -> FruitErrors:

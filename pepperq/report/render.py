@@ -234,6 +234,7 @@ def _charts(ctx: ReportContext) -> dict[str, Any]:
         out["farm_forecast"] = ""
     out["rows"] = {}
     lane_order = list(range(len(names)))[::-1]  # ripest lane on top
+    lane_of = {q: lane for lane, q in enumerate(lane_order)}
     for r in ctx.rows:
         trend = row_trend(d, r.row)
         subs = d.sub_regions_in(r.row)
@@ -243,7 +244,6 @@ def _charts(ctx: ReportContext) -> dict[str, Any]:
             if s.status != STATUS_OK and s.row_offset_m is not None and s.length_m is not None
         ]
         ends = [s.row_offset_m + s.length_m for s in subs if s.row_offset_m is not None and s.length_m is not None]
-        lane_of = {q: lane for lane, q in enumerate(lane_order)}
         pts = [(p.position_m, lane_of[p.quality]) for p in d.positions_in(r.row)]
         # The row's extent from its sub-regions when the captures say so, else the configured row length.
         length = max(ends + [x for x, _ in pts]) if ends else max([d.row_length_m] + [x for x, _ in pts])

@@ -68,3 +68,12 @@ def test_perfect_counting_and_empty_inputs():
     assert fruit_errors(gt, []) == FruitErrors(counted=0, truth=2, missed=2)
     assert (fruit_errors(gt, []) + e).as_dict() == {"counted": 2, "truth": 4, "duplicates": 0, "missed": 2,
                                                      "other": 0, "wrong": 2}
+
+
+def test_a_tie_goes_to_the_fruit_overlapped_first():
+    gt = truth({1: list(enumerate(moving(0, 4))), 2: list(enumerate(moving(200, 4)))}, counted={1, 2})
+    # Frames 0-1 over fruit 2, frames 2-3 over fruit 1: two votes each.
+    boxes = moving(200, 2) + moving(20, 2)
+    assert track_fruit(gt, [track(1, 0, boxes)]) == [2]
+    boxes = moving(0, 2) + moving(220, 2)
+    assert track_fruit(gt, [track(1, 0, boxes)]) == [1]

@@ -175,6 +175,10 @@ def test_farm_toml_with_a_replaced_labour_key_names_the_file_and_the_new_key(tmp
     path.write_text("[labour]\ndays_green_to_red = 12\n")
     with pytest.raises(ConfigError, match=r"farm\.toml.*days_green_to_red.*was replaced: use days_to_ready"):
         load_farm_config(path)
+    # Only in the table it was in: elsewhere it is an unknown key like any other.
+    path.write_text("[tracker]\ndays_green_to_red = 12\n")
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['days_green_to_red'\]"):
+        load_farm_config(path)
 
 
 def test_labour_config_refuses_bad_ripening_tables():
