@@ -289,3 +289,23 @@ def test_cli_reports_go_beside_the_store_or_to_reports_dir_with_one_mode(farm_st
         assert set(files.values()) == {0o666 & ~umask}, {p: oct(m) for p, m in files.items()}
         assert set(dirs.values()) == {0o777 & ~umask}, {p: oct(m) for p, m in dirs.items()}
     assert not (tmp_path / "reports").exists() and not (tmp_path / "elsewhere" / "reports").exists()
+
+
+def test_report_macros_are_defined_where_missing_and_left_where_the_connection_has_them(tmp_path):
+    import duckdb
+
+    from pepperq.report.queries import REPORT_QUERIES, _define_macros
+
+    # A folder with only the report_counts file, so the other macros would fail to bind: only missing ones run.
+    one = tmp_path / "sql"
+    one.mkdir()
+    (one / "report_counts.sql").write_text("CREATE OR REPLACE TEMP MACRO report_counts(a, b) AS TABLE SELECT 2 AS v;")
+    con = duckdb.connect(":memory:")
+    for name in REPORT_QUERIES:
+        if name != "report_counts":
+            con.execute(f"CREATE TEMP MACRO {name}(a) AS TABLE SELECT 1 AS v")
+    _define_macros(con, one, missing_only=True)
+    assert con.execute("SELECT v FROM report_counts(1, 2)").fetchall() == [(2,)]
+    assert con.execute("SELECT v FROM report_positions(1)").fetchall() == [(1,)]  # kept, not re-read
+    with pytest.raises(FileNotFoundError, match="report query file missing"):
+        _define_macros(con, one)  # all of them: report_sub_regions.sql is not there
