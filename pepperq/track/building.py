@@ -135,8 +135,16 @@ def tracks_from_log(
     first_l, last_l, quality_l, counted_l = first_hit.tolist(), last_hit.tolist(), quality.tolist(), counted.tolist()
     xyxy = np.ascontiguousarray(xyxy, np.float32)
     scores = np.ascontiguousarray(scores, np.float32)
+    # Every track's detected rows, gathered once (grouped by track): the counting rules read them per track.
+    all_det = rows[det_rows]
+    det_frames, det_xyxy = frame[all_det], xyxy[all_det]
+    det_end = np.cumsum(n_det).tolist()
+    n_det_l = n_det.tolist()
     return [
         Track._trusted(
+            num_detections=n_det_l[i],
+            detected_frames=det_frames[det_end[i] - n_det_l[i]:det_end[i]],
+            detected_xyxy=det_xyxy[det_end[i] - n_det_l[i]:det_end[i]],
             track_id=int(track_id[first_l[i]]),
             first_frame=int(frame[first_l[i]]),
             last_frame=int(frame[last_l[i] - 1]),

@@ -23,13 +23,13 @@ __all__ = ["count_by_quality", "mark_centre_line_crossings", "track_velocities_x
 
 def _detected_centres(tracks: Sequence[Track]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """All tracks' detected frames and centre x stacked: (frames, cx, segment starts, segment ends)."""
-    frames = [t.frames[t.detected] for t in tracks]
+    frames = [t.detected_frames for t in tracks]
     lengths = np.array([f.size for f in frames], np.int64)
     ends = np.cumsum(lengths)
     starts = ends - lengths
     if not tracks:
         return np.zeros(0, np.int64), np.zeros(0), starts, ends
-    boxes = np.concatenate([t.xyxy[t.detected] for t in tracks])
+    boxes = np.concatenate([t.detected_xyxy for t in tracks])
     return np.concatenate(frames), 0.5 * (boxes[:, 0] + boxes[:, 2]).astype(np.float64), starts, ends
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["absorb_parts", "second_chance"]
+__all__ = ["absorb_parts", "merge_new_parts", "second_chance"]
 
 
 @njit(cache=True, nogil=True)
@@ -127,3 +127,41 @@ def absorb_parts(track_boxes, track_areas, predicted, det_of_track, born, xyxy, 
         track_boxes[best, 2] = max(track_boxes[best, 2], c2)
         track_boxes[best, 3] = max(track_boxes[best, 3], c3)
         track_areas[best] = (track_boxes[best, 2] - track_boxes[best, 0]) * (track_boxes[best, 3] - track_boxes[best, 1])
+
+
+@njit(cache=True, nogil=True)
+def merge_new_parts(rows, boxes, all_widths):
+    """:func:`pepperq.track.paper.merge_parts`, compiled, with the fruit width taken as the median of
+    ``all_widths`` (the frame's detection widths). Returns (rows kept, their boxes as float32)."""
+    fruit_width = np.median(all_widths)
+    boxes = boxes.astype(np.float32)
+    n = rows.size
+    keep = np.ones(n, np.bool_)
+    w = boxes[:, 2] - boxes[:, 0]
+    h = boxes[:, 3] - boxes[:, 1]
+    small = np.flatnonzero(w < 0.75 * fruit_width)
+    for a in small:
+        if not keep[a]:
+            continue
+        for b in small:
+            if b == a or not keep[b]:
+                continue
+            hh = max(h[a], h[b])
+            if abs(boxes[a, 1] - boxes[b, 1]) > 0.15 * hh or abs(boxes[a, 3] - boxes[b, 3]) > 0.15 * hh:
+                continue
+            x1 = min(boxes[a, 0], boxes[b, 0])
+            x2 = max(boxes[a, 2], boxes[b, 2])
+            if x2 - x1 > 1.3 * fruit_width:
+                continue
+            big, other = (a, b) if w[a] >= w[b] else (b, a)
+            y1 = min(boxes[a, 1], boxes[b, 1])
+            y2 = max(boxes[a, 3], boxes[b, 3])
+            boxes[big, 0] = x1
+            boxes[big, 1] = y1
+            boxes[big, 2] = x2
+            boxes[big, 3] = y2
+            w[big] = x2 - x1
+            keep[other] = False
+            if big != a:
+                break
+    return rows[keep], boxes[keep]

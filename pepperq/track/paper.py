@@ -49,7 +49,6 @@ tracks once, vectorised, in :meth:`PaperTracker.finish`.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import logging
 import math
 
@@ -59,7 +58,7 @@ from pepperq.config import TrackerConfig
 from pepperq.track.boxes import centres_2d
 from pepperq.track.building import filter_tracks, tracks_from_log
 from pepperq.track.count_rule import count_by_quality, mark_centre_line_crossings, track_velocities_x
-from pepperq.track.fragments import absorb_parts, second_chance
+from pepperq.track.fragments import absorb_parts, merge_new_parts, second_chance
 from pepperq.track.kernel import associate
 from pepperq.track.motion import CameraMotion, ImageShiftEstimator, TrackMotion
 from pepperq.track.relink import merge_forward_backward, relink_tracks
@@ -114,7 +113,8 @@ def greedy_match(similarity: np.ndarray, threshold: float) -> tuple[np.ndarray, 
 
 
 def merge_parts(rows: np.ndarray, boxes: np.ndarray, fruit_width: float) -> tuple[np.ndarray, np.ndarray]:
-    """New tracks of one frame that are parts of one fruit (side by side, the same vertical extent,
+    """The reference (numpy) formulation of :func:`pepperq.track.fragments.merge_new_parts`, which the tracker
+    runs: new tracks of one frame that are parts of one fruit (side by side, the same vertical extent,
     each narrower than 0.75 ``fruit_width`` and together at most 1.3 of it: a leaf across the fruit)
     start one track, with the union box; the wider part stays its detection.
 
@@ -194,7 +194,7 @@ class PaperTracker:
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Forget every track and restart ids at 1 and frames at 0."""
-        self._ids = itertools.count(1)
+        self._next_id = 1
         self._frame = 0
         self._finished: list[Track] | None = None
         self._positions = (RowPositions(self.direction, self.frame_size[0]) if self.cfg.count_rule == "row_position"
@@ -238,7 +238,9 @@ class PaperTracker:
         return self._sign * (xyxy[:, 0] + xyxy[:, 2])
 
     def _new_ids(self, n: int) -> np.ndarray:
-        return np.fromiter(itertools.islice(self._ids, n), np.int64, count=n)
+        ids = np.arange(self._next_id, self._next_id + n, dtype=np.int64)
+        self._next_id += n
+        return ids
 
     def _keep(self, keep: np.ndarray) -> None:
         self._act_ids = self._act_ids[keep]
@@ -465,7 +467,7 @@ class PaperTracker:
             cand = np.flatnonzero(dets.scores >= cfg.min_score)
             boxes = xyxy[cand]
             if cfg.absorb_fragments > 0 and cand.size > 1:
-                cand, boxes = merge_parts(cand, boxes, float(np.median(xyxy[:, 2] - xyxy[:, 0])))
+                cand, boxes = merge_new_parts(cand, boxes, xyxy[:, 2] - xyxy[:, 0])
             wh = boxes[:, 2:] - boxes[:, :2]
             if self._track_motion is not None:
                 self._track_motion.predict(np.zeros((0, 4)), np.zeros(0), np.zeros(0, bool), boxes, image, camera)
@@ -516,7 +518,7 @@ class PaperTracker:
             rest = np.flatnonzero(born)
             boxes = xyxy[rest]
             if cfg.absorb_fragments > 0 and rest.size > 1:
-                rest, boxes = merge_parts(rest, boxes, float(np.median(xyxy[:, 2] - xyxy[:, 0])))
+                rest, boxes = merge_new_parts(rest, boxes, xyxy[:, 2] - xyxy[:, 0])
             wh = boxes[:, 2:] - boxes[:, :2]
             out[rest] = self._add_tracks(frame, boxes, wh[:, 0] * wh[:, 1])
             det_row = np.concatenate([det_row, rest])

@@ -7,6 +7,7 @@ the counting rule (:mod:`pepperq.track.count_rule`) and every metric read them.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -65,10 +66,22 @@ class Track:
         track.__dict__.update(fields)
         return track
 
-    @property
+    # Cached: a run's finish() reads these for every track several times (confirmation, run speed, the
+    # counting line), and a Track's arrays are never changed in place (a changed track is a new Track).
+    @cached_property
     def num_detections(self) -> int:
         """Number of frames in which the track was matched to a detection."""
         return int(self.detected.sum())
+
+    @cached_property
+    def detected_frames(self) -> np.ndarray:
+        """(D,) int64 the frames in which the track was matched to a detection."""
+        return self.frames[self.detected]
+
+    @cached_property
+    def detected_xyxy(self) -> np.ndarray:
+        """(D, 4) float32 the matched detections' boxes, px."""
+        return self.xyxy[self.detected]
 
     @property
     def num_qualities(self) -> int:

@@ -284,6 +284,29 @@ def test_compiled_gating_and_absorption_match_the_numpy_reference(seed):
     np.testing.assert_allclose(a, a2, rtol=1e-4)
 
 
+@pytest.mark.parametrize("seed", range(20))
+def test_compiled_part_merging_matches_the_numpy_reference(seed):
+    from pepperq.track.fragments import merge_new_parts
+
+    rng = np.random.default_rng(seed)
+    _, dets, _, _, born = _scene(rng, n=16)
+    # Split some boxes in two side by side (a leaf across the fruit), so there are parts to merge.
+    split = rng.random(len(dets)) < 0.5
+    left, right = dets[split].copy(), dets[split].copy()
+    mid = 0.5 * (left[:, 0] + left[:, 2]) + rng.uniform(-3, 3, split.sum()).astype(np.float32)
+    left[:, 2], right[:, 0] = mid - 2, mid + 2
+    boxes = np.concatenate([dets[~split], left, right])
+    rows = np.flatnonzero(rng.random(len(boxes)) < 0.8)
+    widths = boxes[:, 2] - boxes[:, 0]
+    ref_rows, ref_boxes = merge_parts(rows, boxes[rows], float(np.median(widths)))
+    got_rows, got_boxes = merge_new_parts(rows, boxes[rows], widths)
+    assert got_rows.tolist() == ref_rows.tolist()
+    assert got_boxes.dtype == np.float32
+    np.testing.assert_allclose(got_boxes, ref_boxes, atol=1e-4)
+    if seed == 0:
+        assert len(ref_rows) < len(rows)  # the scene does merge something
+
+
 def test_a_speed_free_limit_and_its_frame_counted_twin_are_not_both_set():
     from pepperq.config import ConfigError
 

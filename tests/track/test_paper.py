@@ -410,3 +410,21 @@ def test_vectorised_fusion_in_finish_matches_fuse_quality(fusion):
     for tr in tracks:
         q, votes = fuse_quality(tr.quality_probs, tr.detected, fusion)
         assert tr.quality == q and tr.quality_votes.tolist() == votes.tolist()
+
+
+@pytest.mark.parametrize("motion", ["none", "detections"])
+def test_tracks_carry_their_detected_rows_as_computed_from_their_arrays(motion):
+    """finish() hands each Track its detection count and detected frames / boxes, gathered for all tracks at
+    once; they must be what the track's own arrays give (a fresh Track computes them)."""
+    seq = synthetic_sequence(num_frames=80, num_fruit=30, speed_px=9.0, miss_prob=0.2, seed=3)
+    cfg = TrackerConfig(motion=motion, gate_distance=1.0, min_track_visible_frac=0.1, min_track_detections=1)
+    t = PaperTracker(cfg, frame_size=(640, 480))
+    for d in seq.detections:
+        t.update(d)
+    tracks = t.finish()
+    assert len(tracks) > 10 and any(not tr.detected.all() for tr in tracks)  # misses inside some tracks
+    for tr in tracks:
+        fresh = dataclasses.replace(tr)  # built by __init__: nothing cached
+        assert tr.num_detections == fresh.num_detections == int(tr.detected.sum())
+        assert tr.detected_frames.tolist() == tr.frames[tr.detected].tolist() == fresh.detected_frames.tolist()
+        np.testing.assert_array_equal(tr.detected_xyxy, tr.xyxy[tr.detected])
