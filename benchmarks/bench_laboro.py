@@ -11,6 +11,16 @@ default). The split is ordered by scene: its first 18 images hold only large tom
 image) while 68 % of the test split's fruit are cherry tomatoes (``l_*``), so the first N images
 (``--pick first``, what the runs before 2026-12-20 13:00 used) cannot teach a third of what is scored.
 
+**Which images score a run** (``--eval``). "holdout" (the default since 2026-12-22): a fixed set of
+:data:`HOLDOUT_IMAGES` train-split images drawn with ``--holdout-seed``, never trained on; the N training images
+are drawn from the other 100. "test": Laboro's published test split (every run before 2026-12-22). The test
+split of this copy is unsound as a measure: in a hand audit of 80 randomly drawn test annotations (crops with
+the polygon drawn, seeds 5 and 6 of ``numpy.random.default_rng``), 24 held no tomato at all (leaves, stems,
+film, floor) and 16 more sat beside the tomato they seemed meant for (IoU well below 0.4); of 80 randomly drawn
+train-split annotations 4 held no tomato and about 8 were shifted. A perfect detector would score recall
+~0.6 on the test split; so a run's "model" figures say how it ranks, not how good it is. Rows of both kinds are
+kept; the key tells them apart.
+
 The data is ``../shared/real/laboro-tomato`` beside the checkout (``--data`` to point elsewhere); without
 it the script says so and exits 0. Usage::
 
@@ -66,23 +76,45 @@ RECIPES: dict[str, list[str]] = {
 
 #: How the training images are chosen from the train split (``--pick``).
 PICKS = ("random", "first")
+#: What scores a run (``--eval``): held-out train-split images, or the published test split.
+EVALS = ("holdout", "test")
+#: Train-split images held out for scoring under ``--eval holdout`` (of 149: 100 remain to train on).
+HOLDOUT_IMAGES = 49
 
 
-def subset(split: Path, n: int | None, out: Path, pick: str = "random", seed: int = 0) -> tuple[Path, list[str]]:
+def holdout_ids(split: Path, n: int = HOLDOUT_IMAGES, seed: int = 0) -> frozenset[int]:
+    """The ids of the ``n`` images of ``split`` held out for scoring: a sample drawn with ``seed``
+    (``numpy.random.default_rng``) from the images in id order, independent of any run's training seed.
+
+    Raises:
+        ValueError: ``n`` is not below the number of images (nothing would be left to train on).
+    """
+    ids = sorted(im["id"] for im in json.loads((split / "annotations.json").read_text())["images"])
+    if not 1 <= n < len(ids):
+        raise ValueError(f"{split}: cannot hold out {n} of {len(ids)} images (give 1-{len(ids) - 1})")
+    chosen = np.random.default_rng(seed).choice(len(ids), size=n, replace=False)
+    return frozenset(ids[i] for i in chosen)
+
+
+def subset(split: Path, n: int | None, out: Path, pick: str = "random", seed: int = 0,
+           exclude: frozenset[int] = frozenset(), only: frozenset[int] | None = None) -> tuple[Path, list[str]]:
     """A COCO file of ``n`` images of ``split`` (all when ``None``) and their annotations; and their file names.
 
     ``pick`` "random": a sample drawn with ``seed`` (``numpy.random.default_rng``), listed in id order;
-    "first": the first ``n`` by id (the split is ordered by scene, so these are all of one kind).
+    "first": the first ``n`` by id (the split is ordered by scene, so these are all of one kind). Images whose
+    id is in ``exclude`` (the held-out ones) are never picked; ``only`` keeps just those ids (the held-out set).
 
     Raises:
-        ValueError: an unknown ``pick``, or ``n`` larger than the split.
+        ValueError: an unknown ``pick``, or ``n`` larger than the images left to pick from.
     """
     if pick not in PICKS:
         raise ValueError(f"pick must be one of {PICKS}, got {pick!r}")
     doc = json.loads((split / "annotations.json").read_text())
-    images = sorted(doc["images"], key=lambda im: im["id"])
+    images = sorted((im for im in doc["images"] if im["id"] not in exclude and (only is None or im["id"] in only)),
+                    key=lambda im: im["id"])
     if n is not None and not 1 <= n <= len(images):
-        raise ValueError(f"{split}: asked for {n} images, the split has {len(images)} (give 1-{len(images)}, "
+        left = f" ({len(exclude)} held out)" if exclude else ""
+        raise ValueError(f"{split}: asked for {n} images, the split has {len(images)}{left} (give 1-{len(images)}, "
                          "or none for all)")
     if n and pick == "first":
         images = images[:n]
@@ -135,11 +167,28 @@ def _run_name(backbone: str) -> str:
     return backbone
 
 
+def eval_sets(data: Path, work: Path, evaluate_on: str, holdout_seed: int = 0) -> dict[str, tuple[Path, Path]]:
+    """Name -> (COCO file, image folder) of what a run is scored on: for "holdout" the held-out train-split
+    images ("model") and, for comparison with the earlier rows, the published test split ("model_on_test_split");
+    for "test" the test split alone ("model")."""
+    test = (data / "test" / "annotations.json", data / "test" / "images")
+    if evaluate_on == "test":
+        return {"model": test}
+    held = holdout_ids(data / "train", seed=holdout_seed)
+    coco, _ = subset(data / "train", None, work / f"holdout_{holdout_seed}.json", only=held)
+    return {"model": (coco, data / "train" / "images"), "model_on_test_split": test}
+
+
 def one(backbone: str, n: int | None, seed: int, max_minutes: float, patience: int, data: Path, work: Path,
-        recipe: str = "readme", pick: str = "random", threads: int = 1, eval_train: bool = False) -> dict:
+        recipe: str = "readme", pick: str = "random", threads: int = 1, eval_train: bool = False,
+        evaluate_on: str = "holdout", holdout_seed: int = 0) -> dict:
     pepperq = [sys.executable, "-m", "pepperq.cli"]
-    train_json, names = subset(data / "train", n, work / f"train_{n}_{pick}_{seed}.json", pick, seed)
-    run_dir = work / f"{_run_name(backbone)}_{n}_{seed}_{recipe}_{pick}"
+    if evaluate_on not in EVALS:
+        raise ValueError(f"evaluate_on must be one of {EVALS}, got {evaluate_on!r}")
+    exclude = holdout_ids(data / "train", seed=holdout_seed) if evaluate_on == "holdout" else frozenset()
+    train_json, names = subset(data / "train", n, work / f"train_{n}_{pick}_{seed}_{evaluate_on}.json", pick, seed,
+                               exclude=exclude)
+    run_dir = work / f"{_run_name(backbone)}_{n}_{seed}_{recipe}_{pick}_{evaluate_on}"
     start = _start(backbone)
     t0 = time.perf_counter()
     run(pepperq + ["train", "--coco", str(train_json), "--images", str(data / "train" / "images"),
@@ -148,20 +197,23 @@ def one(backbone: str, n: int | None, seed: int, max_minutes: float, patience: i
                    *(["--patience", str(patience)] if patience else []), *RECIPES[recipe], *start])
     train_s = time.perf_counter() - t0
     row = {"backbone": backbone, "frames": n or "all", "seed": seed, "recipe": recipe, "patience": patience,
-           "max_minutes": max_minutes, "pick": pick, "threads": threads, "train_s": round(train_s, 1),
-           "images": names if n else None}
-    scored = [("best", "test"), ("model", "test")] + ([("model", "train")] if eval_train else [])
-    for weights, split in scored:
+           "max_minutes": max_minutes, "pick": pick, "threads": threads, "eval": evaluate_on,
+           "train_s": round(train_s, 1), "images": names if n else None}
+    if evaluate_on == "holdout":
+        row["holdout"] = {"seed": holdout_seed, "images": HOLDOUT_IMAGES}
+    sets = eval_sets(data, work, evaluate_on, holdout_seed)
+    # --eval-train scores the model on its own training frames: high there but low on the held-out images = too
+    # few or unrepresentative frames (over-fitting); low on both = under-training or a bug.
+    scored = [("best", "best", sets["model"]), *((key, "model", where) for key, where in sets.items())]
+    if eval_train:
+        scored.append(("model_on_train_frames", "model", (train_json, data / "train" / "images")))
+    for key, weights, (coco, images) in scored:
         if not (run_dir / f"{weights}.safetensors").is_file():
             continue  # no validation split: no best.safetensors
-        ev = work / f"eval_{run_dir.name}_{weights}_{split}"
-        coco = data / "test" / "annotations.json" if split == "test" else train_json
+        ev = work / f"eval_{run_dir.name}_{key}"
         run(pepperq + ["evaluate", "--model", str(run_dir / f"{weights}.safetensors"), "--threads", str(threads),
-                       "--coco", str(coco), "--images", str(data / split / "images"),
-                       "--category-map", CATEGORY_MAP, "--out", str(ev)])
-        # --eval-train scores the model on its own training frames: high there but low on test = too few or
-        # unrepresentative frames (over-fitting); low on both = under-training or a bug.
-        row[weights if split == "test" else "model_on_train_frames"] = scores(ev / "results.json")
+                       "--coco", str(coco), "--images", str(images), "--category-map", CATEGORY_MAP, "--out", str(ev)])
+        row[key] = scores(ev / "results.json")
     history = [json.loads(x) for x in (run_dir / "history.jsonl").read_text().splitlines()]
     row["steps"] = max((h.get("step", 0) for h in history), default=0)
     return row
@@ -170,7 +222,7 @@ def one(backbone: str, n: int | None, seed: int, max_minutes: float, patience: i
 #: What makes two runs the same cell (a new run replaces the older row), with the value a row written before
 #: that key existed stands for.
 KEY_DEFAULTS = {"backbone": None, "frames": None, "seed": None, "recipe": "readme", "patience": None,
-                "max_minutes": None, "pick": "first", "threads": 1}
+                "max_minutes": None, "pick": "first", "threads": 1, "eval": "test"}
 
 
 def _key(row: dict) -> list:
@@ -181,23 +233,29 @@ CARD = ROOT / "pepperq" / "models" / "MODEL_CARD.md"
 CARD_START, CARD_END = "<!-- laboro-table:start -->", "<!-- laboro-table:end -->"
 
 
+#: How the tables name what a run was scored on (a row's "eval").
+SCORED_ON = {"holdout": f"{HOLDOUT_IMAGES} held-out train images", "test": "test split"}
+
+
 def table(doc: dict) -> str:
     """The model card's Markdown table of every run in a results document (``laboro.json``)."""
-    lines = ["| backbone | recipe | frames | picked | seed | minutes | steps | weights | F1@0.4 (P=R) | best F1 "
-             "| P / R at best | ripeness acc. % |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| backbone | recipe | frames | picked | seed | minutes | steps | weights | scored on | F1@0.4 (P=R) "
+             "| best F1 | P / R at best | ripeness acc. % |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     runs = sorted(doc["runs"], key=lambda r: (str(r["backbone"]), str(r.get("recipe", "readme")),
                                                int(r["frames"]) if str(r["frames"]).isdigit() else 10**6,
                                                r.get("pick", "first"), r["seed"]))
     for r in runs:
-        for weights in ("model", "best", "model_on_train_frames"):
-            m = r.get(weights)
+        scored_on = SCORED_ON[r.get("eval", "test")]
+        for key in ("model", "best", "model_on_test_split", "model_on_train_frames"):
+            m = r.get(key)
             if m is None:
                 continue
             pr = m["precision_recall_at_best"]
-            shown = "model, on its training frames" if weights == "model_on_train_frames" else weights
+            weights, where = {"model_on_test_split": ("model", SCORED_ON["test"]),
+                              "model_on_train_frames": ("model", "its own training frames")}.get(key, (key, scored_on))
             lines.append(f"| {r['backbone']} | {r.get('recipe', 'readme')} | {r['frames']} | {r.get('pick', 'first')} "
-                         f"| {r['seed']} | {r['max_minutes']:g} | {r.get('steps', '')} | {shown} | {m['f1_equal_pr']} "
-                         f"| {m['best_f1']} | {pr[0]} / {pr[1]} | {m['ripeness_accuracy']} |")
+                         f"| {r['seed']} | {r['max_minutes']:g} | {r.get('steps', '')} | {weights} | {where} "
+                         f"| {m['f1_equal_pr']} | {m['best_f1']} | {pr[0]} / {pr[1]} | {m['ripeness_accuracy']} |")
     return "\n".join(lines)
 
 
@@ -211,17 +269,17 @@ def curve_table(doc: dict) -> str:
     runs = [r for r in doc["runs"] if r.get("pick") == "random" and r.get("model")]
     sizes = sorted({int(r["frames"]) for r in runs if str(r["frames"]).isdigit()}) + (
         ["all"] if any(not str(r["frames"]).isdigit() for r in runs) else [])
-    lines = ["| backbone | recipe | seed | " + " | ".join(f"{n} frames" for n in sizes) + " |",
-             "|---|---|---|" + "---|" * len(sizes)]
+    lines = ["| backbone | recipe | seed | scored on | " + " | ".join(f"{n} frames" for n in sizes) + " |",
+             "|---|---|---|---|" + "---|" * len(sizes)]
     groups: dict[tuple, dict] = {}
     for r in runs:
         n = int(r["frames"]) if str(r["frames"]).isdigit() else "all"
-        groups.setdefault((str(r["backbone"]), r.get("recipe", "readme"), r["seed"]), {})[n] = {
+        groups.setdefault((str(r["backbone"]), r.get("recipe", "readme"), r["seed"], r.get("eval", "test")), {})[n] = {
             **r["model"], "steps": r.get("steps", "?")}
-    for (backbone, recipe, seed), by_n in sorted(groups.items(), key=lambda kv: tuple(map(str, kv[0]))):
+    for (backbone, recipe, seed, scored), by_n in sorted(groups.items(), key=lambda kv: tuple(map(str, kv[0]))):
         cells = [f"{by_n[n]['best_f1']} / {by_n[n]['ripeness_accuracy']} % ({by_n[n]['steps']})" if n in by_n else ""
                  for n in sizes]
-        lines.append(f"| {backbone} | {recipe} | {seed} | " + " | ".join(cells) + " |")
+        lines.append(f"| {backbone} | {recipe} | {seed} | {SCORED_ON[scored]} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -244,7 +302,8 @@ def write_card(results: Path, card: Path = CARD) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", type=Path, default=DATA)
-    p.add_argument("--frames", type=int, nargs="+", default=[10], help="training images per run (0 = all 149)")
+    p.add_argument("--frames", type=int, nargs="+", default=[10],
+                   help=f"training images per run (0 = all: 149, or {149 - HOLDOUT_IMAGES} with --eval holdout)")
     p.add_argument("--backbones", nargs="+", default=["shipped", "efficientnet_lite0_fpn"],
                    help="'shipped' fine-tunes the shipped model (--init); 'init:PATH' fine-tunes that model (e.g. the "
                         "simulated-tomato model of bench_laboro_transfer.py); any other name trains that backbone")
@@ -256,6 +315,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="training images: a random sample drawn with the run's seed (default), or the first N of "
                         "the split (all large tomatoes: what the runs before 2026-12-20 13:00 used)")
     p.add_argument("--threads", type=int, default=1, help="torch threads of training and evaluation")
+    p.add_argument("--eval", choices=EVALS, default="holdout", dest="evaluate_on",
+                   help=f"score on {HOLDOUT_IMAGES} held-out train-split images (default; training frames are drawn "
+                        "from the rest) or on the published test split (see the module docstring: its labels are "
+                        "unsound)")
+    p.add_argument("--holdout-seed", type=int, default=0, help="seed of the held-out images (--eval holdout)")
     p.add_argument("--eval-train", action="store_true",
                    help="also score the final model on its own training frames (under- or over-fitting?)")
     p.add_argument("--work", type=Path, default=None,
@@ -280,7 +344,8 @@ def main(argv: list[str] | None = None) -> int:
             for backbone in args.backbones:
                 for seed, recipe in itertools.product(args.seeds, args.recipes):
                     row = one(backbone, n or None, seed, args.max_minutes, args.patience, args.data, Path(tmp),
-                              recipe, args.pick, args.threads, args.eval_train)
+                              recipe, args.pick, args.threads, args.eval_train, args.evaluate_on,
+                              args.holdout_seed)
                     print(json.dumps(row), flush=True)
                     # Re-read first: another bench process (other frames or backbones) may have written rows.
                     rows = json.loads(args.out.read_text())["runs"] if args.out.is_file() else []

@@ -3,7 +3,9 @@
 Three steps, each a pepperq command (skipped when ``--work`` already holds its output, so a run can be
 re-scored or resumed): ``pepperq simulate --crop tomato`` renders a farm and exports every n-th frame as COCO;
 ``pepperq train`` trains a detector on it (by default the ImageNet EfficientNet backbone with the few-shot
-recipe's augmentation and a step budget); ``pepperq evaluate`` scores it on Laboro's test split with the
+recipe's augmentation and a step budget); ``pepperq evaluate`` scores it on Laboro's test split and on the
+49 held-out train-split images of ``bench_laboro.py --eval holdout`` (the test split's labels are unsound: see
+that script's docstring; the held-out images are the figure to compare with fine-tuning), with the
 paper's protocol (F1 where precision equals recall at IoU 0.4; ripeness accuracy of matched fruit). One row per
 (simulator settings, backbone, steps, seed) goes to ``benchmarks/results/laboro_transfer.json``.
 
@@ -24,7 +26,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_laboro import CATEGORY_MAP, DATA, run, scores  # noqa: E402  (the benchmark folder is not a package)
+from bench_laboro import CATEGORY_MAP, DATA, eval_sets, run, scores  # noqa: E402  (the benchmark folder is not a package)
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "laboro_transfer.json"
@@ -101,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     pepperq = [sys.executable, "-m", "pepperq.cli"]
     with tempfile.TemporaryDirectory(prefix="laboro-transfer-") as tmp:
         work = args.work or Path(tmp)
-        coco, run_dir, ev = work / "coco", work / "run", work / "ev_test"
+        coco, run_dir = work / "coco", work / "run"
         _check_reuse(work, {"simulate": simulate_args(args), "train": train_args(args)})
         sim_s = train_s = None  # None: the step's output was in --work already
         if not _made(work, "simulate"):
@@ -113,10 +115,13 @@ def main(argv: list[str] | None = None) -> int:
             run(pepperq + ["train", "--coco", str(coco / "annotations.json"), "--images", str(coco),
                            "--out", str(run_dir), *train_args(args)])
             train_s = round(time.perf_counter() - t0, 1)
-        run(pepperq + ["evaluate", "--model", str(run_dir / "model.safetensors"), "--threads", str(args.threads),
-                       "--coco", str(args.data / "test" / "annotations.json"),
-                       "--images", str(args.data / "test" / "images"), "--category-map", CATEGORY_MAP,
-                       "--out", str(ev), "--exist-ok"])
+        scored = {}
+        for key, (ann, images) in {"test": (args.data / "test" / "annotations.json", args.data / "test" / "images"),
+                                   "holdout": eval_sets(args.data, work, "holdout")["model"]}.items():
+            run(pepperq + ["evaluate", "--model", str(run_dir / "model.safetensors"), "--threads", str(args.threads),
+                           "--coco", str(ann), "--images", str(images), "--category-map", CATEGORY_MAP,
+                           "--out", str(work / f"ev_{key}"), "--exist-ok"])
+            scored[key] = scores(work / f"ev_{key}" / "results.json")
         history = [json.loads(x) for x in (run_dir / "history.jsonl").read_text().splitlines()]
         row = {
             "simulator": {"args": simulate_args(args), "images": len(json.loads((coco / "annotations.json")
@@ -124,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
             "backbone": args.backbone, "train_args": train_args(args),
             "steps": max((h.get("step", 0) for h in history), default=0),
             "seconds": {"simulate": sim_s, "train": train_s},
-            "test": scores(ev / "results.json"),
+            **scored,
             "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": platform.machine(),
         }
     print(json.dumps(row))

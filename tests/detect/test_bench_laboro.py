@@ -34,7 +34,8 @@ def test_card_table_is_rewritten_from_the_results(tmp_path):
     assert "old table" not in text and "old curve" not in text and text.endswith(f"{bench.CURVE_END}\nafter\n")
     assert f"{bench.CARD_END}\nmiddle\n{bench.CURVE_START}" in text
     rows = [x for x in text.splitlines() if x.startswith("| efficientnet")]
-    assert len(rows) == 2 and "| few-shot | 10 | first | 0 | 12 | 130 | model | 51.2 | 52.0 | 60.0 / 45.3 | 83.4 |" in rows[0]
+    assert len(rows) == 2 and ("| few-shot | 10 | first | 0 | 12 | 130 | model | test split | 51.2 | 52.0 "
+                               "| 60.0 / 45.3 | 83.4 |") in rows[0]
     assert "| readme |" in rows[1] and "| 30.1 |" in rows[1]
     card.write_text("# no markers\n")
     with pytest.raises(ValueError, match="markers"):
@@ -49,11 +50,16 @@ def test_learning_curve_has_a_column_per_frame_count_and_a_row_per_backbone_reci
     doc = {"runs": [run(25, 60.0), run(5, 40.0), run("all", 70.0), run(10, 50.0, seed=1),
                     run(10, 99.9, pick="first")]}  # first-N runs are not on the curve
     lines = bench.curve_table(doc).splitlines()
-    assert lines[0] == "| backbone | recipe | seed | 5 frames | 10 frames | 25 frames | all frames |"
-    assert lines[2] == ("| efficientnet_lite0_fpn | few-shot_1500 | 0 | 40.0 / 90.0 % (130) |  | 60.0 / 90.0 % (130) "
-                        "| 70.0 / 90.0 % (130) |")
-    assert lines[3] == "| efficientnet_lite0_fpn | few-shot_1500 | 1 |  | 50.0 / 90.0 % (130) |  |  |"
+    assert lines[0] == "| backbone | recipe | seed | scored on | 5 frames | 10 frames | 25 frames | all frames |"
+    assert lines[2] == ("| efficientnet_lite0_fpn | few-shot_1500 | 0 | test split | 40.0 / 90.0 % (130) |  "
+                        "| 60.0 / 90.0 % (130) | 70.0 / 90.0 % (130) |")
+    assert lines[3] == "| efficientnet_lite0_fpn | few-shot_1500 | 1 | test split |  | 50.0 / 90.0 % (130) |  |  |"
     assert len(lines) == 4
+    # A run scored on the held-out train images is a row of its own, never mixed into the test-split row.
+    doc["runs"].append({**run(10, 77.0), "eval": "holdout"})
+    lines = bench.curve_table(doc).splitlines()
+    assert len(lines) == 5 and lines[2].startswith("| efficientnet_lite0_fpn | few-shot_1500 | 0 | 49 held-out train")
+    assert "| 77.0 / 90.0 % (130) |" in lines[2] and "77.0" not in lines[3]
 
 
 def _ordered_split(tmp_path, n=40):
@@ -88,10 +94,44 @@ def test_training_frames_are_a_seeded_sample_of_the_whole_split(tmp_path):
         bench.subset(split, 10, tmp_path / "x.json", "last")
 
 
+def test_held_out_images_are_fixed_and_never_picked_for_training(tmp_path):
+    split = _ordered_split(tmp_path)
+    held = bench.holdout_ids(split, 15, seed=0)
+    assert len(held) == 15 and held == bench.holdout_ids(split, 15, seed=0) != bench.holdout_ids(split, 15, seed=1)
+    assert {im_id for im_id in held if im_id <= 20} and {im_id for im_id in held if im_id > 20}  # both scenes
+    for seed in range(5):  # any training sample, any size up to the rest of the split
+        path, _ = bench.subset(split, 25, tmp_path / f"t{seed}.json", "random", seed, exclude=held)
+        picked = {im["id"] for im in json.loads(path.read_text())["images"]}
+        assert len(picked) == 25 and not picked & held
+    path, names = bench.subset(split, None, tmp_path / "held.json", only=held)
+    doc = json.loads(path.read_text())
+    assert {im["id"] for im in doc["images"]} == held == {a["image_id"] for a in doc["annotations"]}
+    with pytest.raises(ValueError, match="15 held out"):
+        bench.subset(split, 26, tmp_path / "x.json", "random", 0, exclude=held)
+    with pytest.raises(ValueError, match="cannot hold out 40 of 40"):
+        bench.holdout_ids(split, 40)
+
+
+def test_a_run_is_scored_on_the_held_out_images_and_on_the_test_split(tmp_path):
+    split = _ordered_split(tmp_path, n=bench.HOLDOUT_IMAGES + 20)
+    data = tmp_path
+    (data / "test").mkdir()
+    sets = bench.eval_sets(data, tmp_path, "holdout")
+    assert set(sets) == {"model", "model_on_test_split"}
+    coco, images = sets["model"]
+    assert images == split / "images"
+    assert {im["id"] for im in json.loads(coco.read_text())["images"]} == bench.holdout_ids(split)
+    assert sets["model_on_test_split"] == (data / "test" / "annotations.json", data / "test" / "images")
+    assert bench.eval_sets(data, tmp_path, "test") == {"model": sets["model_on_test_split"]}
+
+
 def test_rows_before_the_pick_option_are_first_n_rows():
     old = {k: v for k, v in ROW.items()}
     assert bench._key(old) == bench._key({**ROW, "pick": "first", "threads": 1})
     assert bench._key(old) != bench._key({**ROW, "pick": "random", "threads": 1})
+    # Rows written before the --eval option were scored on the test split.
+    assert bench._key(old) == bench._key({**ROW, "pick": "first", "eval": "test"})
+    assert bench._key(old) != bench._key({**ROW, "pick": "first", "eval": "holdout"})
 
 
 def test_backbone_entries_become_train_options():
