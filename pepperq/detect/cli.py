@@ -128,6 +128,10 @@ def register(subparsers) -> None:
     p.add_argument("--min-score", type=probability, default=0.5,
                    help="min fruit score (0-1) for the quality confusion matrix")
     p.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--review", type=non_negative_int, default=48, metavar="N",
+                   help="contact sheets of the first N missed labels (largest first) and N false positives (highest "
+                        "score first) at the P=R operating point, and review.csv of every error: where a model is "
+                        "blind, and labelling mistakes (default 48; 0 = only review.csv)")
     p.set_defaults(func=_evaluate)
 
     p = subparsers.add_parser("detect", help="run a model on images, videos or capture folders; writes COCO "
@@ -344,8 +348,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     from pepperq.detect.classes import check_classes, merge_category_maps
     from pepperq.detect.data import load_coco, parse_category_map
     from pepperq.detect.inference import load_detector
-    from pepperq.detect.train import evaluate_model
-    from pepperq.detect.metrics import write_plots, write_results
+    from pepperq.detect.metrics import FrameTruth, evaluate_detections, write_plots, write_results
+    from pepperq.detect.review import review_errors, write_review
+    from pepperq.detect.train import predict_samples
 
     if args.model == "oracle":
         raise ValueError("--model oracle is the ground truth itself: evaluate scores a model file against the "
@@ -359,13 +364,22 @@ def _evaluate(args: argparse.Namespace) -> int:
     check_classes(det.qualities.names, [report], "the model's", every_class=False,
                   hint="Map the data's categories to the model's classes with --category-map CATEGORY=QUALITY")
     out = _out_dir(args.out, args.exist_ok)
-    result = evaluate_model(det.model, det.config, samples, min_score=args.min_score, per_quality=True)
+    preds = predict_samples(det.model, det.config, samples)
+    truths = [FrameTruth(s.xyxy, s.quality, s.juvenile, s.ignore_xyxy) for s in samples]
+    result = evaluate_detections(preds, truths, det.qualities, min_score=args.min_score, per_quality=True)
     result["model"] = {"name": det.name, "version": det.version, "variant": det.config.variant,
                        "path": str(args.model or "default")}
     result["data"] = {"coco": str(args.coco), "images": str(args.images), "import": report.to_dict()}
     path = write_results(result, out)
     write_plots(result, out, title=det.config.variant)
     d = result["detection"]["0.4"]
+    operating = d["f1_equal_pr"]["score_threshold"]
+    if operating is not None:
+        errors = review_errors(preds, truths, operating, iou_threshold=0.4)
+        write_review(errors, samples, det.qualities, out, max_tiles=args.review)
+        missed = sum(e.kind == "missed" for e in errors)
+        print(f"review: {missed} missed labels, {len(errors) - missed} false positives at score >= {operating:.2f} "
+              f"(P=R) -> {out / 'review.csv'}", file=sys.stderr)
     q = result["quality"]
     acc = q["average_accuracy"]
     per_class = ", ".join(f"{k} {'n/a' if v is None else f'{v:.1f}'}" for k, v in q["accuracy_per_quality"].items())

@@ -117,7 +117,8 @@ def test_evaluate_writes_counts_in_the_confusion_and_prints_percent(tmp_path, ca
     args = ["evaluate", "--model", str(run / "model.safetensors"), "--coco", str(js), "--images",
             str(tmp_path / "data" / "images"), "--out", str(out), "--min-score", "0"]
     assert main(args) == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "F1@0.4 (P=R) " in printed and " %" in printed
     f1_text = printed.split("F1@0.4 (P=R) ")[1].split(" %")[0]
     assert f1_text == "n/a" or (0 <= float(f1_text) <= 100 and "." in f1_text and len(f1_text.split(".")[1]) == 1)
@@ -127,6 +128,13 @@ def test_evaluate_writes_counts_in_the_confusion_and_prints_percent(tmp_path, ca
     assert doc["units"]["f1"] == "fraction 0-1" and doc["units"]["average_accuracy"] == "percent"
     assert {p.name for p in out.glob("*.png")} == {"pr_curves.png", "pr_curves_per_quality.png",
                                                      "quality_confusion.png"}
+    # The error review: every missed label and false positive at the P=R point, in review.csv.
+    rows = list(csv.DictReader((out / "review.csv").open()))
+    op = doc["detection"]["0.4"]["f1_equal_pr"]
+    n_gt = doc["num_gt"]
+    missed = sum(r["kind"] == "missed" for r in rows)
+    assert missed == round(n_gt * (1 - op["recall"]))
+    assert f"review: {missed} missed labels" in captured.err
     assert main(args) == 0  # again: eval2, the first kept
     assert (tmp_path / "eval2" / "results.json").is_file()
 
