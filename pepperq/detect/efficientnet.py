@@ -84,10 +84,20 @@ class SameConv2d(nn.Conv2d):
         if s == 1:
             pad = (k - 1) // 2
             return F.conv2d(x, self.weight, self.bias, 1, pad, 1, self.groups)
-        ph = max((math.ceil(x.shape[-2] / s) - 1) * s + k - x.shape[-2], 0)
-        pw = max((math.ceil(x.shape[-1] / s) - 1) * s + k - x.shape[-1], 0)
+        ph, pw = _same_pad(x.shape[-2], k, s), _same_pad(x.shape[-1], k, s)
         x = F.pad(x, (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2))
         return F.conv2d(x, self.weight, self.bias, s, 0, 1, self.groups)
+
+
+def _same_pad(size: int, kernel: int, stride: int) -> int:
+    """Total "SAME" padding of one side length: ``(ceil(size / stride) - 1) * stride + kernel - size``, at least 0.
+
+    Integer arithmetic only (no ``math.ceil``): an ONNX trace records these as shape operations, so an exported
+    graph pads every input size as eager PyTorch does (a float would be frozen at the traced size). The result is
+    never negative when ``kernel >= stride`` (all the convolutions here), so ``max`` is taken only otherwise.
+    """
+    pad = ((size + stride - 1) // stride - 1) * stride + kernel - size
+    return pad if kernel >= stride else max(pad, 0)
 
 
 def _conv_bn_act(cin: int, cout: int, kernel: int, stride: int, norm: Callable[[int], nn.Module],
