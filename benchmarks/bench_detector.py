@@ -8,6 +8,10 @@ Writes benchmarks/results/detector.json. Usage:
 
 Several ``--model`` files are timed in the same run, interleaved with the baseline (``shipped`` names the
 shipped model): compare the backbones by the ratios of one run, not across runs on a shared machine.
+``--backends torch onnxruntime`` times each pepperq model with each backbone backend, interleaved the same way
+(the ONNX export is cached in ``~/.cache/pepperq/onnx`` and made before the timed frames).
+``--frames DIR`` reads 640x480 JPEGs from DIR (default: the simulator's dense evaluation set if present, else
+blurred noise, which has fewer detections and so less RoI-head work).
 
 The torchvision baseline is untrained (weights=None): it returns up to 100 low-score boxes per frame,
 so its post-processing does the most work it can; the shipped model is trained.
@@ -26,15 +30,16 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # this checkout's pepperq, also from a git worktree beside the installed one
 OUT = ROOT / "benchmarks" / "results" / "detector.json"
+FRAMES = Path("/work/train/sim/coco_eval_dense/images")
 
 
-def _frames(n: int):
+def _frames(n: int, folder: Path = FRAMES):
     """Realistic frames: simulator images if present, else a noisy synthetic scene."""
     import cv2
     import numpy as np
 
-    folder = Path("/work/train/sim/coco_eval_dense/images")
     files = sorted(folder.glob("*.jpg"))[:n] if folder.is_dir() else []
     imgs = [cv2.imread(str(f)) for f in files]
     imgs = [i for i in imgs if i is not None and i.shape == (480, 640, 3)]
@@ -45,19 +50,21 @@ def _frames(n: int):
     return imgs
 
 
-def _child(kind: str, model_path: str | None, threads: int, batch: int, iters: int) -> dict:
+def _child(kind: str, model_path: str | None, threads: int, batch: int, iters: int, backend: str = "torch",
+           frames_dir: Path = FRAMES) -> dict:
     import numpy as np
     import torch
 
     torch.set_flush_denormal(True)
     torch.set_num_threads(threads)
-    frames = _frames(max(8, batch))
+    frames = _frames(max(8, batch), frames_dir)
     if kind == "pepperq":
         from pepperq.detect.inference import load_detector
 
-        det = load_detector(model_path)
+        det = load_detector(model_path, num_threads=threads, backend=backend)
         run = lambda imgs: det.detect_batch(imgs, list(range(len(imgs))))  # noqa: E731
-        name = f"pepperq {det.name} ({det.config.variant}, {det.config.backbone}, {det.config.min_size}px)"
+        name = (f"pepperq {det.name} ({det.config.variant}, {det.config.backbone}, {det.config.min_size}px, "
+                f"{backend})")
         params = sum(p.numel() for p in det.model.parameters())
     else:
         from torchvision.models.detection import fasterrcnn_mobilenet_v3_large_320_fpn
@@ -80,7 +87,7 @@ def _child(kind: str, model_path: str | None, threads: int, batch: int, iters: i
         run([frames[(k * batch + j) % len(frames)] for j in range(batch)])
         n += batch
     dt = time.perf_counter() - t0
-    return {"model": name, "threads": threads, "batch": batch, "frames": n, "fps": n / dt,
+    return {"model": name, "backend": backend if kind == "pepperq" else "torch", "threads": threads, "batch": batch, "frames": n, "fps": n / dt,
             "ms_per_frame": 1000 * dt / n, "params_m": params / 1e6,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
@@ -93,22 +100,31 @@ def main() -> int:
     ap.add_argument("--iters", type=int, default=30)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 2, 4])
-    ap.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
+    ap.add_argument("--backends", nargs="+", default=["torch"], choices=["torch", "onnxruntime"],
+                    help="what runs the pepperq models' backbones; each model is timed with each")
+    ap.add_argument("--frames", type=Path, default=FRAMES, help="folder of 640x480 .jpg frames")
+    ap.add_argument("--child", nargs=7, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        kind, model, threads, batch, iters = args.child
-        print(json.dumps(_child(kind, None if model == "-" else model, int(threads), int(batch), int(iters))))
+        kind, model, threads, batch, iters, backend, frames = args.child
+        print(json.dumps(_child(kind, None if model == "-" else model, int(threads), int(batch), int(iters),
+                                backend, Path(frames))))
         return 0
     if len(set(args.model)) != len(args.model):
         ap.error(f"--model names a file twice: {args.model}")
-    models = [("pepperq", "-" if m == "shipped" else m, "pepperq" if m == "shipped" else f"pepperq:{m}")
-              for m in args.model] + [("torchvision", "-", "torchvision")]
+    if len(set(args.backends)) != len(args.backends):
+        ap.error(f"--backends names a backend twice: {args.backends}")
+    # The torch backend keeps the keys of earlier results ("pepperq", "pepperq:<path>"); another adds "@<backend>".
+    models = [("pepperq", "-" if m == "shipped" else m, b,
+               ("pepperq" if m == "shipped" else f"pepperq:{m}") + ("" if b == "torch" else f"@{b}"))
+              for m in args.model for b in args.backends] + [("torchvision", "-", "torch", "torchvision")]
     cases = []
     for threads in args.threads:  # models interleaved per (threads, batch): the neighbours' load hits them alike
         for batch in args.batches:
-            for kind, model, key in models:
+            for kind, model, backend, key in models:
                 iters = max(3, args.iters // batch) if kind == "pepperq" else max(3, args.iters // (2 * batch))
-                cmd = [sys.executable, __file__, "--child", kind, model, str(threads), str(batch), str(iters)]
+                cmd = [sys.executable, __file__, "--child", kind, model, str(threads), str(batch), str(iters),
+                       backend, str(args.frames)]
                 res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
                 if res.returncode != 0:
                     print(res.stderr, file=sys.stderr)
@@ -118,7 +134,7 @@ def main() -> int:
                 print(f"{case['model'][:70]:70s} threads={threads} batch={batch}: {case['fps']:.1f} fps, "
                       f"peak RSS {case['peak_rss_mb']:.0f} MB")
     summary = {}
-    for _, _, key in models:
+    for _, _, _, key in models:
         mine = [c for c in cases if c["key"] == key]
         b1 = max((c for c in mine if c["batch"] == 1), key=lambda c: c["fps"])
         best = max(mine, key=lambda c: c["fps"])
@@ -127,6 +143,16 @@ def main() -> int:
                         "fps_batch1_1thread": round(one[0]["fps"], 2) if one else None,
                         "fps_best": round(best["fps"], 2), "best_batch": best["batch"], "best_threads": best["threads"],
                         "peak_rss_mb": round(max(c["peak_rss_mb"] for c in mine), 1)}
+    # Backend ratios within this run (fps of a backend / fps of torch, same model, threads and batch).
+    ratios = {}
+    for case in cases:
+        if case.get("backend", "torch") != "torch" and case["key"] != "torchvision":
+            base_key = case["key"].rsplit("@", 1)[0]
+            base = [c for c in cases if c["key"] == base_key and c["threads"] == case["threads"]
+                    and c["batch"] == case["batch"]]
+            if base:
+                ratios[f"{case['key']} threads={case['threads']} batch={case['batch']}"] = round(
+                    case["fps"] / base[0]["fps"], 3)
     doc = {
         "benchmark": "detector throughput, 640x480 BGR frames, CPU",
         "command": "python benchmarks/bench_detector.py " + " ".join(sys.argv[1:]),
@@ -134,12 +160,16 @@ def main() -> int:
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                     "load_avg_1m_at_start": os.getloadavg()[0]},
         "target_fps": 15.0,
+        "frames": str(args.frames) if args.frames.is_dir() else "synthetic (blurred noise)",
         "summary": summary,
+        "backend_fps_ratio": ratios,
         "cases": cases,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=2))
     print(json.dumps(summary, indent=2))
+    if ratios:
+        print(json.dumps(ratios, indent=2))
     print(f"-> {args.out}")
     return 0
 

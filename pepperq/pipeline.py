@@ -105,11 +105,11 @@ class DetectorFactory(Protocol):
 
 # --------------------------------------------------------------------------------------------- detectors
 @functools.lru_cache(maxsize=4)
-def _load_model(model: str | None, num_threads: int | None = None) -> FrameDetector:
+def _load_model(model: str | None, num_threads: int | None = None, backend: str = "torch") -> FrameDetector:
     # torch lives in pepperq.detect; import it only when a model is used.
     from pepperq.detect import load_detector
 
-    return load_detector(model, num_threads=num_threads)
+    return load_detector(model, num_threads=num_threads, backend=backend)
 
 
 def _oracle(folder: Path, manifest: Manifest) -> FrameDetector:
@@ -123,7 +123,8 @@ def _oracle(folder: Path, manifest: Manifest) -> FrameDetector:
     return GroundTruthDetector(gt, qualities, min_visible_fraction=ORACLE_MIN_VISIBLE_FRACTION)
 
 
-def make_detector_factory(model: str | None, num_threads: int | None = None) -> DetectorFactory:
+def make_detector_factory(model: str | None, num_threads: int | None = None,
+                          backend: str = "torch") -> DetectorFactory:
     """The detector factory for a flow's ``model`` parameter.
 
     Args:
@@ -131,10 +132,12 @@ def make_detector_factory(model: str | None, num_threads: int | None = None) -> 
             ``None`` for the shipped default model (``pepperq.detect.load_detector(None)``).
             A model is loaded once per process and shared by its sub-regions.
         num_threads: torch intra-op threads of a model (``None``: torch's default).
+        backend: what runs a model's backbone, ``"torch"`` or ``"onnxruntime"`` (``pepperq.detect.BACKENDS``;
+            ignored by the oracle).
     """
     if model == ORACLE_MODEL:
         return _oracle
-    return lambda folder, manifest: _load_model(model, num_threads)
+    return lambda folder, manifest: _load_model(model, num_threads, backend)
 
 
 # --------------------------------------------------------------------------------------------- tracker settings

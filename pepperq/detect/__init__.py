@@ -6,7 +6,9 @@ not import torch. The ground-truth oracle is evaluation tooling: ``pepperq.evalu
 
 from __future__ import annotations
 
-__all__ = ["load_detector", "TorchDetector", "DEFAULT_MODEL_PATH"]
+from pepperq.detect.backends import BACKENDS
+
+__all__ = ["BACKENDS", "load_detector", "TorchDetector", "DEFAULT_MODEL_PATH"]
 
 
 def __getattr__(name: str):

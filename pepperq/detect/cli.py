@@ -37,6 +37,27 @@ def _add_out(p: argparse.ArgumentParser, what: str) -> None:
                         "(the folder used is printed)")
 
 
+def detector_backend(text: str) -> str:
+    """A ``type=`` for ``--backend``: one of :data:`pepperq.detect.BACKENDS`, and ``onnxruntime`` only when it
+    imports (refused before any model loads, naming the package to install)."""
+    import importlib.util
+
+    from pepperq.detect.backends import BACKENDS
+
+    if text not in BACKENDS:
+        raise argparse.ArgumentTypeError(f"expected one of {', '.join(BACKENDS)}, got {text!r}")
+    if text == "onnxruntime" and importlib.util.find_spec("onnxruntime") is None:
+        raise argparse.ArgumentTypeError("onnxruntime is not installed (pip install onnxruntime onnx)")
+    return text
+
+
+def add_backend_option(p: argparse.ArgumentParser) -> None:
+    """``--backend``: what runs the detector's backbone (the RPN and RoI heads are eager PyTorch either way)."""
+    p.add_argument("--backend", type=detector_backend, default="torch",
+                   help="what runs the model's backbone: torch (eager PyTorch) or onnxruntime (exported once per "
+                        "model file to ~/.cache/pepperq/onnx and checked against PyTorch when it loads)")
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a Parallel- or MultiClass-FRCNN on a COCO detection export",
                               description="Train a detector. The run folder gets results.csv (losses per step, "
@@ -128,6 +149,7 @@ def register(subparsers) -> None:
     p.add_argument("--min-score", type=probability, default=0.5,
                    help="min fruit score (0-1) for the quality confusion matrix")
     p.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: torch's)")
+    add_backend_option(p)
     p.set_defaults(func=_evaluate)
 
     p = subparsers.add_parser("detect", help="run a model on images, videos or capture folders; writes COCO "
@@ -152,6 +174,7 @@ def register(subparsers) -> None:
                         "against it (pycocotools loadRes / COCOeval) (default: none, ids from 1)")
     p.add_argument("--batch-size", type=positive_int, default=1, help="frames per forward pass")
     p.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: torch's)")
+    add_backend_option(p)
     p.set_defaults(func=_detect)
 
 
@@ -350,7 +373,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.model == "oracle":
         raise ValueError("--model oracle is the ground truth itself: evaluate scores a model file against the "
                          "COCO ground truth (use `pepperq detect --model oracle` on capture folders to draw it)")
-    det = load_detector(args.model, num_threads=args.threads)
+    det = load_detector(args.model, num_threads=args.threads, backend=args.backend)
     cmap = merge_category_maps(det.category_map, parse_category_map(args.category_map))
     if any(k != v for k, v in det.category_map.items()):
         print(f"category map stored in the model: {det.category_map}", file=sys.stderr)
@@ -454,7 +477,7 @@ def _detectors(args: argparse.Namespace, items):
         near = difflib.get_close_matches(args.model, ["oracle"], n=1, cutoff=0.6)
         hint = "; did you mean --model oracle?" if near else ""
         raise ValueError(f"{args.model}: model file not found{hint}")
-    det = load_detector(args.model, num_threads=args.threads)
+    det = load_detector(args.model, num_threads=args.threads, backend=args.backend)
     return (lambda item: det), det
 
 

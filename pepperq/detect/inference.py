@@ -11,11 +11,13 @@ import torch
 from torch import nn
 
 from pepperq.config import DetectorConfig
+from pepperq.detect.backends import BACKENDS
 from pepperq.detect.models import build_model
 from pepperq.detect.weights import file_sha256, load_weights
 from pepperq.types import Detections, QualityClasses
 
-__all__ = ["DEFAULT_MODEL_NAME", "DEFAULT_MODEL_PATH", "TorchDetector", "load_detector", "outputs_to_detections"]
+__all__ = ["BACKENDS", "DEFAULT_MODEL_NAME", "DEFAULT_MODEL_PATH", "TorchDetector", "load_detector",
+           "outputs_to_detections"]
 
 log = logging.getLogger(__name__)
 
@@ -50,11 +52,12 @@ class TorchDetector:
         version: identifies the weights (sha256[:12] of the model file).
         num_threads: torch intra-op threads; ``None`` leaves torch's setting.
         info: the model file's stored info (training data, ``category_map``, ...); ``{}`` if none.
+        backend: what runs ``model.backbone`` (one of :data:`BACKENDS`; the caller puts it there).
     """
 
     def __init__(
         self, model: nn.Module, config: DetectorConfig, name: str, version: str, num_threads: int | None = None,
-        info: dict | None = None,
+        info: dict | None = None, backend: str = "torch",
     ) -> None:
         torch.set_flush_denormal(True)  # lightly trained weights give denormals: 50x slower on CPU otherwise
         if num_threads:
@@ -65,6 +68,7 @@ class TorchDetector:
         self.name = name
         self.version = version
         self.info = dict(info or {})
+        self.backend = backend
 
     @property
     def category_map(self) -> dict[str, str]:
@@ -101,20 +105,33 @@ class TorchDetector:
         return [outputs_to_detections(o, self.config) for o in outputs]
 
 
-def load_detector(path: str | Path | None = None, num_threads: int | None = None) -> TorchDetector:
+def load_detector(
+    path: str | Path | None = None, num_threads: int | None = None, backend: str = "torch",
+    cache_dir: str | Path | None = None,
+) -> TorchDetector:
     """Load a detector from a ``.safetensors`` model file (``None``: the shipped default).
 
     Args:
         path: model file written by ``pepperq train`` / :func:`pepperq.detect.weights.save_weights`.
-        num_threads: torch intra-op threads (``None`` = torch default).
+        num_threads: torch intra-op threads (``None`` = torch default); with ``backend="onnxruntime"`` also
+            ONNX Runtime's intra-op threads.
+        backend: ``"torch"`` (eager PyTorch) or ``"onnxruntime"``: the backbone (body + FPN) runs in ONNX
+            Runtime, exported once per model file (:func:`pepperq.detect.onnx_backend.onnx_backbone`); its
+            feature maps are checked against eager PyTorch when it loads.
+        cache_dir: with ``backend="onnxruntime"``, the folder of the exported backbones (``None``:
+            ``~/.cache/pepperq/onnx``).
 
     Returns:
-        A :class:`TorchDetector`; ``version`` is sha256[:12] of the file.
+        A :class:`TorchDetector`; ``version`` is sha256[:12] of the file (the same for either backend).
 
     Raises:
         FileNotFoundError: no such file (or no shipped model).
-        ValueError: the file is not a pepperq detector, or its tensors do not fit its config.
+        ValueError: the file is not a pepperq detector, or its tensors do not fit its config; an unknown
+            backend; an ONNX export that cannot be written or does not agree with eager PyTorch.
+        ImportError: ``backend="onnxruntime"`` without the onnxruntime package.
     """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
     p = Path(path) if path is not None else DEFAULT_MODEL_PATH
     state, config, info = load_weights(p)
     model = build_model(config)
@@ -128,4 +145,14 @@ def load_detector(path: str | Path | None = None, num_threads: int | None = None
             f"missing {missing[:5]}, unexpected {unexpected[:5]}"
         )
     name = str(info.get("name") or p.stem)
-    return TorchDetector(model, config, name=name, version=file_sha256(p)[:12], num_threads=num_threads, info=info)
+    sha256 = file_sha256(p)
+    if backend == "onnxruntime":
+        from pepperq.detect.onnx_backend import onnx_backbone
+
+        if num_threads:
+            torch.set_num_threads(num_threads)  # the check at load runs eager too: at the detector's threads
+        torch.set_flush_denormal(True)
+        model.eval()
+        model.backbone = onnx_backbone(model.backbone, sha256, cache_dir=cache_dir, num_threads=num_threads)
+    return TorchDetector(model, config, name=name, version=sha256[:12], num_threads=num_threads, info=info,
+                         backend=backend)

@@ -27,6 +27,7 @@ from typing import Any
 
 from pepperq.argtypes import DeprecatedAlias, positive_int, probability
 from pepperq.config import ConfigError, TrackerConfig, from_mapping, load_farm_config
+from pepperq.detect.cli import add_backend_option
 from pepperq.evaluate import hand_counts_cli
 from pepperq.evaluate.grids import TUNING_GRIDS
 from pepperq.track.registry import tracker_names
@@ -94,6 +95,7 @@ def _common(p: argparse.ArgumentParser, split_help: str = "sub-regions to use") 
                         "detect again)")
     p.add_argument("--threads", type=positive_int, default=None,
                    help="with --detections model: torch threads (default: torch's; 1 is fastest beside another job)")
+    add_backend_option(p)
     p.add_argument("--split", dest="split", nargs="*", default=None, metavar="SEL",
                    help=f"{split_help}: dates, row names or key prefixes (date/row[/sub]) (default: all)")
     p.add_argument("--train-split", dest="split", nargs="*", action=DeprecatedAlias, new="--split",
@@ -111,7 +113,7 @@ def _detector(args: argparse.Namespace):
         return None
     from pepperq.detect import load_detector
 
-    return load_detector(args.model, num_threads=args.threads)
+    return load_detector(args.model, num_threads=args.threads, backend=args.backend)
 
 
 def _qualities(args: argparse.Namespace, detector) -> QualityClasses:

@@ -117,19 +117,23 @@ def test_two_captures_folders_with_the_same_sub_region_are_refused(captures, tmp
 
 
 @pytest.mark.parametrize("command", ["evaluate-counts", "tune-tracker", "compare-trackers", "frame-rate-sweep"])
-def test_threads_and_model_reach_the_detector_loader(captures, monkeypatch, capsys, command):
+@pytest.mark.parametrize("backend", [None, "onnxruntime"], ids=["default-backend", "onnxruntime"])
+def test_threads_and_model_reach_the_detector_loader(captures, monkeypatch, capsys, command, backend):
     import pepperq.detect
 
+    if backend == "onnxruntime":
+        pytest.importorskip("onnxruntime")
     seen = {}
 
-    def fake_load_detector(model=None, num_threads=None):
-        seen.update(model=model, num_threads=num_threads)
+    def fake_load_detector(model=None, num_threads=None, backend="unset"):
+        seen.update(model=model, num_threads=num_threads, backend=backend)
         raise FileNotFoundError(f"{model}: stop here")
 
     monkeypatch.setattr(pepperq.detect, "load_detector", fake_load_detector)
+    extra = ["--backend", backend] if backend else []
     assert main([command, "--captures", str(captures), "--detections", "model", "--model", "m.safetensors",
-                 "--threads", "1"]) == 2
-    assert seen == {"model": "m.safetensors", "num_threads": 1}
+                 "--threads", "1", *extra]) == 2
+    assert seen == {"model": "m.safetensors", "num_threads": 1, "backend": backend or "torch"}
     assert "m.safetensors: stop here" in capsys.readouterr().err
 
 
