@@ -6,7 +6,7 @@ RPN and RoI heads (anchors, NMS, RoIAlign: dynamic shapes, torchvision ops) stay
 
 The backbone is exported once per model file and PyTorch version with ``torch.onnx.export`` (the TorchScript
 exporter, ``dynamo=False``: the torch.export-based one needs ``onnxscript``, which is not a dependency) and kept
-in a cache folder (default ``~/.cache/pepperq/onnx``), never inside the installed package. Every session is
+in a cache folder (default ``$XDG_CACHE_HOME/pepperq/onnx`` or ``~/.cache/pepperq/onnx``), never inside the installed package. Every session is
 checked against the eager backbone on a small non-square input when it is opened, so a stale or wrong cache
 file cannot give other detections silently; a cache file that does not load or fails the check is exported
 again.
@@ -66,8 +66,10 @@ def import_onnxruntime() -> Any:
 
 
 def default_cache_dir() -> Path:
-    """Where exported backbones are kept unless a caller names a folder: ``~/.cache/pepperq/onnx``."""
-    return Path.home() / ".cache" / "pepperq" / "onnx"
+    """Where exported backbones are kept unless a caller names a folder: ``$XDG_CACHE_HOME/pepperq/onnx``,
+    ``~/.cache/pepperq/onnx`` when that is unset (the XDG base-directory convention)."""
+    base = os.environ.get("XDG_CACHE_HOME")
+    return (Path(base) if base else Path.home() / ".cache") / "pepperq" / "onnx"
 
 
 def cache_file(cache_dir: str | Path, model_sha256: str) -> Path:

@@ -222,3 +222,11 @@ def test_folded_batchnorm_gives_the_same_feature_maps(backbone):
     with torch.inference_mode():
         assert max_relative_error(folded(x), model.backbone(x)) <= 1e-5
 
+
+
+def test_the_default_cache_follows_xdg_cache_home(monkeypatch, tmp_path):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert onnx_backend.default_cache_dir() == tmp_path / "xdg" / "pepperq" / "onnx"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert onnx_backend.default_cache_dir() == tmp_path / "home" / ".cache" / "pepperq" / "onnx"
