@@ -20,6 +20,7 @@ inside the anchor range. See :data:`BACKBONES`.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -32,6 +33,7 @@ from torchvision.models.detection import FasterRCNN
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.backbone_utils import BackboneWithFPN
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
+from torchvision.models.detection.rpn import RegionProposalNetwork
 from torchvision.models.detection.roi_heads import RoIHeads, fastrcnn_loss
 from torchvision.ops import FrozenBatchNorm2d, MultiScaleRoIAlign
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
@@ -39,7 +41,8 @@ from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 from pepperq.config import DetectorConfig
 from pepperq.detect.efficientnet import IMAGE_MEAN, IMAGE_STD, EfficientNetLite, load_imagenet_weights
 
-__all__ = ["BACKBONES", "BackboneSpec", "QualityRoIHeads", "build_model", "quality_loss"]
+__all__ = ["BACKBONES", "PROPOSALS_REFERENCE_AREA", "AreaScaledRPN", "BackboneSpec", "QualityRoIHeads", "build_model",
+           "quality_loss"]
 
 log = logging.getLogger(__name__)
 
@@ -105,6 +108,48 @@ BACKBONES: dict[str, BackboneSpec] = {
     # Used by the tests: a few ms per image.
     "tiny_fpn": BackboneSpec("convnet:8,16,24,32,32:0,0,0,0,0", 1.0, (2, 3, 4), 16, 64, (16, 32, 64, 128)),
 }
+
+
+#: Network input area (px) the test-time proposal counts of a :class:`BackboneSpec` are for: 384 x 512, a
+#: 640 x 480 camera frame at the default ``min_size``.
+PROPOSALS_REFERENCE_AREA = 384 * 512
+
+
+class AreaScaledRPN(RegionProposalNetwork):
+    """torchvision's region proposal network whose test-time proposal counts (``pre_nms_top_n`` per level,
+    ``post_nms_top_n`` per image) grow in proportion to the input's area beyond ``reference_area``.
+
+    A fixed count spreads thin over a larger input: a model fine-tuned on Laboro Tomato photographs and run at
+    576 x 768 (2.25x a camera frame's area) found 30 % of the held-out fruit with 150 proposals and 47 % with
+    1000. Training counts are unchanged (training crops are small). Same parameters as the stock RPN (its
+    state-dict keys), so every model file loads as before; at or below the reference area nothing changes.
+    """
+
+    def __init__(self, *args, reference_area: int = PROPOSALS_REFERENCE_AREA, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.reference_area = int(reference_area)
+        self._area_scale = 1.0
+
+    @classmethod
+    def from_rpn(cls, rpn: RegionProposalNetwork, reference_area: int = PROPOSALS_REFERENCE_AREA) -> "AreaScaledRPN":
+        """The same network (head and anchor generator shared, the same thresholds and counts), area-scaled."""
+        return cls(rpn.anchor_generator, rpn.head, rpn.proposal_matcher.high_threshold,
+                   rpn.proposal_matcher.low_threshold, rpn.fg_bg_sampler.batch_size_per_image,
+                   rpn.fg_bg_sampler.positive_fraction, dict(rpn._pre_nms_top_n), dict(rpn._post_nms_top_n),
+                   rpn.nms_thresh, rpn.score_thresh, reference_area=reference_area)
+
+    def pre_nms_top_n(self) -> int:
+        n = super().pre_nms_top_n()
+        return n if self.training else int(math.ceil(n * self._area_scale))
+
+    def post_nms_top_n(self) -> int:
+        n = super().post_nms_top_n()
+        return n if self.training else int(math.ceil(n * self._area_scale))
+
+    def forward(self, images, features, targets=None):
+        h, w = images.tensors.shape[-2:]
+        self._area_scale = max(1.0, float(h * w) / self.reference_area)  # the padded batch: what the anchors cover
+        return super().forward(images, features, targets)
 
 
 class _ConvStage(nn.Sequential):
@@ -303,6 +348,7 @@ def build_model(config: DetectorConfig, pretrained_backbone: bool = False) -> Fa
         box_batch_size_per_image=spec.box_batch_size_per_image,
         box_positive_fraction=spec.box_positive_fraction,
     )
+    model.rpn = AreaScaledRPN.from_rpn(model.rpn)
     if config.variant == "parallel":
         model.roi_heads = _quality_roi_heads(model.roi_heads, spec, config, nn.Linear(rep, k))
     return model

@@ -154,3 +154,35 @@ def test_a_spec_with_other_rpn_and_roi_settings_builds_them(monkeypatch):
         assert _rpn_roi_settings(model) == changed
         out = model.eval()([torch.rand(3, 64, 80)])
         assert out[0]["boxes"].shape[1] == 4
+
+
+def test_test_time_proposals_grow_with_the_input_area_and_the_weights_keep_their_keys():
+    from torchvision.models.detection.rpn import RegionProposalNetwork
+
+    from pepperq.detect.models import PROPOSALS_REFERENCE_AREA, AreaScaledRPN
+
+    torch.manual_seed(0)
+    model = build_model(DetectorConfig(**{**TINY, "min_size": 384, "max_size": 512})).eval()
+    assert isinstance(model.rpn, AreaScaledRPN) and PROPOSALS_REFERENCE_AREA == 384 * 512
+    stock = RegionProposalNetwork(model.rpn.anchor_generator, model.rpn.head, 0.7, 0.3, 256, 0.5,
+                                  dict(training=1, testing=1), dict(training=1, testing=1), 0.7)
+    assert model.rpn.state_dict().keys() == stock.state_dict().keys()  # every model file loads as before
+    spec = BACKBONES[TINY["backbone"]]
+    proposals = {}
+
+    def keep(_module, _inputs, output):
+        proposals["n"] = output[0][0].shape[0]
+
+    model.rpn.register_forward_hook(keep)
+    with torch.inference_mode():
+        model([torch.rand(3, 480, 640)])  # -> 384 x 512, the reference area: the spec's counts
+        at_reference = proposals["n"], model.rpn.pre_nms_top_n(), model.rpn.post_nms_top_n()
+        model.transform.min_size, model.transform.max_size = (768,), 1024
+        model([torch.rand(3, 480, 640)])  # -> 768 x 1024, 4x the area: 4x the proposals
+        large = proposals["n"], model.rpn.pre_nms_top_n(), model.rpn.post_nms_top_n()
+    assert at_reference[1:] == (spec.rpn_pre_nms_top_n_test, spec.rpn_post_nms_top_n_test)
+    assert at_reference[0] <= spec.rpn_post_nms_top_n_test
+    assert large[1:] == (4 * spec.rpn_pre_nms_top_n_test, 4 * spec.rpn_post_nms_top_n_test)
+    assert spec.rpn_post_nms_top_n_test < large[0] <= 4 * spec.rpn_post_nms_top_n_test
+    model.train()  # training counts never scale (training crops are small)
+    assert model.rpn.post_nms_top_n() == spec.rpn_post_nms_top_n_train
