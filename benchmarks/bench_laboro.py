@@ -71,6 +71,10 @@ RECIPES: dict[str, list[str]] = {
     "few-shot_1500": ["--recipe", "few-shot", "--max-steps", "1500"],
     "few-shot_3000": ["--recipe", "few-shot", "--max-steps", "3000"],
     "few-shot_576_1500": ["--recipe", "few-shot", "--min-size", "576", "--max-size", "768", "--max-steps", "1500"],
+    # The same with 384 px crops, 2 a batch (about the pixels of 4 x 256 px): at 576 a 256 px crop holds 2.25x fewer
+    # fruit than at 384 px.
+    "few-shot_576_crop384_1500": ["--recipe", "few-shot", "--min-size", "576", "--max-size", "768", "--crop", "384",
+                                  "--batch-size", "2", "--max-steps", "1500"],
 }
 
 
