@@ -426,9 +426,12 @@ class PaperTracker:
             return cfg.max_unseen_frames
         return max(cfg.max_unseen_frames, int(math.ceil(cfg.max_unseen_visible_frac * self.expected_visible_frames(speed))))
 
-    def expected_visible_frames(self, speed_px: float) -> float:
-        """Frames a fruit moving ``speed_px`` per frame stays in the counting region (width minus zones)."""
+    def expected_visible_frames(self, speed_px):
+        """Frames a fruit moving ``speed_px`` per frame stays in the counting region (width minus zones); a float,
+        or an array for an array of speeds."""
         region = self.frame_size[0] * (1.0 - self.cfg.start_zone_frac - self.cfg.stop_zone_frac)
+        if np.ndim(speed_px):
+            return region / np.maximum(np.abs(np.asarray(speed_px, np.float64)), 0.5)
         return region / max(abs(speed_px), 0.5)
 
     # ------------------------------------------------------------------ update
@@ -587,7 +590,7 @@ class PaperTracker:
             v = np.abs(track_velocities_x(tracks))
             if speed:
                 v = np.clip(v, 0.5 * speed, 2.0 * speed)
-            expected = np.array([self.expected_visible_frames(x) for x in v])
+            expected = self.expected_visible_frames(v)
             if self._positions is not None and len(self._positions):
                 # With odometry and depth: the frames each track's fruit was in the counting region, from
                 # its place on the row and the camera's travel (a stop or a fast stretch is no guess).

@@ -428,3 +428,10 @@ def test_tracks_carry_their_detected_rows_as_computed_from_their_arrays(motion):
         assert tr.num_detections == fresh.num_detections == int(tr.detected.sum())
         assert tr.detected_frames.tolist() == tr.frames[tr.detected].tolist() == fresh.detected_frames.tolist()
         np.testing.assert_array_equal(tr.detected_xyxy, tr.xyxy[tr.detected])
+
+
+def test_expected_visible_frames_of_an_array_is_each_speeds():
+    t = PaperTracker(TrackerConfig(), frame_size=(640, 480))
+    speeds = np.array([0.0, -0.3, 2.0, -8.0, 40.0])
+    np.testing.assert_allclose(t.expected_visible_frames(speeds), [t.expected_visible_frames(float(v)) for v in speeds])
+    assert t.expected_visible_frames(0.1) == t.expected_visible_frames(0.5)  # below half a pixel a frame: held
