@@ -131,8 +131,14 @@ def absorb_parts(track_boxes, track_areas, predicted, det_of_track, born, xyxy, 
 
 @njit(cache=True, nogil=True)
 def merge_new_parts(rows, boxes, all_widths):
-    """:func:`pepperq.track.paper.merge_parts`, compiled, with the fruit width taken as the median of
-    ``all_widths`` (the frame's detection widths). Returns (rows kept, their boxes as float32)."""
+    """New tracks of one frame that are parts of one fruit start one track, with the union box: side by side,
+    the same vertical extent (top and bottom within 15 % of the taller), each narrower than 0.75 of the fruit
+    width and together at most 1.3 of it (a leaf across the fruit). The wider part keeps its row. The fruit
+    width is the median of ``all_widths`` (the frame's detection widths).
+
+    Returns:
+        (rows kept, their boxes as float32).
+    """
     fruit_width = np.median(all_widths)
     boxes = boxes.astype(np.float32)
     n = rows.size

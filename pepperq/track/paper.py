@@ -112,41 +112,6 @@ def greedy_match(similarity: np.ndarray, threshold: float) -> tuple[np.ndarray, 
     return np.asarray(rows, np.int64), np.asarray(cols, np.int64)
 
 
-def merge_parts(rows: np.ndarray, boxes: np.ndarray, fruit_width: float) -> tuple[np.ndarray, np.ndarray]:
-    """The reference (numpy) formulation of :func:`pepperq.track.fragments.merge_new_parts`, which the tracker
-    runs: new tracks of one frame that are parts of one fruit (side by side, the same vertical extent,
-    each narrower than 0.75 ``fruit_width`` and together at most 1.3 of it: a leaf across the fruit)
-    start one track, with the union box; the wider part stays its detection.
-
-    Returns:
-        (rows kept, their boxes, float32).
-    """
-    boxes = np.asarray(boxes, np.float32).copy()
-    keep = np.ones(rows.size, bool)
-    w = boxes[:, 2] - boxes[:, 0]
-    h = boxes[:, 3] - boxes[:, 1]
-    small = np.flatnonzero(w < 0.75 * fruit_width)
-    for a in small:
-        if not keep[a]:
-            continue
-        for b in small:
-            if b == a or not keep[b]:
-                continue
-            hh = max(h[a], h[b])
-            if abs(boxes[a, 1] - boxes[b, 1]) > 0.15 * hh or abs(boxes[a, 3] - boxes[b, 3]) > 0.15 * hh:
-                continue
-            x1, x2 = min(boxes[a, 0], boxes[b, 0]), max(boxes[a, 2], boxes[b, 2])
-            if x2 - x1 > 1.3 * fruit_width:
-                continue
-            big, other = (a, b) if w[a] >= w[b] else (b, a)
-            boxes[big] = [x1, min(boxes[a, 1], boxes[b, 1]), x2, max(boxes[a, 3], boxes[b, 3])]
-            w[big] = x2 - x1
-            keep[other] = False
-            if big != a:
-                break
-    return rows[keep], boxes[keep]
-
-
 class PaperTracker:
     """The paper's two-stage tracking-via-detection, one instance per sub-region run.
 

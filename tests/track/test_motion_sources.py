@@ -11,7 +11,7 @@ from pepperq.config import TrackerConfig
 from pepperq.simulate.detections import parallax_sequence
 from pepperq.track import PaperTracker
 from pepperq.track.motion import TrackMotion, box_flow, depth_at_boxes, odometry_shifts
-from pepperq.track.paper import merge_parts
+from pepperq.track.fragments import merge_new_parts
 from pepperq.track.shift import detection_shift, shift_modes
 from pepperq.track.sequence import track_sequence
 from pepperq.types import CameraMotion, Detections
@@ -219,7 +219,7 @@ def test_merge_parts_joins_a_split_newborn_and_not_two_neighbours():
     rows = np.arange(4)
     boxes = np.array([[100, 100, 115, 150], [122, 100, 140, 150],   # one fruit, two parts
                       [300, 100, 340, 150], [342, 100, 382, 150]], np.float32)  # two whole fruit side by side
-    kept, merged = merge_parts(rows, boxes, 40.0)
+    kept, merged = merge_new_parts(rows, boxes, np.full(9, 40.0, np.float32))  # the frame's fruit: 40 px wide
     assert kept.tolist() == [1, 2, 3]
     np.testing.assert_allclose(merged[0], [100, 100, 140, 150])
     np.testing.assert_allclose(merged[1:], boxes[2:])
@@ -284,27 +284,26 @@ def test_compiled_gating_and_absorption_match_the_numpy_reference(seed):
     np.testing.assert_allclose(a, a2, rtol=1e-4)
 
 
-@pytest.mark.parametrize("seed", range(20))
-def test_compiled_part_merging_matches_the_numpy_reference(seed):
-    from pepperq.track.fragments import merge_new_parts
+def test_parts_merge_only_side_by_side_at_one_height_and_within_a_fruit_width():
+    widths = np.full(9, 40.0, np.float32)  # the frame's fruit: 40 px wide
+    rows = np.arange(2)
 
-    rng = np.random.default_rng(seed)
-    _, dets, _, _, born = _scene(rng, n=16)
-    # Split some boxes in two side by side (a leaf across the fruit), so there are parts to merge.
-    split = rng.random(len(dets)) < 0.5
-    left, right = dets[split].copy(), dets[split].copy()
-    mid = 0.5 * (left[:, 0] + left[:, 2]) + rng.uniform(-3, 3, split.sum()).astype(np.float32)
-    left[:, 2], right[:, 0] = mid - 2, mid + 2
-    boxes = np.concatenate([dets[~split], left, right])
-    rows = np.flatnonzero(rng.random(len(boxes)) < 0.8)
-    widths = boxes[:, 2] - boxes[:, 0]
-    ref_rows, ref_boxes = merge_parts(rows, boxes[rows], float(np.median(widths)))
-    got_rows, got_boxes = merge_new_parts(rows, boxes[rows], widths)
-    assert got_rows.tolist() == ref_rows.tolist()
-    assert got_boxes.dtype == np.float32
-    np.testing.assert_allclose(got_boxes, ref_boxes, atol=1e-4)
-    if seed == 0:
-        assert len(ref_rows) < len(rows)  # the scene does merge something
+    def merged(a, b):
+        return merge_new_parts(rows, np.array([a, b], np.float32), widths)
+
+    kept, boxes = merged([100, 100, 118, 150], [121, 100, 138, 150])  # a fruit split by a leaf
+    assert kept.tolist() == [0] and boxes.tolist() == [[100, 100, 138, 150]] and boxes.dtype == np.float32
+    kept, boxes = merged([100, 100, 116, 150], [119, 102, 138, 151])  # the wider part keeps its row
+    assert kept.tolist() == [1] and boxes.tolist() == [[100, 100, 138, 151]]
+    assert merged([100, 100, 118, 150], [121, 120, 138, 170])[0].tolist() == [0, 1]  # not one height
+    assert merged([100, 100, 128, 150], [131, 100, 158, 150])[0].tolist() == [0, 1]  # together wider than 1.3x
+    assert merged([100, 100, 131, 150], [121, 100, 138, 150])[0].tolist() == [0, 1]  # one part is a whole fruit
+    # Three parts of one fruit become one track; the median width comes from all the frame's detections.
+    kept, boxes = merge_new_parts(np.arange(3), np.array([[100, 100, 112, 150], [114, 100, 126, 150],
+                                                          [128, 100, 140, 150]], np.float32), widths)
+    assert kept.size == 1 and boxes.tolist() == [[100, 100, 140, 150]]
+    assert merge_new_parts(rows, np.array([[100, 100, 118, 150], [121, 100, 138, 150]], np.float32),
+                           np.full(9, 20.0, np.float32))[0].tolist() == [0, 1]  # 18 px is a whole fruit of 20
 
 
 def test_a_speed_free_limit_and_its_frame_counted_twin_are_not_both_set():
