@@ -303,6 +303,17 @@ def write_card(results: Path, card: Path = CARD) -> None:
     card.write_text(_fill(text, CURVE_START, CURVE_END, curve_table(doc), card), encoding="utf-8")
 
 
+def _seed(text: str) -> int:
+    """A non-negative integer (numpy's generators take no negative seed)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", type=Path, default=DATA)
@@ -311,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backbones", nargs="+", default=["shipped", "efficientnet_lite0_fpn"],
                    help="'shipped' fine-tunes the shipped model (--init); 'init:PATH' fine-tunes that model (e.g. the "
                         "simulated-tomato model of bench_laboro_transfer.py); any other name trains that backbone")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--seeds", type=_seed, nargs="+", default=[0])
     p.add_argument("--max-minutes", type=float, default=12.0, help="per training run")
     p.add_argument("--patience", type=int, default=20, help="validations without a better F1 before stopping; 0 = off")
     p.add_argument("--recipes", nargs="+", default=["readme"], choices=sorted(RECIPES))
@@ -323,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"score on {HOLDOUT_IMAGES} held-out train-split images (default; training frames are drawn "
                         "from the rest) or on the published test split (see the module docstring: its labels are "
                         "unsound)")
-    p.add_argument("--holdout-seed", type=int, default=0, help="seed of the held-out images (--eval holdout)")
+    p.add_argument("--holdout-seed", type=_seed, default=0, help="seed of the held-out images (--eval holdout)")
     p.add_argument("--eval-train", action="store_true",
                    help="also score the final model on its own training frames (under- or over-fitting?)")
     p.add_argument("--work", type=Path, default=None,

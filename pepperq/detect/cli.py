@@ -149,10 +149,10 @@ def register(subparsers) -> None:
     p.add_argument("--min-score", type=probability, default=0.5,
                    help="min fruit score (0-1) for the quality confusion matrix")
     p.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: torch's)")
-    p.add_argument("--review", type=non_negative_int, default=48, metavar="N",
+    p.add_argument("--review", type=_review_tiles, default=48, metavar="N",
                    help="contact sheets of the first N missed labels (largest first) and N false positives (highest "
                         "score first) at the P=R operating point, and review.csv of every error: where a model is "
-                        "blind, and labelling mistakes (default 48; 0 = only review.csv)")
+                        "blind, and labelling mistakes (default 48; 0 = only review.csv; at most 4000)")
     add_backend_option(p)
     p.set_defaults(func=_evaluate)
 
@@ -365,6 +365,14 @@ def _apply_recipe(args: argparse.Namespace):
         if not given:
             setattr(args, dest, value)
     return recipe
+
+
+def _review_tiles(text: str) -> int:
+    """``--review N``: 0 up to :data:`pepperq.detect.review.MAX_TILES` (a contact sheet's JPEG height limit)."""
+    n = non_negative_int(text)
+    if n > 4000:
+        raise argparse.ArgumentTypeError(f"at most 4000 tiles a sheet (a JPEG is at most 65500 px tall), got {n}")
+    return n
 
 
 def _evaluate(args: argparse.Namespace) -> int:

@@ -119,7 +119,7 @@ def load_detector(
             Runtime, exported once per model file (:func:`pepperq.detect.onnx_backend.onnx_backbone`); its
             feature maps are checked against eager PyTorch when it loads.
         cache_dir: with ``backend="onnxruntime"``, the folder of the exported backbones (``None``:
-            ``~/.cache/pepperq/onnx``).
+            :func:`pepperq.detect.onnx_backend.default_cache_dir`).
 
     Returns:
         A :class:`TorchDetector`; ``version`` is sha256[:12] of the file (the same for either backend).

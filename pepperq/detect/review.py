@@ -31,11 +31,13 @@ from pepperq.types import Detections, QualityClasses
 if TYPE_CHECKING:
     from pepperq.detect.data import Sample
 
-__all__ = ["ReviewItem", "review_errors", "write_review"]
+__all__ = ["MAX_TILES", "ReviewItem", "review_errors", "write_review"]
 
 #: Tile side of the contact sheets, px, and tiles per sheet row.
 TILE_PX = 128
 TILES_PER_ROW = 8
+#: Most tiles a sheet may have: libjpeg writes no image taller than 65500 px (500 rows of tiles).
+MAX_TILES = 500 * TILES_PER_ROW
 
 
 @dataclass(frozen=True)
@@ -123,8 +125,11 @@ def write_review(items: Sequence[ReviewItem], samples: Sequence[Sample], qualiti
     images (their paths and sizes: boxes are in the size the annotations give). Returns the paths written.
 
     Raises:
+        ValueError: ``max_tiles`` is negative or above :data:`MAX_TILES`.
         OSError: an image of a drawn item cannot be read (names the file).
     """
+    if not 0 <= max_tiles <= MAX_TILES:
+        raise ValueError(f"max_tiles must be 0-{MAX_TILES} (a JPEG is at most 65500 px tall), got {max_tiles}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / "review.csv"

@@ -188,3 +188,11 @@ def test_bad_frame_counts_and_init_models_with_one_name(tmp_path):
             bench.subset(split, n, tmp_path / "x.json")
     assert bench._run_name("init:/a/model.safetensors") != bench._run_name("init:/b/model.safetensors")
     assert bench._run_name("shipped") == "shipped"
+
+
+def test_a_negative_seed_is_refused_before_any_work(tmp_path, capsys):
+    for flag in ("--holdout-seed", "--seeds"):
+        with pytest.raises(SystemExit):
+            bench.main(["--data", str(tmp_path), flag, "-1", "--out", str(tmp_path / "r.json")])
+        assert "must be >= 0, got -1" in capsys.readouterr().err
+    assert not (tmp_path / "r.json").exists()

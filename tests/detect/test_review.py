@@ -111,3 +111,19 @@ def test_an_image_gone_since_evaluation_is_named(tmp_path):
     samples[0].path.unlink()
     with pytest.raises(OSError, match="a.png: image unreadable"):
         write_review(items, samples, Q, tmp_path / "eval")
+
+
+def test_the_tile_count_is_bounded_by_what_a_jpeg_can_hold(tmp_path, capsys):
+    from pepperq.cli import main
+    from pepperq.detect.review import MAX_TILES, TILES_PER_ROW
+
+    assert -(-MAX_TILES // TILES_PER_ROW) * TILE_PX <= 65500  # libjpeg's largest dimension
+    samples = [_sample(tmp_path, "a.png", (0, 0, 200))]
+    items = review_errors([_det(np.zeros((0, 4)), [], [])], [_truth([[10, 10, 60, 60]], [0])], 0.5)
+    for bad in (-1, MAX_TILES + 1):
+        with pytest.raises(ValueError, match=f"max_tiles must be 0-{MAX_TILES}"):
+            write_review(items, samples, Q, tmp_path / "eval", max_tiles=bad)
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--coco", "x.json", "--images", ".", "--out", str(tmp_path / "e"),
+              "--review", str(MAX_TILES + 1)])
+    assert "at most 4000 tiles" in capsys.readouterr().err and MAX_TILES == 4000
