@@ -17,7 +17,7 @@ are drawn from the other 100. "test": Laboro's published test split (every run b
 split of this copy is unsound as a measure: in a hand audit of 80 randomly drawn test annotations (crops with
 the polygon drawn, seeds 5 and 6 of ``numpy.random.default_rng``), 24 held no tomato at all (leaves, stems,
 film, floor) and 16 more sat beside the tomato they seemed meant for (IoU well below 0.4); of 80 randomly drawn
-train-split annotations 4 held no tomato and about 8 were shifted. A perfect detector would score recall
+train-split annotations 2 held no tomato (3-4 more were doubtful: dark or blurred) and about 8 were shifted. A perfect detector would score recall
 ~0.6 on the test split; so a run's "model" figures say how it ranks, not how good it is. Rows of both kinds are
 kept; the key tells them apart.
 
