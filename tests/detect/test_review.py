@@ -127,3 +127,10 @@ def test_the_tile_count_is_bounded_by_what_a_jpeg_can_hold(tmp_path, capsys):
         main(["evaluate", "--coco", "x.json", "--images", ".", "--out", str(tmp_path / "e"),
               "--review", str(MAX_TILES + 1)])
     assert "at most 4000 tiles" in capsys.readouterr().err and MAX_TILES == 4000
+
+
+def test_missed_labels_come_largest_first_across_images():
+    truths = [_truth([[0, 0, 10, 10], [50, 50, 90, 90]], [0, 1]), _truth([[0, 0, 60, 60], [100, 100, 120, 120]], [2, 0])]
+    empty = _det(np.zeros((0, 4)), [], [])
+    items = review_errors([empty, empty], truths, 0.5)
+    assert [(it.image, it.xyxy[2] - it.xyxy[0]) for it in items] == [(1, 60), (0, 40), (1, 20), (0, 10)]
