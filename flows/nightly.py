@@ -145,7 +145,7 @@ def process_task(*, job: SubRegionJob) -> dict:
     named = {"tracker_name": job.tracker_name} if job.tracker_name != DEFAULT_TRACKER_NAME else {}
     result = pipeline.run_sub_region(
         captures=job.captures, date=job.date, row=job.row, sub_region=job.sub_region, store_root=job.store,
-        model=job.model, tracker=job.tracker, batch_size=job.batch_size, night_run_id=job.night_run_id,
+        model=job.model, detector_backend=job.detector_backend, tracker=job.tracker, batch_size=job.batch_size, night_run_id=job.night_run_id,
         progress=_progress_logger(job.row, job.sub_region), detector_threads=detector_threads_here(job.max_parallel),
         publish=False, tracker_source=job.tracker_source, capture=job.capture, **named)
     c = result["counts"]
@@ -222,7 +222,8 @@ def _jobs(params: NightParameters, date: str, items: list[dict], night_run_id: s
           settings: pipeline.TrackerSettings, capture: dict[str, Any]) -> list[SubRegionJob]:
     """One :class:`SubRegionJob` per planned sub-region."""
     return [SubRegionJob(captures=params.captures, date=date, row=it["row"], sub_region=it["sub_region"],
-                         store=params.store, model=params.model, tracker=dataclasses.asdict(settings.config),
+                         store=params.store, model=params.model, detector_backend=params.detector_backend,
+                         tracker=dataclasses.asdict(settings.config),
                          tracker_source=settings.source, tracker_name=params.tracker_name,
                          batch_size=params.batch_size, night_run_id=night_run_id, capture=capture,
                          max_parallel=params.max_parallel)

@@ -21,6 +21,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from pepperq.detect.backends import BACKENDS
+
 __all__ = ["NightParameters", "SubRegionJob", "add_arguments", "from_arguments", "validation_message",
            "DEFAULT_TRACKER_NAME"]
 
@@ -40,6 +42,9 @@ class NightParameters(BaseModel):
     captures: str = Field("captures", description="capture root (<captures>/<date>/<row>/<sub_region>/manifest.json)")
     store: str = Field("store", description="track store folder (shared by all workers)")
     model: str | None = Field(None, description="'oracle', a .safetensors file, or omitted for the shipped model")
+    detector_backend: Literal[BACKENDS] = Field(
+        "torch", description="what runs the model's backbone: torch, or onnxruntime (1.4x faster on one core for "
+                             "the shipped model; exported once per model file and checked against torch)")
     rows: list[str] | None = Field(None, description="only these rows (default: all); their slices are replaced")
     farm_config: str | None = Field(
         None, description="farm TOML file ([tracker], [capture], timezone, [labour]); without a [tracker] table "
@@ -79,6 +84,7 @@ class SubRegionJob:
     sub_region: str
     store: str
     model: str | None
+    detector_backend: str
     tracker: dict[str, Any]
     tracker_source: str
     tracker_name: str

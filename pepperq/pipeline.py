@@ -592,6 +592,7 @@ def run_sub_region(
     night_run_id: str | None = None,
     progress: ProgressFn | None = None,
     detector_threads: int | None = None,
+    detector_backend: str = "torch",
     capture: dict[str, Any] | None = None,
     publish: bool = True,
     tracker_source: str | None = None,
@@ -609,6 +610,7 @@ def run_sub_region(
             ``None``: the settings tuned for ``model`` (:func:`resolve_tracker_settings`).
         batch_size, night_run_id, progress, publish: as for :func:`process_sub_region`.
         detector_threads: torch threads of a model detector (share the cores between parallel tasks).
+        detector_backend: what runs a model's backbone (see :func:`make_detector_factory`).
         capture: CaptureConfig values, e.g. ``{"follow_symlinks": True}`` (the flows' ``--follow-symlinks``).
         tracker_source: where ``tracker`` came from (recorded; the flow passes its resolved source).
         tracker_name: the tracker to run (``"paper"``, or e.g. ``"bytetrack"`` for a comparison night;
@@ -624,7 +626,8 @@ def run_sub_region(
     settings = resolve_tracker_settings(model, tracker=tracker)
     ref = SubRegionRef(Path(captures), parse_date(date, f"{captures}/{date}"), row, sub_region)
     capture_cfg = from_mapping(CaptureConfig, capture or {}, "capture")
-    return process_sub_region(ref, make_detector_factory(model, detector_threads), settings.config,
+    return process_sub_region(ref, make_detector_factory(model, detector_threads, detector_backend),
+                              settings.config,
                               TrackStore(store_root), batch_size, night_run_id=night_run_id, progress=progress,
                               capture=capture_cfg, publish=publish, tracker_source=tracker_source or settings.source,
                               tracker_name=tracker_name)

@@ -302,3 +302,22 @@ def test_an_unknown_tracker_is_refused_naming_the_known_ones(small_farm, tmp_pat
                                     pipeline.make_detector_factory("oracle"), TrackerConfig(),
                                     TrackStore(tmp_path / "store"), tracker_name="kalman")
     assert not (tmp_path / "store").exists() or not any((tmp_path / "store").rglob("*.parquet"))
+
+
+def test_the_detector_backend_reaches_the_model(small_farm, tmp_path, monkeypatch):
+    """run_sub_region(detector_backend=...) (the flows' --detector-backend) runs the backbone in ONNX Runtime:
+    its export lands in the cache, and the night's counts and detections are those of eager PyTorch."""
+    from pepperq.detect.inference import DEFAULT_MODEL_PATH
+
+    if not DEFAULT_MODEL_PATH.is_file():
+        pytest.skip("the shipped model is missing from this checkout")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    pipeline._load_model.cache_clear()  # a detector loaded by another test would not look at this cache
+    got = {backend: pipeline.run_sub_region(small_farm, DATE, "row-01", "sub-01", tmp_path / backend, model=None,
+                                            detector_threads=1, detector_backend=backend)
+           for backend in ("torch", "onnxruntime")}
+    pipeline._load_model.cache_clear()
+    assert len(list((tmp_path / "cache" / "pepperq" / "onnx").glob("*.onnx"))) == 1
+    assert got["torch"]["counts"]["total"] > 0
+    assert got["onnxruntime"]["counts"] == got["torch"]["counts"]
+    assert got["onnxruntime"]["num_detections"] == got["torch"]["num_detections"]

@@ -58,6 +58,8 @@ class BackboneSpec:
         fpn_channels: FPN output channels (torchvision uses 256; fewer is much faster on CPU).
         representation_size: box-head MLP width.
         anchor_sizes: one anchor size per FPN level (incl. the max-pool level), px at network input.
+        anchor_scales: multipliers of each level's size: one anchor of each scale and aspect ratio per location
+            (RetinaNet's 2^(k/3) octave scales). ``(1.0,)``: one size per level.
     """
 
     arch: str
@@ -66,6 +68,7 @@ class BackboneSpec:
     fpn_channels: int
     representation_size: int
     anchor_sizes: tuple[int, ...]
+    anchor_scales: tuple[float, ...] = (1.0,)
     #: ``"imagenet"``: a new model's backbone starts from ImageNet weights (:func:`build_model`'s
     #: ``pretrained_backbone``) and keeps their BatchNorm statistics frozen; ``None``: from scratch.
     pretrained: str | None = None
@@ -105,6 +108,11 @@ BACKBONES: dict[str, BackboneSpec] = {
     # EfficientNet-Lite0 with ImageNet weights (pepperq/detect/efficientnet.py); stages 2, 3, 4 are strides 8, 16, 32.
     "efficientnet_lite0_fpn": BackboneSpec("efficientnet_lite0", 1.0, (2, 3, 4), 96, 256, (16, 32, 64, 128),
                                            pretrained="imagenet", image_mean=IMAGE_MEAN, image_std=IMAGE_STD),
+    # The same with two anchor sizes per level (x 2^-1/2 and 1: every half octave from 11 to 128 px), where one
+    # size per octave leaves a 22 px fruit (Laboro's cherry tomatoes) at IoU <= 0.53 with its nearest anchor.
+    "efficientnet_lite0_fpn_ms": BackboneSpec("efficientnet_lite0", 1.0, (2, 3, 4), 96, 256, (16, 32, 64, 128),
+                                              anchor_scales=(2 ** -0.5, 1.0), pretrained="imagenet",
+                                              image_mean=IMAGE_MEAN, image_std=IMAGE_STD),
     # Used by the tests: a few ms per image.
     "tiny_fpn": BackboneSpec("convnet:8,16,24,32,32:0,0,0,0,0", 1.0, (2, 3, 4), 16, 64, (16, 32, 64, 128)),
 }
@@ -316,7 +324,8 @@ def build_model(config: DetectorConfig, pretrained_backbone: bool = False) -> Fa
     levels = len(spec.stages) + 1
     if len(spec.anchor_sizes) != levels:
         raise ValueError(f"backbone {config.backbone}: {levels} FPN levels but {len(spec.anchor_sizes)} anchor sizes")
-    anchors = AnchorGenerator(tuple((s,) for s in spec.anchor_sizes), ((0.5, 1.0, 2.0),) * levels)
+    anchors = AnchorGenerator(tuple(tuple(s * k for k in spec.anchor_scales) for s in spec.anchor_sizes),
+                              ((0.5, 1.0, 2.0),) * levels)
     featmap_names = [str(i) for i in range(len(spec.stages))]
     roi_pool = MultiScaleRoIAlign(featmap_names=featmap_names, output_size=spec.roi_output_size,
                                   sampling_ratio=spec.roi_sampling_ratio)

@@ -25,6 +25,7 @@ FIELDS = set(NightParameters.model_fields)
 #: A value other than the default for every field, as a command line gives it and as the field holds it.
 NON_DEFAULT = {
     "captures": (["/c"], "/c"), "store": (["/s"], "/s"), "model": (["oracle"], "oracle"),
+    "detector_backend": (["onnxruntime"], "onnxruntime"),
     "rows": (["r01", "r02"], ["r01", "r02"]), "farm_config": (["/f.toml"], "/f.toml"),
     "tracker": (['{"min_score": 0.6}'], {"min_score": 0.6}), "tracker_settings": (["paper"], "paper"),
     "tracker_name": (["bytetrack"], "bytetrack"), "reports_dir": (["/r"], "/r"),
@@ -109,7 +110,8 @@ def spy_runs(monkeypatch) -> list[dict]:
 
 @pytest.mark.slow
 def test_backfill_uses_every_parameter(prefect_harness, tmp_path: Path, spy_runs: list[dict], monkeypatch) -> None:
-    """reports_dir, lock_wait_s, farm_config ([tracker], [capture]), batch_size, rows and the tracker reach their use."""
+    """reports_dir, lock_wait_s, farm_config ([tracker], [capture]), batch_size, rows, the detector backend and the
+    tracker reach their use."""
     import shutil
 
     from flows.nightly import backfill
@@ -123,7 +125,8 @@ def test_backfill_uses_every_parameter(prefect_harness, tmp_path: Path, spy_runs
     farm.write_text("[capture]\nfollow_symlinks = true\n[tracker]\nmin_score = 0.55\n")
     monkeypatch.setattr(os, "cpu_count", lambda: 6)
     params = NightParameters(captures=str(captures), store=str(store), model="oracle", rows=["r01"], batch_size=3,
-                             farm_config=str(farm), reports_dir=str(reports), lock_wait_s=60, max_parallel=3)
+                             farm_config=str(farm), reports_dir=str(reports), lock_wait_s=60, max_parallel=3,
+                             detector_backend="onnxruntime")
     held = threading.Event()
 
     def hold_the_night() -> None:  # another run of the night: the backfill must wait for it, not be refused
@@ -141,6 +144,7 @@ def test_backfill_uses_every_parameter(prefect_harness, tmp_path: Path, spy_runs
     assert sorted((c["row"], c["sub_region"]) for c in spy_runs) == [("r01", "s01"), ("r01", "s02")]
     for call in spy_runs:
         assert call["batch_size"] == 3 and call["model"] == "oracle" and call["detector_threads"] == 2
+        assert call["detector_backend"] == "onnxruntime"
         assert call["capture"] == dataclasses.asdict(CaptureConfig(follow_symlinks=True))
         assert call["tracker"] == dataclasses.asdict(TrackerConfig(min_score=0.55))
         assert str(farm) in call["tracker_source"] and call["store_root"] == str(store)
