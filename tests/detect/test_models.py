@@ -186,3 +186,28 @@ def test_test_time_proposals_grow_with_the_input_area_and_the_weights_keep_their
     assert spec.rpn_post_nms_top_n_test < large[0] <= 4 * spec.rpn_post_nms_top_n_test
     model.train()  # training counts never scale (training crops are small)
     assert model.rpn.post_nms_top_n() == spec.rpn_post_nms_top_n_train
+
+
+def test_anchor_scales_give_every_level_one_anchor_per_scale_and_ratio(monkeypatch):
+    import dataclasses
+    import math
+
+    monkeypatch.setitem(BACKBONES, "tiny_fpn", dataclasses.replace(BACKBONES["tiny_fpn"], anchor_scales=(2 ** -0.5, 1.0)))
+    model = build_model(DetectorConfig(**TINY)).eval()
+    sizes = model.rpn.anchor_generator.sizes
+    assert [len(s) for s in sizes] == [2, 2, 2, 2]
+    flat = sorted(x for s in sizes for x in s)
+    assert flat[0] == pytest.approx(16 / math.sqrt(2)) and flat[-1] == 128
+    assert all(b / a == pytest.approx(math.sqrt(2)) for a, b in zip(flat, flat[1:]))  # every half octave
+    assert model.rpn.head.cls_logits.out_channels == 2 * 3  # sizes x aspect ratios per location
+    assert model([torch.rand(3, 64, 80)])[0]["boxes"].shape[1] == 4
+    plain = build_model(DetectorConfig(**{**TINY, "backbone": "convnet_small_fpn"}))
+    assert plain.rpn.head.cls_logits.out_channels == 3
+
+
+def test_the_multi_scale_efficientnet_is_the_efficientnet_with_more_anchors():
+    import dataclasses
+
+    ms, plain = BACKBONES["efficientnet_lite0_fpn_ms"], BACKBONES["efficientnet_lite0_fpn"]
+    assert dataclasses.replace(ms, anchor_scales=plain.anchor_scales) == plain
+    assert len(ms.anchor_scales) == 2
