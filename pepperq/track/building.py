@@ -140,14 +140,16 @@ def tracks_from_log(
     det_frames, det_xyxy = frame[all_det], xyxy[all_det]
     det_end = np.cumsum(n_det).tolist()
     n_det_l = n_det.tolist()
+    # Python ints gathered once (a numpy scalar per track and field was a tenth of this function's time).
+    id_l, first_f, last_f = track_id[first_hit].tolist(), frame[first_hit].tolist(), frame[last_hit - 1].tolist()
     return [
         Track._trusted(
             num_detections=n_det_l[i],
             detected_frames=det_frames[det_end[i] - n_det_l[i]:det_end[i]],
             detected_xyxy=det_xyxy[det_end[i] - n_det_l[i]:det_end[i]],
-            track_id=int(track_id[first_l[i]]),
-            first_frame=int(frame[first_l[i]]),
-            last_frame=int(frame[last_l[i] - 1]),
+            track_id=id_l[i],
+            first_frame=first_f[i],
+            last_frame=last_f[i],
             frames=frame[first_l[i]:last_l[i]],
             xyxy=xyxy[first_l[i]:last_l[i]],
             detected=detected[first_l[i]:last_l[i]],

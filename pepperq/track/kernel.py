@@ -34,7 +34,7 @@ def associate(
     min_match_iou: float,
     merge_iou: float,
     boundary_containment: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Candidate filtering, stage 1 and stage 2 of one frame. Updates the track arrays in place.
 
     Args:
@@ -52,9 +52,10 @@ def associate(
         boundary_containment: gamma_bndry.
 
     Returns:
-        (track_row, det_of_track, born): (N,) int64 row of the track each detection was matched to,
-        or -1; (M,) int64 the detection each track was matched to, or -1; (N,) bool the detection
-        starts a new track (a candidate outside Z_start that is unmatched and explained by no track).
+        (track_row, det_of_track, born, candidate): (N,) int64 row of the track each detection was matched
+        to, or -1; (M,) int64 the detection each track was matched to, or -1; (N,) bool the detection
+        starts a new track (a candidate outside Z_start that is unmatched and explained by no track);
+        (N,) bool the detection takes part (score at least ``min_score``, outside Z_stop).
     """
     m = track_boxes.shape[0]
     n = xyxy.shape[0]
@@ -129,4 +130,4 @@ def associate(
                 explained = True
                 break
         born[j] = not explained
-    return track_row, det_of_track, born
+    return track_row, det_of_track, born, cand

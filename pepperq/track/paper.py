@@ -460,30 +460,29 @@ class PaperTracker:
         # suppression by gamma_merge and gamma_bndry against every active track at its updated
         # box), compiled: see track/kernel.py.
         predicted = self._act_boxes.copy() if cfg.absorb_fragments > 0 else None
-        track_row, det_row, born = associate(
+        track_row, det_row, born, candidate = associate(
             self._act_boxes, self._act_area, self._act_unseen, xyxy, dets.scores, cfg.min_score,
             self._sign, self._start_u, self._stop_u, cfg.min_match_iou, cfg.merge_iou, cfg.boundary_containment)
-        if cfg.gate_distance > 0 and self._act_ids.size:
-            free = (track_row < 0) & (dets.scores >= cfg.min_score) & (self._travel(xyxy) < self._stop_u)
-            second_chance(self._act_boxes, self._act_area, self._act_unseen, det_row, track_row, born, xyxy, free,
-                          float(cfg.gate_distance))
+        if cfg.gate_distance > 0 and self._act_ids.size:  # unmatched candidates are free
+            second_chance(self._act_boxes, self._act_area, self._act_unseen, det_row, track_row, born, xyxy,
+                          candidate, float(cfg.gate_distance))
         if predicted is not None:
             absorb_parts(self._act_boxes, self._act_area, predicted, det_row, born, xyxy, float(cfg.absorb_fragments))
         matched = track_row >= 0
         out = np.where(matched, self._act_ids[track_row], -1) if self._act_ids.size else track_row
-        if matched.any():
-            if self._track_motion is not None:
+        if self._track_motion is not None:
+            if matched.any():
                 self._measure_parallax(frame, track_row[matched], self._act_boxes[track_row[matched]])
-            elif cfg.motion == "phase":
-                self._measure_velocity(frame, track_row[matched], xyxy[matched])
+        elif cfg.motion == "phase" and matched.any():
+            self._measure_velocity(frame, track_row[matched], xyxy[matched])
         # Death after max_unseen_frames consecutive misses.
         dead = self._act_unseen >= self._max_unseen()
         if dead.any():
             keep = ~dead
             det_row = det_row[keep]
             self._keep(keep)
-        if born.any():
-            rest = np.flatnonzero(born)
+        rest = np.flatnonzero(born)
+        if rest.size:
             boxes = xyxy[rest]
             if cfg.absorb_fragments > 0 and rest.size > 1:
                 rest, boxes = merge_new_parts(rest, boxes, xyxy[:, 2] - xyxy[:, 0])

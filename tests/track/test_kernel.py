@@ -65,8 +65,9 @@ def test_associate_equals_the_numpy_reference(frame, direction, g_dt, g_merge, g
                                                   g_dt, g_merge, g_bndry)
     t_boxes, t_areas = tracks.copy(), box_areas(tracks).astype(np.float32)
     unseen = np.arange(len(tracks), dtype=np.int64)
-    row, det_of_track, born = associate(t_boxes, t_areas, unseen, dets, scores, 0.3, direction, start_u, stop_u,
-                                        g_dt, g_merge, g_bndry)
+    row, det_of_track, born, candidate = associate(t_boxes, t_areas, unseen, dets, scores, 0.3, direction, start_u,
+                                                   stop_u, g_dt, g_merge, g_bndry)
+    np.testing.assert_array_equal(candidate, (scores >= 0.3) & (direction * (dets[:, 0] + dets[:, 2]) < stop_u))
     np.testing.assert_array_equal(row, want_row)
     np.testing.assert_array_equal(born, want_born)
     np.testing.assert_array_equal(t_boxes, want_tracks)
@@ -83,10 +84,10 @@ def test_empty_frame_and_no_tracks():
     empty4 = np.zeros((0, 4), np.float32)
     unseen = np.array([0, 2], np.int64)
     tracks = np.array([[0, 0, 10, 10], [20, 0, 30, 10]], np.float32)
-    row, det_of_track, born = associate(tracks, box_areas(tracks), unseen, empty4, np.zeros(0, np.float32),
+    row, det_of_track, born, _ = associate(tracks, box_areas(tracks), unseen, empty4, np.zeros(0, np.float32),
                                         0.0, -1.0, -1e9, 1e9, 0.3, 0.4, 0.5)
     assert row.size == 0 and born.size == 0 and det_of_track.tolist() == [-1, -1] and unseen.tolist() == [1, 3]
     dets = np.array([[100, 0, 110, 10]], np.float32)
-    row, det_of_track, born = associate(empty4.copy(), np.zeros(0, np.float32), np.zeros(0, np.int64), dets,
+    row, det_of_track, born, _ = associate(empty4.copy(), np.zeros(0, np.float32), np.zeros(0, np.int64), dets,
                                         np.ones(1, np.float32), 0.0, -1.0, -1e9, 1e9, 0.3, 0.4, 0.5)
     assert row.tolist() == [-1] and born.tolist() == [True] and det_of_track.size == 0
