@@ -44,7 +44,8 @@ def train_args(args: argparse.Namespace) -> list[str]:
     """The ``pepperq train`` options (after --coco/--images/--out)."""
     return ["--recipe", "few-shot", "--backbone", args.backbone, "--max-steps", str(args.max_steps),
             "--val-fraction", "0", "--seed", str(args.seed), "--threads", str(args.threads),
-            "--max-minutes", str(args.max_minutes)]
+            "--max-minutes", str(args.max_minutes),
+            *(["--scale-jitter", args.scale_jitter] if args.scale_jitter else [])]
 
 
 SETTINGS = "bench_settings.json"
@@ -95,6 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-minutes", type=float, default=35.0)
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--scale-jitter", default=None, metavar="LO,HI",
+                   help="pepperq train --scale-jitter (default: the few-shot recipe's); e.g. 0.8,2.5: simulated "
+                        "fruit up to 2.5x their rendered size, for Laboro's close-up tomatoes")
     p.add_argument("--out", type=Path, default=OUT)
     args = p.parse_args(argv)
     if not (args.data / "test" / "annotations.json").is_file():

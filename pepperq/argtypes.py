@@ -26,6 +26,7 @@ __all__ = [
     "positive_float",
     "positive_int",
     "probability",
+    "scale_range",
 ]
 
 
@@ -85,6 +86,18 @@ def non_negative_int(text: str) -> int:
     if v < 0:
         raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
     return v
+
+
+def scale_range(text: str) -> tuple[float, float]:
+    """``LO,HI``: a range of scale factors, 0 < LO <= HI <= 8 (``0.7,1.4``; ``1`` alone is ``1,1``)."""
+    parts = text.split(",")
+    what = "LO,HI with 0 < LO <= HI <= 8, e.g. 0.7,1.4"
+    if len(parts) not in (1, 2):
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+    lo, hi = (_number(x.strip(), float, what) for x in (parts * 2)[:2])
+    if not 0 < lo <= hi <= 8:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+    return lo, hi
 
 
 def int_in_range(low: int, high: int) -> Callable[[str], int]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -10,7 +11,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from pepperq.argtypes import (fraction_below_one, non_negative_int, positive_float, positive_int,
+from pepperq.argtypes import (fraction_below_one, non_negative_int, positive_float, positive_int, scale_range,
                               probability)
 
 log = logging.getLogger(__name__)
@@ -104,6 +105,10 @@ def register(subparsers) -> None:
                    help="named settings (pepperq/detect/recipes.py); options given on the command line win. "
                         "few-shot: fine-tuning on 5-50 labelled real photos (the ImageNet EfficientNet backbone, "
                         "a step budget, real-photo augmentation)")
+    p.add_argument("--scale-jitter", type=scale_range, default=None, metavar="LO,HI",
+                   help="random extra scale of each training image, on top of the network's input scale (e.g. "
+                        "0.8,2.5 also teaches fruit up to 2.5x as large as the frames show them: close-up fruit) "
+                        "(default: the recipe's augmentation's, 0.8,1.25 without a recipe)")
     p.add_argument("--crop", type=non_negative_int, default=256,
                    help="train on random CROP px squares at network scale (faster on CPU); 0 = whole frames")
     p.add_argument("--max-minutes", type=positive_float, default=None,
@@ -281,7 +286,9 @@ def _train(args: argparse.Namespace) -> int:
         seed=args.seed, max_minutes=args.max_minutes, num_threads=args.threads, crop_px=args.crop or None,
         freeze_backbone_iters=recipe["freeze_backbone_iters"], patience_vals=args.patience,
         quality_weights=quality_weights, quality_ramp_iters=args.quality_ramp_iters,
-        max_steps=args.max_steps, val_every_steps=args.val_every_steps, augment=named.augment,
+        max_steps=args.max_steps, val_every_steps=args.val_every_steps,
+        augment=named.augment if args.scale_jitter is None else
+        dataclasses.replace(named.augment, scale_jitter=args.scale_jitter),
     )
     info = {
         "name": args.name or f"{args.variant}_frcnn",

@@ -124,3 +124,29 @@ def test_tiny_model_overfits_two_images(tmp_path, variant):
     res = evaluate_model(det.model, det.config, samples, iou_thresholds=(0.5,), quality_iou=0.5)
     assert res["detection"]["0.5"]["best_f1"]["f1"] >= 0.75
     assert res["quality"]["average_accuracy"] is not None and res["quality"]["average_accuracy"] >= 75
+
+
+def test_scale_jitter_replaces_only_the_recipes_scale_range(tmp_path, capsys):
+    import dataclasses
+
+    from pepperq.detect.recipes import RECIPES
+
+    js = write_coco(tmp_path / "data", n_images=3)
+    run = tmp_path / "run"
+    assert main(["train", "--coco", str(js), "--images", str(tmp_path / "data" / "images"), "--out", str(run),
+                 "--recipe", "few-shot", "--max-steps", "1", "--scale-jitter", "1.5,2.5", *TINY_ARGS]) == 0
+    _, info = read_metadata(run / "model.safetensors")
+    got = info["train_settings"]["augment"]
+    want = dataclasses.asdict(dataclasses.replace(RECIPES["few-shot"].augment, scale_jitter=(1.5, 2.5)))
+    assert got == {k: list(v) if isinstance(v, tuple) else v for k, v in want.items()}
+    assert RECIPES["few-shot"].augment.scale_jitter != (1.5, 2.5)  # the recipe's own range was replaced
+
+
+@pytest.mark.parametrize("bad", ["0,1", "2,1", "1,9", "a,b", "1,2,3", "nan,1"])
+def test_a_bad_scale_jitter_is_refused_naming_the_flag(tmp_path, capsys, bad):
+    js = write_coco(tmp_path / "data", n_images=2)
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--coco", str(js), "--images", str(tmp_path / "data" / "images"), "--out", str(tmp_path / "r"),
+              "--scale-jitter", bad, *TINY_ARGS])
+    assert exc.value.code == 2
+    assert "--scale-jitter" in capsys.readouterr().err and not (tmp_path / "r").exists()
