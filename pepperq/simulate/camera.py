@@ -122,14 +122,16 @@ class MotionSpec:
 
 @dataclass(frozen=True)
 class PinholeCamera:
-    """Square-pixel pinhole camera of an image ``width`` x ``height`` px, principal point at the centre."""
+    """Square-pixel pinhole camera of an image ``width`` x ``height`` px, principal point at the centre;
+    ``zoom`` multiplies the focal length (a narrower lens, or the whole row closer: ``FarmSpec.camera_zoom``)."""
 
     width: int
     height: int
+    zoom: float = 1.0
 
     @property
     def f(self) -> float:
-        return focal_px(self.width)
+        return focal_px(self.width) * self.zoom
 
     @property
     def cx(self) -> float:

@@ -7,6 +7,7 @@ import datetime as dt
 import json
 from pathlib import Path
 
+from pepperq.argtypes import scale_range
 from pepperq.simulate.camera import FRUIT_WIDTH_M, MotionSpec
 from pepperq.simulate.coco import DEFAULT_MIN_VISIBLE_FRACTION, export_coco
 from pepperq.simulate.preview import render_preview
@@ -77,6 +78,9 @@ def register(subparsers) -> None:
                    "orange); default the crop's first")
     p.add_argument("--randomise", action="store_true",
                    help="domain randomisation: camera, greenhouse, leaves, glossy fruit (pepperq/simulate/randomise.py)")
+    p.add_argument("--zoom", type=scale_range, default=d.camera_zoom, metavar="LO,HI",
+                   help="focal-length factor per sub-region capture, log-uniform in [LO, HI] (0.25-4): a closer "
+                        "camera or a narrower lens, e.g. 0.8,2.2 for close-up fruit (default: 1, the camera of before)")
     m = p.add_argument_group(
         "real motion (renderer 2)",
         "Every leaf, stem and fruit at its own depth (0.3-0.8 m) through a pinhole camera, with varying speed, "
@@ -160,6 +164,7 @@ def _run(args: argparse.Namespace) -> int:
         juvenile_frac=args.juvenile_frac, frame_size=(w, h), output="video" if args.video else "frames",
         jpeg_quality=args.jpeg_quality, fruit_per_m=args.fruit_per_m, write_depth=args.depth,
         video_container=args.video_container, crop=args.crop, variety=args.variety, randomise=args.randomise,
+        camera_zoom=args.zoom,
     )
     _check_out(args.out, args.overwrite)
     refs = replace_farm(args.out, spec) if args.overwrite else simulate_farm(args.out, spec)

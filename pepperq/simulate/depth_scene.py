@@ -122,7 +122,8 @@ class DepthScene(SubRegionScene):
         self.sub_region = spec.sub_regions[sub_region_index]
         self.foliage = spec.foliage_on(self.day)
         self.W, self.H = spec.frame_size
-        self.camera = PinholeCamera(self.W, self.H)
+        self.zoom = spec.zoom_of(row, date, sub_region_index)
+        self.camera = PinholeCamera(self.W, self.H, self.zoom)
         self.f = self.camera.f
         self.cx, self.cy = self.camera.cx, self.camera.cy
         self.n_frames = spec.frames_per_sub_region

@@ -279,7 +279,8 @@ class SubRegionScene:
         self.sub_region = spec.sub_regions[sub_region_index]
         self.foliage = spec.foliage_on(self.day)
         self.W, self.H = spec.frame_size
-        self.f = focal_px(self.W)
+        self.zoom = spec.zoom_of(row, date, sub_region_index)
+        self.f = focal_px(self.W) * self.zoom
         self.cx, self.cy = self.W / 2.0, self.H / 2.0
         # Strips are taller than the frame by a margin each side: the camera bobs up and down a little.
         self.margin = int(math.ceil(0.02 * self.H)) + 1

@@ -82,6 +82,9 @@ class FarmSpec:
         randomise: domain randomisation (:mod:`pepperq.simulate.randomise`): camera white balance, exposure,
             gamma, blur, noise and JPEG; the greenhouse behind the row; leaves with holes, yellowing and
             backlight; dark glossy fruit. Off by default: a farm without it renders exactly as before.
+        camera_zoom: (min, max) focal-length factor drawn per sub-region capture, log-uniform (a closer camera
+            or a narrower lens: fruit and leaves larger, fewer in view, faster across the frame); the manifest's
+            intrinsics carry the capture's focal length. ``(1.0, 1.0)`` (default): the camera of before.
     """
 
     seed: int = 0
@@ -107,6 +110,7 @@ class FarmSpec:
     crop: str = "pepper"
     variety: str = ""
     randomise: bool = False
+    camera_zoom: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
         def fail(key: str, expected: str, got: object) -> None:
@@ -175,6 +179,12 @@ class FarmSpec:
             raise ValueError(f"FarmSpec.crop/variety: {exc}") from None
         if not isinstance(self.randomise, bool):
             fail("randomise", "a bool", self.randomise)
+        zoom = tuple(self.camera_zoom) if isinstance(self.camera_zoom, (tuple, list)) else None
+        if (zoom is None or len(zoom) != 2
+                or not all(isinstance(z, (int, float)) and not isinstance(z, bool) for z in zoom)
+                or not 0.25 <= zoom[0] <= zoom[1] <= 4.0):
+            fail("camera_zoom", "(min, max) with 0.25 <= min <= max <= 4", self.camera_zoom)
+        object.__setattr__(self, "camera_zoom", (float(zoom[0]), float(zoom[1])))
         if not isinstance(self.utc_offset_h, (int, float)) or not -14 <= self.utc_offset_h <= 14:
             fail("utc_offset_h", "hours in [-14, 14]", self.utc_offset_h)
 
@@ -191,6 +201,14 @@ class FarmSpec:
     def renderer(self) -> int:
         """1: flat depth layers, steady speed (``motion`` None); 2: per-object depth and real motion."""
         return 1 if self.motion is None else 2
+
+    def zoom_of(self, row: str, date: dt.date, sub_region_index: int) -> float:
+        """The focal-length factor of one sub-region capture (:attr:`camera_zoom`; 1.0 when it is (1, 1))."""
+        lo, hi = self.camera_zoom
+        if lo == hi:
+            return lo
+        rng = rng_for(self.seed, "camera-zoom", row, date, sub_region_index)
+        return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
 
     @property
     def step_m(self) -> float:

@@ -299,7 +299,7 @@ def simulate_sub_region(captures: Path, spec: FarmSpec, date: dt.date, row: str,
             row_offset_m=round(scene.row_offset_m, 6),
             length_m=round(scene.length_m, 6),
             qualities=QUALITY_NAMES,
-            intrinsics=PinholeCamera(*spec.frame_size).intrinsics(),
+            intrinsics=PinholeCamera(*spec.frame_size, scene.zoom).intrinsics(),
             odometry_path=ODOMETRY_NAME,
         )
         write_manifest(tmp, manifest)
