@@ -37,7 +37,8 @@ def simulate_args(args: argparse.Namespace) -> list[str]:
     return ["--seed", str(args.sim_seed), "--rows", str(args.rows), "--sub-regions", str(args.sub_regions),
             "--days", str(args.days), "--frames", str(args.frames), "--crop", "tomato",
             "--quality-mix", args.quality_mix, "--fruit-per-m", str(args.fruit_per_m), "--foliage", args.foliage,
-            "--coco-every", str(args.coco_every), *(["--randomise"] if args.randomise else [])]
+            "--coco-every", str(args.coco_every), *(["--randomise"] if args.randomise else []),
+            *(["--zoom", args.zoom] if args.zoom else [])]
 
 
 def train_args(args: argparse.Namespace) -> list[str]:
@@ -91,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--coco-every", type=int, default=4)
     p.add_argument("--randomise", action=argparse.BooleanOptionalAction, default=True,
                    help="domain randomisation (pepperq/simulate/randomise.py) (default: on)")
+    p.add_argument("--zoom", default=None, metavar="LO,HI",
+                   help="pepperq simulate --zoom: a focal-length factor per capture (default: none, the camera of "
+                        "before); e.g. 0.8,2.2 renders Laboro-sized close-up tomatoes")
     p.add_argument("--backbone", default="efficientnet_lite0_fpn")
     p.add_argument("--max-steps", type=int, default=2000)
     p.add_argument("--max-minutes", type=float, default=35.0)
