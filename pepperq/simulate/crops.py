@@ -1,7 +1,8 @@
 """Crops as data: a crop's fruit shape, sizes, ripening colours and how its fruit hang (:class:`CropSpec`).
 
 The simulator draws a fruit from its crop's spec: the *shape* (``blocky``: a lobed superellipse, the sweet
-pepper; ``round``: a slightly flattened sphere with a star calyx, the tomato), a mature *width* range, the
+pepper; ``round``: a slightly flattened sphere with a star calyx, the tomato, ribbed for a beefsteak), a
+mature *width* range, the
 colour of each ripening stage (the *variety* sets the ripe colour: a yellow pepper ripens from green through
 a mixed stage to yellow) and whether fruit hang alone or in *trusses*.
 
@@ -51,6 +52,7 @@ class CropSpec:
         varieties: name -> :class:`Variety`; the first is the default.
         truss_size: (min, max) fruit per truss (1, 1: fruit hang alone).
         gloss: (min, max) strength of the specular highlight.
+        ribs: (min, max) ribs of a ``round`` fruit's outline and shading (a beefsteak tomato's); (0, 0): smooth.
     """
 
     name: str
@@ -61,6 +63,7 @@ class CropSpec:
     varieties: Mapping[str, Variety]
     truss_size: tuple[int, int] = (1, 1)
     gloss: tuple[float, float] = (0.5, 1.0)
+    ribs: tuple[int, int] = (0, 0)
 
     def __post_init__(self) -> None:
         if self.shape not in SHAPES:
@@ -70,6 +73,8 @@ class CropSpec:
             raise ValueError(f"CropSpec {self.name}: width_m must be (min, max) in 0.005..0.5 m, got {self.width_m}")
         if not 1 <= self.truss_size[0] <= self.truss_size[1] <= 20:
             raise ValueError(f"CropSpec {self.name}: truss_size must be (min, max) in 1..20, got {self.truss_size}")
+        if not (self.ribs == (0, 0) or 3 <= self.ribs[0] <= self.ribs[1] <= 16):
+            raise ValueError(f"CropSpec {self.name}: ribs must be (0, 0) or (min, max) in 3..16, got {self.ribs}")
         if not self.varieties:
             raise ValueError(f"CropSpec {self.name}: needs at least one variety")
         object.__setattr__(self, "varieties", MappingProxyType(dict(self.varieties)))
@@ -101,6 +106,13 @@ CROPS: Mapping[str, CropSpec] = MappingProxyType({
         {"red": Variety("red", (35, 40, 190), (40, 120, 215)),
          "yellow": Variety("yellow", (30, 185, 225), (60, 170, 190))},
         truss_size=(3, 6), gloss=(0.7, 1.2),
+    ),
+    # Beefsteak tomato: 7.5-11 cm, flattened and ribbed, alone or in pairs and threes; ripe pinkish red.
+    "beefsteak": CropSpec(
+        "beefsteak", "round", (0.075, 0.11), (0.7, 0.88), (80, 155, 110),
+        {"red": Variety("red", (60, 55, 200), (60, 130, 215)),
+         "pink": Variety("pink", (95, 85, 215), (90, 150, 220))},
+        truss_size=(1, 3), gloss=(0.5, 1.0), ribs=(5, 9),
     ),
 })
 
@@ -143,10 +155,19 @@ def draw_round_fruit(rng: np.random.Generator, crop: CropSpec, variety: Variety,
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     u, v = (xx - cx) / (bw / 2), (yy - cy) / (bh / 2)
     r2 = u**2 + v**2
+    groove = None
+    if crop.ribs[1] > 0:
+        # Ribs: the outline dips between them (radius 1 - depth * (1 - |cos|)), and the skin darkens in the grooves.
+        n_ribs = int(rng.integers(crop.ribs[0], crop.ribs[1] + 1))
+        turn = np.arctan2(v, u) + rng.uniform(0, np.pi)
+        groove = (1.0 - np.abs(np.cos(0.5 * n_ribs * turn))) ** 2
+        r2 = r2 / (1.0 - rng.uniform(0.03, 0.06) * groove) ** 2
     body = np.clip((1.0 - np.sqrt(r2)) * min(bw, bh) / 2 + 0.5, 0, 1).astype(np.float32)  # antialiased edge
     nz = np.sqrt(np.clip(1 - r2, 0.0, 1))
     lam = np.clip(-0.35 * u - 0.45 * v + 0.82 * nz, 0, 1)
     shade = 0.3 + 0.8 * lam
+    if groove is not None:
+        shade = shade * (1.0 - 0.18 * groove * np.clip(np.sqrt(r2), 0, 1))
     green = np.array(crop.green_bgr, np.float32) * (1.15 if juvenile else 1.0)
     ripe = np.array(variety.ripe_bgr, np.float32)
     turning = np.array(variety.turning_bgr, np.float32)

@@ -74,3 +74,40 @@ def test_a_yellow_tomato_farm_renders_frames_with_truth():
     assert len(frames) == 3
     _, img, truth = frames[1]
     assert img.shape == (120, 160, 3) and len(truth.xyxy) > 0
+
+
+def _outline_radii(mask: np.ndarray) -> np.ndarray:
+    """Distance from the mask's centroid to its boundary, at 360 angles (the outline's shape)."""
+    ys, xs = np.nonzero(mask)
+    cy, cx = ys.mean(), xs.mean()
+    edge = mask & ~np.pad(mask, 1)[2:, 1:-1] | mask & ~np.pad(mask, 1)[:-2, 1:-1] \
+        | mask & ~np.pad(mask, 1)[1:-1, 2:] | mask & ~np.pad(mask, 1)[1:-1, :-2]
+    ey, ex = np.nonzero(edge)
+    ang = np.degrees(np.arctan2(ey - cy, ex - cx)).astype(int) % 360
+    r = np.hypot(ey - cy, ex - cx)
+    return np.array([r[ang == a].max() for a in range(360) if (ang == a).any()])
+
+
+def test_a_beefsteak_is_large_ribbed_and_hangs_in_small_trusses():
+    beef, tomato = CROPS["beefsteak"], CROPS["tomato"]
+    assert beef.width_m[0] > tomato.width_m[1] * 1.05 and beef.truss_size[1] <= 3 and beef.ribs[0] >= 3
+    # The ribbed outline wobbles around its ellipse: compare the high-frequency part of the radius profile.
+    wobble = {}
+    for crop in ("tomato", "beefsteak"):
+        s = _fruit_sprite(1, 7, 120.0, 100.0, 1.0, False, 4, 0.0, crop, "red")
+        r = _outline_radii(s.mask)
+        # The ellipse, from the profile's lowest harmonics (a rib every 40-72 degrees is well above them).
+        spectrum = np.fft.rfft(r)
+        spectrum[4:] = 0
+        smooth = np.fft.irfft(spectrum, n=r.size)
+        wobble[crop] = float(np.abs(r - smooth).mean())
+    assert wobble["beefsteak"] > 1.6 * wobble["tomato"], wobble  # measured 0.58 against 0.27 px
+    pop = fruit_population(FarmSpec(**SMALL, crop="beefsteak"), "row-01")
+    assert (pop.width_m >= beef.width_m[0]).all() and (pop.width_m <= beef.width_m[1]).all()
+
+
+def test_ribs_must_be_none_or_a_range_of_at_least_three():
+    with pytest.raises(ValueError, match="ribs"):
+        dataclasses.replace(CROPS["tomato"], ribs=(2, 5))
+    with pytest.raises(ValueError, match="ribs"):
+        dataclasses.replace(CROPS["tomato"], ribs=(8, 5))
