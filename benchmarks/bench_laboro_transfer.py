@@ -32,10 +32,10 @@ ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "laboro_transfer.json"
 
 
-def simulate_args(args: argparse.Namespace) -> list[str]:
-    """The ``pepperq simulate`` options of the training farm."""
-    return ["--seed", str(args.sim_seed), "--rows", str(args.rows), "--sub-regions", str(args.sub_regions),
-            "--days", str(args.days), "--frames", str(args.frames), "--crop", "tomato",
+def simulate_args(args: argparse.Namespace, crop: str = "tomato", seed_offset: int = 0) -> list[str]:
+    """The ``pepperq simulate`` options of the training farm (of ``crop``: a second farm has seed + 1)."""
+    return ["--seed", str(args.sim_seed + seed_offset), "--rows", str(args.rows), "--sub-regions", str(args.sub_regions),
+            "--days", str(args.days), "--frames", str(args.frames), "--crop", crop,
             "--quality-mix", args.quality_mix, "--fruit-per-m", str(args.fruit_per_m), "--foliage", args.foliage,
             "--coco-every", str(args.coco_every), *(["--randomise"] if args.randomise else []),
             *(["--zoom", args.zoom] if args.zoom else [])]
@@ -95,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--zoom", default=None, metavar="LO,HI",
                    help="pepperq simulate --zoom: a focal-length factor per capture (default: none, the camera of "
                         "before); e.g. 0.8,2.2 renders Laboro-sized close-up tomatoes")
+    p.add_argument("--extra-crop", default=None,
+                   help="also render a farm of this crop (e.g. beefsteak: Laboro's large tomatoes; seed + 1, the "
+                        "same settings) and train on both")
     p.add_argument("--backbone", default="efficientnet_lite0_fpn")
     p.add_argument("--max-steps", type=int, default=2000)
     p.add_argument("--max-minutes", type=float, default=35.0)
@@ -112,16 +115,23 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="laboro-transfer-") as tmp:
         work = args.work or Path(tmp)
         coco, run_dir = work / "coco", work / "run"
-        _check_reuse(work, {"simulate": simulate_args(args), "train": train_args(args)})
+        farms = [(coco, work / "captures", simulate_args(args))]
+        if args.extra_crop:
+            farms.append((work / f"coco_{args.extra_crop}", work / f"captures_{args.extra_crop}",
+                          simulate_args(args, args.extra_crop, 1)))
+        sim_settings = [f[2] for f in farms] if args.extra_crop else simulate_args(args)
+        _check_reuse(work, {"simulate": sim_settings, "train": train_args(args)})
         sim_s = train_s = None  # None: the step's output was in --work already
-        if not _made(work, "simulate"):
+        if not _made(work, "simulate") or not all((c / "annotations.json").is_file() for c, _, _ in farms):
             t0 = time.perf_counter()
-            run(pepperq + ["simulate", "--out", str(work / "captures"), "--coco", str(coco), *simulate_args(args)])
+            for farm_coco, captures, farm_args in farms:
+                if not (farm_coco / "annotations.json").is_file():
+                    run(pepperq + ["simulate", "--out", str(captures), "--coco", str(farm_coco), *farm_args])
             sim_s = round(time.perf_counter() - t0, 1)
         if not _made(work, "train"):
             t0 = time.perf_counter()
-            run(pepperq + ["train", "--coco", str(coco / "annotations.json"), "--images", str(coco),
-                           "--out", str(run_dir), *train_args(args)])
+            data = [x for c, _, _ in farms for x in ("--coco", str(c / "annotations.json"), "--images", str(c))]
+            run(pepperq + ["train", *data, "--out", str(run_dir), *train_args(args)])
             train_s = round(time.perf_counter() - t0, 1)
         scored = {}
         for key, (ann, images) in {"test": (args.data / "test" / "annotations.json", args.data / "test" / "images"),
@@ -132,8 +142,9 @@ def main(argv: list[str] | None = None) -> int:
             scored[key] = scores(work / f"ev_{key}" / "results.json")
         history = [json.loads(x) for x in (run_dir / "history.jsonl").read_text().splitlines()]
         row = {
-            "simulator": {"args": simulate_args(args), "images": len(json.loads((coco / "annotations.json")
-                                                                                .read_text())["images"])},
+            "simulator": {"args": sim_settings,
+                          "images": sum(len(json.loads((c / "annotations.json").read_text())["images"])
+                                        for c, _, _ in farms)},
             "backbone": args.backbone, "train_args": train_args(args),
             "steps": max((h.get("step", 0) for h in history), default=0),
             "seconds": {"simulate": sim_s, "train": train_s},

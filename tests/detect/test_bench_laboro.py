@@ -1,5 +1,6 @@
 """benchmarks/bench_laboro.py without the data: it skips cleanly; the model card's table comes from the results."""
 
+import argparse
 import importlib.util
 import json
 from pathlib import Path
@@ -196,3 +197,13 @@ def test_a_negative_seed_is_refused_before_any_work(tmp_path, capsys):
             bench.main(["--data", str(tmp_path), flag, "-1", "--out", str(tmp_path / "r.json")])
         assert "must be >= 0, got -1" in capsys.readouterr().err
     assert not (tmp_path / "r.json").exists()
+
+
+def test_transfer_extra_crop_farm_has_its_own_seed_and_crop():
+    transfer = _transfer()
+    args = argparse.Namespace(sim_seed=3001, rows=3, sub_regions=4, days=2, frames=120, quality_mix="0.5,0.2,0.3",
+                              fruit_per_m=24.0, foliage="sparse", coco_every=4, randomise=True, zoom="0.8,2.2")
+    first, extra = transfer.simulate_args(args), transfer.simulate_args(args, "beefsteak", 1)
+    assert first[first.index("--crop") + 1] == "tomato" and extra[extra.index("--crop") + 1] == "beefsteak"
+    assert first[first.index("--seed") + 1] == "3001" and extra[extra.index("--seed") + 1] == "3002"
+    assert first[first.index("--zoom") + 1] == extra[extra.index("--zoom") + 1] == "0.8,2.2"
