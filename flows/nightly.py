@@ -145,7 +145,8 @@ def process_task(*, job: SubRegionJob) -> dict:
     named = {"tracker_name": job.tracker_name} if job.tracker_name != DEFAULT_TRACKER_NAME else {}
     result = pipeline.run_sub_region(
         captures=job.captures, date=job.date, row=job.row, sub_region=job.sub_region, store_root=job.store,
-        model=job.model, detector_backend=job.detector_backend, tracker=job.tracker, batch_size=job.batch_size, night_run_id=job.night_run_id,
+        model=job.model, detector_backend=job.detector_backend, tracker=job.tracker, batch_size=job.batch_size,
+        night_run_id=job.night_run_id,
         progress=_progress_logger(job.row, job.sub_region), detector_threads=detector_threads_here(job.max_parallel),
         publish=False, tracker_source=job.tracker_source, capture=job.capture, **named)
     c = result["counts"]
