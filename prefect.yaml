@@ -38,6 +38,7 @@ deployments:
         farm_config: configs/farm.toml  # [tracker], [capture], timezone, [labour]
         reports_dir: null               # null = <store>/reports; a night's reports go to <reports_dir>/<date>/
         model: null                     # null = the shipped model; "oracle"; or a .safetensors file
+        detector_backend: torch         # torch | onnxruntime (the backbone in ONNX Runtime: ~1.4x faster on a core)
         rows: null                      # null = every row
         tracker: null                   # TrackerConfig values, overriding the farm config's [tracker]
         tracker_settings: auto          # auto | paper

@@ -138,7 +138,7 @@ def test_a_nightly_run_without_farm_config_runs_the_models_tuned_settings(prefec
     captures, store = tmp_path / "captures", tmp_path / "store"
     make_night(captures, DATE, num_frames=40)
     # The oracle stands in for the detector (no torch in this test); the settings are looked up for model None.
-    monkeypatch.setattr(pipeline, "make_detector_factory", lambda model, threads=None: pipeline._oracle)
+    monkeypatch.setattr(pipeline, "make_detector_factory", lambda model, threads=None, backend="torch": pipeline._oracle)
     state = nightly(date=DATE, params=NightParameters(captures=str(captures), store=str(store)), return_state=True)
     assert state.result(raise_on_failure=False)["sub_regions_ok"] == 3
     farm = Path(__file__).resolve().parents[2] / "configs" / "farm.toml"

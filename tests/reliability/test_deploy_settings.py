@@ -115,7 +115,7 @@ def test_a_night_without_farm_config_records_the_models_tuned_settings(tmp_path:
     monkeypatch.setattr(pipeline, "process_sub_region", spy)
     # The model itself is the oracle here (no torch): only the settings' lookup goes to the card.
     monkeypatch.setattr(pipeline, "SHIPPED_MODEL_CARD", card)
-    monkeypatch.setattr(pipeline, "make_detector_factory", lambda model, threads=None: pipeline._oracle)
+    monkeypatch.setattr(pipeline, "make_detector_factory", lambda model, threads=None, backend="torch": pipeline._oracle)
     pipeline.run_sub_region(captures, DATE, "r01", "s01", store, model=None)
     assert seen == [_tuned()]
     run = TrackStore(store).query("SELECT tracker_params FROM runs").column("tracker_params").to_pylist()[0]
