@@ -26,6 +26,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from pepperq.argtypes import scale_range  # noqa: E402
+from pepperq.simulate import FarmSpec  # noqa: E402
+from pepperq.simulate.crops import CROPS  # noqa: E402
 from bench_laboro import CATEGORY_MAP, DATA, eval_sets, run, scores  # noqa: E402  (the benchmark folder is not a package)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -50,6 +53,21 @@ def train_args(args: argparse.Namespace) -> list[str]:
 
 
 SETTINGS = "bench_settings.json"
+
+
+def _range_text(text: str) -> str:
+    """``LO,HI`` checked as ``pepperq train --scale-jitter`` checks it (before any work), passed on as given."""
+    scale_range(text)
+    return text
+
+
+def _zoom_text(text: str) -> str:
+    """``LO,HI`` checked as ``pepperq simulate --zoom`` and :class:`FarmSpec` check it, passed on as given."""
+    try:
+        FarmSpec(camera_zoom=scale_range(text))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
 
 
 def _check_reuse(work: Path, settings: dict) -> None:
@@ -92,10 +110,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--coco-every", type=int, default=4)
     p.add_argument("--randomise", action=argparse.BooleanOptionalAction, default=True,
                    help="domain randomisation (pepperq/simulate/randomise.py) (default: on)")
-    p.add_argument("--zoom", default=None, metavar="LO,HI",
+    p.add_argument("--zoom", type=_zoom_text, default=None, metavar="LO,HI",
                    help="pepperq simulate --zoom: a focal-length factor per capture (default: none, the camera of "
                         "before); e.g. 0.8,2.2 renders Laboro-sized close-up tomatoes")
-    p.add_argument("--extra-crop", default=None,
+    p.add_argument("--extra-crop", default=None, choices=sorted(set(CROPS) - {"tomato"}),
                    help="also render a farm of this crop (e.g. beefsteak: Laboro's large tomatoes; seed + 1, the "
                         "same settings) and train on both")
     p.add_argument("--backbone", default="efficientnet_lite0_fpn")
@@ -103,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-minutes", type=float, default=35.0)
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--scale-jitter", default=None, metavar="LO,HI",
+    p.add_argument("--scale-jitter", type=_range_text, default=None, metavar="LO,HI",
                    help="pepperq train --scale-jitter (default: the few-shot recipe's); e.g. 0.8,2.5: simulated "
                         "fruit up to 2.5x their rendered size, for Laboro's close-up tomatoes")
     p.add_argument("--out", type=Path, default=OUT)

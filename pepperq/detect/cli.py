@@ -376,9 +376,11 @@ def _apply_recipe(args: argparse.Namespace):
 
 def _review_tiles(text: str) -> int:
     """``--review N``: 0 up to :data:`pepperq.detect.review.MAX_TILES` (a contact sheet's JPEG height limit)."""
+    from pepperq.detect.review import MAX_TILES
+
     n = non_negative_int(text)
-    if n > 4000:
-        raise argparse.ArgumentTypeError(f"at most 4000 tiles a sheet (a JPEG is at most 65500 px tall), got {n}")
+    if n > MAX_TILES:
+        raise argparse.ArgumentTypeError(f"at most {MAX_TILES} tiles a sheet (a JPEG is at most 65500 px tall), got {n}")
     return n
 
 

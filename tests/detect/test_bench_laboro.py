@@ -207,3 +207,14 @@ def test_transfer_extra_crop_farm_has_its_own_seed_and_crop():
     assert first[first.index("--crop") + 1] == "tomato" and extra[extra.index("--crop") + 1] == "beefsteak"
     assert first[first.index("--seed") + 1] == "3001" and extra[extra.index("--seed") + 1] == "3002"
     assert first[first.index("--zoom") + 1] == extra[extra.index("--zoom") + 1] == "0.8,2.2"
+
+
+@pytest.mark.parametrize("flag, bad", [("--zoom", "0,1"), ("--zoom", "6"), ("--zoom", "nan"), ("--scale-jitter", "2,1"),
+                                       ("--scale-jitter", ""), ("--extra-crop", "melon")])
+def test_transfer_refuses_bad_farm_and_training_options_before_any_work(tmp_path, capsys, flag, bad):
+    transfer = _transfer()
+    out = tmp_path / "t.json"
+    with pytest.raises(SystemExit) as exc:
+        transfer.main(["--data", str(tmp_path), "--work", str(tmp_path / "w"), "--out", str(out), flag, bad])
+    assert exc.value.code == 2 and flag in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / "w").exists()
