@@ -59,6 +59,7 @@ from pepperq.simulate.render import (
     draw_stem,
     _light_tile,
 )
+from pepperq.simulate.randomise import vary_leaf
 from pepperq.simulate.spec import FarmSpec, rng_for
 from pepperq.simulate.sprites import leaf_bank, transform_sprite
 
@@ -181,7 +182,8 @@ class DepthScene(SubRegionScene):
             z = float(z_fruit[k])
             ppm = self.f / z
             s = _fruit_sprite(spec.seed, int(pop.fruit_id[k]), float(st.width_m[k] * ppm), float(st.height_m[k] * ppm),
-                              float(st.redness[k]), bool(st.juvenile[k]), int(pop.lobes[k]), float(pop.tilt_deg[k]))
+                              float(st.redness[k]), bool(st.juvenile[k]), int(pop.lobes[k]), float(pop.tilt_deg[k]),
+                              spec.crop, spec.variety, spec.randomise)
             fi = len(self.fruit)
             self.fruit.append(SceneFruit(fruit_id=int(pop.fruit_id[k]), x_m=float(pop.x_m[k]),
                                          quality=int(st.quality[k]), juvenile=bool(st.juvenile[k]), layer=layer,
@@ -267,6 +269,8 @@ class DepthScene(SubRegionScene):
             length_px = float(lp.length_m[j] * ppm)
             c, a = transform_sprite(leaf.color, leaf.alpha, length_px, angle, flip)
             c = c * (lp.tint[j] * light).astype(np.float32)
+            if self.spec.randomise:  # renderer 1's holes, yellowing and backlight, drawn from the same generator
+                c, a = vary_leaf(c, a, rng_for(self.spec.seed, "randomise-leaf", self.row, item.layer, int(j)))
             d = a.shape[0]
             if not lp.in_front_of_fruit[j] and item.layer != "front" and length_px >= 12:
                 c, a, d = self._with_petiole(c, a, length_px, angle, flip, ppm, light)
@@ -349,7 +353,7 @@ class DepthScene(SubRegionScene):
         """Composite frame ``i`` on the canvas: (light float32 (Hc, Wc, 3), visible fruit ids, depth mm)."""
         tr = self.trajectory
         Wc, Hc = self.Wc, self.Hc
-        bg = _background_tile(self.spec.seed, self.row, self.W, self._bg_height)
+        bg = _background_tile(self.spec.seed, self.row, self.W, self._bg_height, self.spec.randomise)
         u_bg = self.x_cam_m[i] * self.f / BACKGROUND_Z_M - Wc / 2 - self.f * tr.yaw_rad[i]
         dy_bg = int(round(-self.f * tr.y_m[i] / BACKGROUND_Z_M + self.f * tr.pitch_rad[i]))
         cols = (int(round(u_bg)) + np.arange(Wc)) % bg.shape[1]

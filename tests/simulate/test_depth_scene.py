@@ -247,3 +247,44 @@ def test_written_odometry_and_depth_predict_each_fruits_shift(tmp_path):
             depths.add(round(z, 2))
             checked += 1
     assert checked >= 10 and len(depths) >= 3
+
+
+def _ripe_fruit_colour(scene: DepthScene) -> np.ndarray:
+    """Mean BGR (un-premultiplied) of the ripe fruit's sprites in a scene."""
+    means = []
+    for it in scene.items:
+        if it.kind == "fruit" and scene.fruit[it.fruit_index].quality == 2:
+            color, alpha, mask, _ = it.sprite
+            means.append(color[mask].mean(axis=0) / alpha[mask].mean())
+    assert means, "the scene has no ripe fruit"
+    return np.mean(means, axis=0)
+
+
+def test_renderer2_draws_the_farms_variety():
+    """The variety's ripe colour reaches renderer 2's fruit (it drew Red Jet whatever the farm said)."""
+    b, g, r = _ripe_fruit_colour(DepthScene(BASE, "row-01", BASE.dates[0], 0))
+    assert r > 2.5 * g and r > 2.5 * b
+    yellow = dataclasses.replace(BASE, variety="yellow")
+    b, g, r = _ripe_fruit_colour(DepthScene(yellow, "row-01", yellow.dates[0], 0))
+    assert g > 1.5 * b and g > 0.6 * r
+
+
+def test_renderer2_randomises_like_renderer1():
+    """randomise=True changes renderer 2's frames (backdrop, leaves, fruit gloss, camera), reproducibly, and
+    keeps the crop: every fruit visible in the plain frame stays visible (holes only uncover)."""
+    spec = dataclasses.replace(BASE, frames_per_sub_region=6, write_depth=False)
+    plain = _scene(spec)[1]
+    rand = _scene(dataclasses.replace(spec, randomise=True))[1]
+    again = _scene(dataclasses.replace(spec, randomise=True))[1]
+    assert all(np.array_equal(a[0], b[0]) for a, b in zip(rand, again))
+    assert not np.array_equal(plain[0][0], rand[0][0])
+    for (_, _, a), (_, _, b) in zip(plain, rand):
+        assert set(a.fruit_id.tolist()) <= set(b.fruit_id.tolist())
+    scene = DepthScene(dataclasses.replace(spec, randomise=True), "row-01", spec.dates[0], 0)
+    plain_scene = DepthScene(spec, "row-01", spec.dates[0], 0)
+    # Glossy fruit: the randomised sprites are not the plain ones; so are the leaves (holes, yellowing).
+    assert not np.allclose(_ripe_fruit_colour(scene), _ripe_fruit_colour(plain_scene))
+    leaves = [n for n, it in enumerate(scene.items) if it.kind == "leaf"]
+    differ = sum(not np.array_equal(scene._make_sprite(scene.items[n])[1], plain_scene._make_sprite(plain_scene.items[n])[1])
+                 for n in leaves)
+    assert differ > 0.1 * len(leaves)
