@@ -51,7 +51,7 @@ def _frames(n: int, folder: Path = FRAMES):
 
 
 def _child(kind: str, model_path: str | None, threads: int, batch: int, iters: int, backend: str = "torch",
-           frames_dir: Path = FRAMES) -> dict:
+           frames_dir: Path = FRAMES, input_size: int | None = None) -> dict:
     import numpy as np
     import torch
 
@@ -61,7 +61,7 @@ def _child(kind: str, model_path: str | None, threads: int, batch: int, iters: i
     if kind == "pepperq":
         from pepperq.detect.inference import load_detector
 
-        det = load_detector(model_path, num_threads=threads, backend=backend)
+        det = load_detector(model_path, num_threads=threads, backend=backend, input_size=input_size)
         run = lambda imgs: det.detect_batch(imgs, list(range(len(imgs))))  # noqa: E731
         name = (f"pepperq {det.name} ({det.config.variant}, {det.config.backbone}, {det.config.min_size}px, "
                 f"{backend})")
@@ -87,7 +87,8 @@ def _child(kind: str, model_path: str | None, threads: int, batch: int, iters: i
         run([frames[(k * batch + j) % len(frames)] for j in range(batch)])
         n += batch
     dt = time.perf_counter() - t0
-    return {"model": name, "backend": backend if kind == "pepperq" else "torch", "threads": threads, "batch": batch, "frames": n, "fps": n / dt,
+    return {"model": name, "backend": backend if kind == "pepperq" else "torch", "threads": threads, "batch": batch,
+            "input_size": input_size, "frames": n, "fps": n / dt,
             "ms_per_frame": 1000 * dt / n, "params_m": params / 1e6,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
@@ -103,28 +104,37 @@ def main() -> int:
     ap.add_argument("--backends", nargs="+", default=["torch"], choices=["torch", "onnxruntime"],
                     help="what runs the pepperq models' backbones; each model is timed with each")
     ap.add_argument("--frames", type=Path, default=FRAMES, help="folder of 640x480 .jpg frames")
-    ap.add_argument("--child", nargs=7, help=argparse.SUPPRESS)
+    ap.add_argument("--input-sizes", type=int, nargs="+", default=[0], metavar="PX",
+                    help="shorter sides fed to the pepperq models (pepperq detect --input-size; 0 = the model's own); "
+                         "each model is timed at each")
+    ap.add_argument("--child", nargs=8, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        kind, model, threads, batch, iters, backend, frames = args.child
+        kind, model, threads, batch, iters, backend, frames, size = args.child
         print(json.dumps(_child(kind, None if model == "-" else model, int(threads), int(batch), int(iters),
-                                backend, Path(frames))))
+                                backend, Path(frames), int(size) or None)))
         return 0
     if len(set(args.model)) != len(args.model):
         ap.error(f"--model names a file twice: {args.model}")
     if len(set(args.backends)) != len(args.backends):
         ap.error(f"--backends names a backend twice: {args.backends}")
-    # The torch backend keeps the keys of earlier results ("pepperq", "pepperq:<path>"); another adds "@<backend>".
-    models = [("pepperq", "-" if m == "shipped" else m, b,
-               ("pepperq" if m == "shipped" else f"pepperq:{m}") + ("" if b == "torch" else f"@{b}"))
-              for m in args.model for b in args.backends] + [("torchvision", "-", "torch", "torchvision")]
+    if len(set(args.input_sizes)) != len(args.input_sizes) or any(s != 0 and not 32 <= s <= 4096
+                                                                    for s in args.input_sizes):
+        ap.error(f"--input-sizes must be distinct, each 0 or 32-4096 px: {args.input_sizes}")
+    # The torch backend at the model's own size keeps the keys of earlier results ("pepperq", "pepperq:<path>");
+    # another backend adds "@<backend>", another input size "#<px>".
+    models = [("pepperq", "-" if m == "shipped" else m, b, px,
+               ("pepperq" if m == "shipped" else f"pepperq:{m}") + ("" if b == "torch" else f"@{b}")
+               + (f"#{px}" if px else ""))
+              for m in args.model for b in args.backends for px in args.input_sizes]
+    models.append(("torchvision", "-", "torch", 0, "torchvision"))
     cases = []
     for threads in args.threads:  # models interleaved per (threads, batch): the neighbours' load hits them alike
         for batch in args.batches:
-            for kind, model, backend, key in models:
+            for kind, model, backend, px, key in models:
                 iters = max(3, args.iters // batch) if kind == "pepperq" else max(3, args.iters // (2 * batch))
                 cmd = [sys.executable, __file__, "--child", kind, model, str(threads), str(batch), str(iters),
-                       backend, str(args.frames)]
+                       backend, str(args.frames), str(px)]
                 res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
                 if res.returncode != 0:
                     print(res.stderr, file=sys.stderr)
@@ -134,7 +144,7 @@ def main() -> int:
                 print(f"{case['model'][:70]:70s} threads={threads} batch={batch}: {case['fps']:.1f} fps, "
                       f"peak RSS {case['peak_rss_mb']:.0f} MB")
     summary = {}
-    for _, _, _, key in models:
+    for *_, key in models:
         mine = [c for c in cases if c["key"] == key]
         b1 = max((c for c in mine if c["batch"] == 1), key=lambda c: c["fps"])
         best = max(mine, key=lambda c: c["fps"])
@@ -147,7 +157,7 @@ def main() -> int:
     ratios = {}
     for case in cases:
         if case.get("backend", "torch") != "torch" and case["key"] != "torchvision":
-            base_key = case["key"].rsplit("@", 1)[0]
+            base_key = case["key"].replace(f"@{case['backend']}", "")  # the same model and size on torch
             base = [c for c in cases if c["key"] == base_key and c["threads"] == case["threads"]
                     and c["batch"] == case["batch"]]
             if base:

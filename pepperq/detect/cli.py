@@ -59,6 +59,24 @@ def add_backend_option(p: argparse.ArgumentParser) -> None:
                         "model file to ~/.cache/pepperq/onnx and checked against PyTorch when it loads)")
 
 
+def input_size(text: str) -> int:
+    """A ``type=`` for ``--input-size``: the network's shorter side in px, 32-4096."""
+    try:
+        px = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of px, got {text!r}") from None
+    if not 32 <= px <= 4096:
+        raise argparse.ArgumentTypeError(f"expected 32-4096 px, got {px}")
+    return px
+
+
+def add_input_size_option(p: argparse.ArgumentParser) -> None:
+    """``--input-size``: run the model at another shorter side than it was trained at (speed against small fruit)."""
+    p.add_argument("--input-size", type=input_size, default=None, metavar="PX",
+                   help="shorter image side fed to the network, px (default: the model's own, 384 for the shipped "
+                        "one, so a 640x480 frame runs at 512x384); smaller is faster and finds fewer small fruit")
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a Parallel- or MultiClass-FRCNN on a COCO detection export",
                               description="Train a detector. The run folder gets results.csv (losses per step, "
@@ -159,6 +177,7 @@ def register(subparsers) -> None:
                         "score first) at the P=R operating point, and review.csv of every error: where a model is "
                         "blind, and labelling mistakes (default 48; 0 = only review.csv; at most 4000)")
     add_backend_option(p)
+    add_input_size_option(p)
     p.set_defaults(func=_evaluate)
 
     p = subparsers.add_parser("detect", help="run a model on images, videos or capture folders; writes COCO "
@@ -184,6 +203,7 @@ def register(subparsers) -> None:
     p.add_argument("--batch-size", type=positive_int, default=1, help="frames per forward pass")
     p.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: torch's)")
     add_backend_option(p)
+    add_input_size_option(p)
     p.set_defaults(func=_detect)
 
 
@@ -395,7 +415,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.model == "oracle":
         raise ValueError("--model oracle is the ground truth itself: evaluate scores a model file against the "
                          "COCO ground truth (use `pepperq detect --model oracle` on capture folders to draw it)")
-    det = load_detector(args.model, num_threads=args.threads, backend=args.backend)
+    det = load_detector(args.model, num_threads=args.threads, backend=args.backend, input_size=args.input_size)
     cmap = merge_category_maps(det.category_map, parse_category_map(args.category_map))
     if any(k != v for k, v in det.category_map.items()):
         print(f"category map stored in the model: {det.category_map}", file=sys.stderr)
@@ -408,7 +428,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     truths = [FrameTruth(s.xyxy, s.quality, s.juvenile, s.ignore_xyxy) for s in samples]
     result = evaluate_detections(preds, truths, det.qualities, min_score=args.min_score, per_quality=True)
     result["model"] = {"name": det.name, "version": det.version, "variant": det.config.variant,
-                       "path": str(args.model or "default")}
+                       "path": str(args.model or "default"), "backend": args.backend,
+                       "input_size": [det.config.min_size, det.config.max_size]}
     result["data"] = {"coco": str(args.coco), "images": str(args.images), "import": report.to_dict()}
     path = write_results(result, out)
     write_plots(result, out, title=det.config.variant)
@@ -508,7 +529,7 @@ def _detectors(args: argparse.Namespace, items):
         near = difflib.get_close_matches(args.model, ["oracle"], n=1, cutoff=0.6)
         hint = "; did you mean --model oracle?" if near else ""
         raise ValueError(f"{args.model}: model file not found{hint}")
-    det = load_detector(args.model, num_threads=args.threads, backend=args.backend)
+    det = load_detector(args.model, num_threads=args.threads, backend=args.backend, input_size=args.input_size)
     return (lambda item: det), det
 
 
@@ -572,7 +593,7 @@ def _detect(args: argparse.Namespace) -> int:
     annotations = [{**r, "id": i + 1, "area": round(r["bbox"][2] * r["bbox"][3], 2), "iscrowd": 0}
                    for i, r in enumerate(results)]
     doc = {
-        "model": {"name": det.name, "version": det.version},
+        "model": {"name": det.name, "version": det.version, "input_size": [det.config.min_size, det.config.max_size]},
         "images": images_doc,
         "categories": [{"id": i, "name": n} for i, n in zip(category_ids, det.qualities.names)],
         "annotations": annotations,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 from typing import Sequence
@@ -105,9 +106,21 @@ class TorchDetector:
         return [outputs_to_detections(o, self.config) for o in outputs]
 
 
+def with_input_size(config: DetectorConfig, input_size: int) -> DetectorConfig:
+    """``config`` run at another shorter side: ``min_size = input_size``, ``max_size`` scaled with it.
+
+    Raises:
+        ValueError: ``input_size`` is not an int in 32-4096.
+    """
+    if isinstance(input_size, bool) or not isinstance(input_size, int) or not 32 <= input_size <= 4096:
+        raise ValueError(f"input_size must be an int in 32-4096 px, got {input_size!r}")
+    max_size = max(input_size, round(config.max_size * input_size / config.min_size))
+    return dataclasses.replace(config, min_size=input_size, max_size=max_size)
+
+
 def load_detector(
     path: str | Path | None = None, num_threads: int | None = None, backend: str = "torch",
-    cache_dir: str | Path | None = None,
+    cache_dir: str | Path | None = None, input_size: int | None = None,
 ) -> TorchDetector:
     """Load a detector from a ``.safetensors`` model file (``None``: the shipped default).
 
@@ -120,6 +133,9 @@ def load_detector(
             feature maps are checked against eager PyTorch when it loads.
         cache_dir: with ``backend="onnxruntime"``, the folder of the exported backbones (``None``:
             :func:`pepperq.detect.onnx_backend.default_cache_dir`).
+        input_size: the shorter image side fed to the network (px, 32-4096) instead of the model's own
+            ``min_size``; its ``max_size`` scales with it. Smaller is faster, and small fruit are found less
+            (the speed-accuracy table in ``pepperq/models/MODEL_CARD.md``). ``None``: the model's.
 
     Returns:
         A :class:`TorchDetector`; ``version`` is sha256[:12] of the file (the same for either backend).
@@ -134,6 +150,8 @@ def load_detector(
         raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
     p = Path(path) if path is not None else DEFAULT_MODEL_PATH
     state, config, info = load_weights(p)
+    if input_size is not None:
+        config = with_input_size(config, input_size)
     model = build_model(config)
     try:
         missing, unexpected = model.load_state_dict(state, strict=False)

@@ -75,3 +75,25 @@ def test_weights_not_fitting_config(tmp_path):
     path = save_weights(tmp_path / "m.safetensors", state, other)
     with pytest.raises(ValueError, match="do not fit"):
         load_detector(path)
+
+
+def test_input_size_runs_the_network_at_another_scale(tmp_path):
+    """input_size replaces the model's min_size (max_size scales with it); the model's own size changes nothing;
+    a bad size is refused before any model is built."""
+    cfg = DetectorConfig(**TINY)
+    torch.manual_seed(0)
+    path = save_weights(tmp_path / "m.safetensors", build_model(cfg).state_dict(), cfg)
+    seen = []
+    det = load_detector(path, input_size=32)
+    assert (det.config.min_size, det.config.max_size) == (32, 48)
+    assert det.model.transform.min_size == (32,) and det.model.transform.max_size == 48
+    det.model.backbone.register_forward_pre_hook(lambda m, a: seen.append(tuple(a[0].shape[-2:])))
+    img = np.random.default_rng(0).integers(0, 255, (64, 96, 3), dtype=np.uint8)
+    det.detect_batch([img], [0])
+    assert seen and max(seen[0]) <= 64 and min(seen[0]) >= 32  # 32x48 padded to the size divisor, not 64x96
+    own, same = load_detector(path), load_detector(path, input_size=64)
+    a, b = own.detect_batch([img], [0])[0], same.detect_batch([img], [0])[0]
+    np.testing.assert_array_equal(a.xyxy, b.xyxy)
+    for bad in (16, 5000, 64.0, True):
+        with pytest.raises(ValueError, match="input_size must be an int in 32-4096"):
+            load_detector(path, input_size=bad)
