@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -123,6 +124,15 @@ BACKBONES: dict[str, BackboneSpec] = {
 PROPOSALS_REFERENCE_AREA = 384 * 512
 
 
+class _PerThread(threading.local):
+    """Per-thread state of a module (a fresh, empty one when the module is copied or pickled)."""
+
+    area_scale = 1.0
+
+    def __reduce__(self):
+        return (type(self), ())
+
+
 class AreaScaledRPN(RegionProposalNetwork):
     """torchvision's region proposal network whose test-time proposal counts (``pre_nms_top_n`` per level,
     ``post_nms_top_n`` per image) grow in proportion to the input's area beyond ``reference_area``.
@@ -131,12 +141,14 @@ class AreaScaledRPN(RegionProposalNetwork):
     576 x 768 (2.25x a camera frame's area) found 30 % of the held-out fruit with 150 proposals and 47 % with
     1000. Training counts are unchanged (training crops are small). Same parameters as the stock RPN (its
     state-dict keys), so every model file loads as before; at or below the reference area nothing changes.
+    The batch's scale is kept per thread between ``forward`` and torchvision's count hooks (which take no
+    argument), so threads sharing one model (the nightly flow's ``max_parallel``) never read each other's.
     """
 
     def __init__(self, *args, reference_area: int = PROPOSALS_REFERENCE_AREA, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.reference_area = int(reference_area)
-        self._area_scale = 1.0
+        self._state = _PerThread()
 
     @classmethod
     def from_rpn(cls, rpn: RegionProposalNetwork, reference_area: int = PROPOSALS_REFERENCE_AREA) -> "AreaScaledRPN":
@@ -148,15 +160,15 @@ class AreaScaledRPN(RegionProposalNetwork):
 
     def pre_nms_top_n(self) -> int:
         n = super().pre_nms_top_n()
-        return n if self.training else int(math.ceil(n * self._area_scale))
+        return n if self.training else int(math.ceil(n * self._state.area_scale))
 
     def post_nms_top_n(self) -> int:
         n = super().post_nms_top_n()
-        return n if self.training else int(math.ceil(n * self._area_scale))
+        return n if self.training else int(math.ceil(n * self._state.area_scale))
 
     def forward(self, images, features, targets=None):
         h, w = images.tensors.shape[-2:]
-        self._area_scale = max(1.0, float(h * w) / self.reference_area)  # the padded batch: what the anchors cover
+        self._state.area_scale = max(1.0, float(h * w) / self.reference_area)  # the padded batch: the anchors' cover
         return super().forward(images, features, targets)
 
 

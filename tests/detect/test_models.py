@@ -211,3 +211,45 @@ def test_the_multi_scale_efficientnet_is_the_efficientnet_with_more_anchors():
     ms, plain = BACKBONES["efficientnet_lite0_fpn_ms"], BACKBONES["efficientnet_lite0_fpn"]
     assert dataclasses.replace(ms, anchor_scales=plain.anchor_scales) == plain
     assert len(ms.anchor_scales) == 2
+
+
+def test_each_thread_reads_its_own_batchs_proposal_scale():
+    """Threads sharing one model (the nightly flow's max_parallel) each get the proposal counts of their own
+    input size, even when another thread's forward pass ran in between; a copied model starts fresh."""
+    import copy
+    import threading
+
+    model = build_model(DetectorConfig(**{**TINY, "min_size": 384, "max_size": 512})).eval()
+    spec = BACKBONES[TINY["backbone"]]
+    small_done, large_done = threading.Event(), threading.Event()
+    seen = {}
+
+    def run(name, size, done, wait):
+        with torch.inference_mode():
+            model.rpn(*_rpn_inputs(model, size))
+        done.set()
+        wait.wait(10)  # the other thread's forward runs here
+        seen[name] = model.rpn.post_nms_top_n()
+
+    def _start(*args):
+        t = threading.Thread(target=run, args=args)
+        t.start()
+        return t
+
+    a = _start("small", 384, small_done, large_done)
+    small_done.wait(10)
+    b = _start("large", 768, large_done, threading.Event())
+    a.join(20)
+    b.join(20)
+    assert seen["small"] == spec.rpn_post_nms_top_n_test
+    assert seen["large"] == 4 * spec.rpn_post_nms_top_n_test
+    assert copy.deepcopy(model).rpn.post_nms_top_n() == spec.rpn_post_nms_top_n_test
+
+
+def _rpn_inputs(model, size):
+    """(ImageList, features) of one random frame at shorter side ``size``, as the RPN sees them."""
+    from torchvision.models.detection.image_list import ImageList
+
+    h, w = size, 4 * size // 3
+    images = ImageList(torch.rand(1, 3, h, w), [(h, w)])
+    return images, model.backbone(images.tensors)
