@@ -97,6 +97,11 @@ class BackboneSpec:
     #: sampling points per bin.
     roi_output_size: int = 7
     roi_sampling_ratio: int = 1
+    #: BatchNorm after the FPN's lateral and output convs (torchvision's ``norm_layer``). A frozen pretrained body
+    #: hands the FPN levels of very different magnitude (EfficientNet-Lite0: feature std 9.7 / 6.8 / 1.5 at
+    #: strides 8 / 16 / 32), and the RPN head, shared by every level, then never scores an anchor of the coarse
+    #: levels as fruit: large fruit are not proposed.
+    fpn_norm: bool = False
 
 
 #: Named backbones. Fruit at 320 px input (scale 0.5 of 640x480): 20-55 px, juvenile 8-18 px.
@@ -111,6 +116,10 @@ BACKBONES: dict[str, BackboneSpec] = {
                                            pretrained="imagenet", image_mean=IMAGE_MEAN, image_std=IMAGE_STD),
     # The same with two anchor sizes per level (x 2^-1/2 and 1: every half octave from 11 to 128 px), where one
     # size per octave leaves a 22 px fruit (Laboro's cherry tomatoes) at IoU <= 0.53 with its nearest anchor.
+    # The same with BatchNorm in the FPN, so every level reaches the shared RPN head at one scale.
+    "efficientnet_lite0_fpn_bn": BackboneSpec("efficientnet_lite0", 1.0, (2, 3, 4), 96, 256, (16, 32, 64, 128),
+                                              pretrained="imagenet", image_mean=IMAGE_MEAN, image_std=IMAGE_STD,
+                                              fpn_norm=True),
     "efficientnet_lite0_fpn_ms": BackboneSpec("efficientnet_lite0", 1.0, (2, 3, 4), 96, 256, (16, 32, 64, 128),
                                               anchor_scales=(2 ** -0.5, 1.0), pretrained="imagenet",
                                               image_mean=IMAGE_MEAN, image_std=IMAGE_STD),
@@ -210,7 +219,8 @@ def _efficientnet_backbone(spec: BackboneSpec, pretrained: bool) -> BackboneWith
         load_imagenet_weights(net)
     ends = [net.stage_ends[s] for s in spec.stages]
     return BackboneWithFPN(net.features, {str(e): str(i) for i, e in enumerate(ends)}, [net.channels(e) for e in ends],
-                           spec.fpn_channels, extra_blocks=LastLevelMaxPool())
+                           spec.fpn_channels, extra_blocks=LastLevelMaxPool(),
+                           norm_layer=nn.BatchNorm2d if spec.fpn_norm else None)
 
 
 def _backbone(spec: BackboneSpec, pretrained: bool = False) -> BackboneWithFPN:

@@ -253,3 +253,24 @@ def _rpn_inputs(model, size):
     h, w = size, 4 * size // 3
     images = ImageList(torch.rand(1, 3, h, w), [(h, w)])
     return images, model.backbone(images.tensors)
+
+
+def test_fpn_norm_brings_every_level_of_a_pretrained_body_to_one_scale():
+    """efficientnet_lite0_fpn_bn is efficientnet_lite0_fpn with BatchNorm in its FPN. The frozen ImageNet body
+    hands the FPN levels of very different magnitude; in training the FPN's BatchNorm gives each level the same
+    scale, so the one RPN head serves them alike (without it the coarse levels never scored a fruit)."""
+    import dataclasses
+
+    bn, plain = BACKBONES["efficientnet_lite0_fpn_bn"], BACKBONES["efficientnet_lite0_fpn"]
+    assert dataclasses.replace(bn, fpn_norm=False) == plain and bn.fpn_norm
+
+    def level_stds(backbone: str) -> list[float]:
+        torch.manual_seed(0)
+        model = build_model(DetectorConfig(**{**TINY, "backbone": backbone}), pretrained_backbone=True).train()
+        x = torch.rand(2, 3, 256, 256) * 2 - 1
+        with torch.no_grad():
+            return [float(v.std()) for v in model.backbone(x).values()]
+
+    plain_stds, bn_stds = level_stds("efficientnet_lite0_fpn"), level_stds("efficientnet_lite0_fpn_bn")
+    assert max(plain_stds) / min(plain_stds) > 2.0, plain_stds
+    assert max(bn_stds) / min(bn_stds) < 1.5, bn_stds
