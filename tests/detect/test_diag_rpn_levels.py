@@ -1,0 +1,42 @@
+"""benchmarks/diag_rpn_levels.py: per FPN level feature scale and the largest RPN objectness logit."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pepperq.config import DetectorConfig
+from pepperq.detect.models import build_model
+from pepperq.detect.weights import save_weights
+
+SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "diag_rpn_levels.py"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("diag_rpn_levels", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_every_level_is_reported_with_its_stride(tmp_path):
+    cfg = DetectorConfig(backbone="tiny_fpn", min_size=256, max_size=384)
+    model = save_weights(tmp_path / "m.safetensors", build_model(cfg).state_dict(), cfg)
+    img = tmp_path / "a.png"
+    cv2.imwrite(str(img), np.random.default_rng(0).integers(0, 255, (256, 384, 3), dtype=np.uint8))
+    out = tmp_path / "levels.json"
+    assert _load().main(["--model", str(model), "--images", str(img), "--json", str(out)]) == 0
+    levels = json.loads(out.read_text())["rows"][0]["levels"]
+    assert [lv["stride"] for lv in levels.values()] == [8, 16, 32, 64]
+    assert all(lv["fpn_std"] > 0 for lv in levels.values()) and levels["pool"]["body_std"] is None
+
+
+def test_a_missing_image_is_refused_naming_it(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        _load().main(["--images", str(tmp_path / "nope.jpg")])
+    assert exit_.value.code == 2 and "no such image" in capsys.readouterr().err
