@@ -99,8 +99,9 @@ class BackboneSpec:
     roi_sampling_ratio: int = 1
     #: BatchNorm after the FPN's lateral and output convs (torchvision's ``norm_layer``). A frozen pretrained body
     #: hands the FPN levels of very different magnitude (EfficientNet-Lite0: feature std 9.7 / 6.8 / 1.5 at
-    #: strides 8 / 16 / 32), and the RPN head, shared by every level, then never scores an anchor of the coarse
-    #: levels as fruit: large fruit are not proposed.
+    #: strides 8 / 16 / 32) to one RPN head shared by every level. This evens them; it was tried against the
+    #: EfficientNet detectors' coarse levels never scoring a fruit, and does not cure that alone (model card,
+    #: "Release 4 candidate").
     fpn_norm: bool = False
 
 

@@ -258,7 +258,7 @@ def _rpn_inputs(model, size):
 def test_fpn_norm_brings_every_level_of_a_pretrained_body_to_one_scale():
     """efficientnet_lite0_fpn_bn is efficientnet_lite0_fpn with BatchNorm in its FPN. The frozen ImageNet body
     hands the FPN levels of very different magnitude; in training the FPN's BatchNorm gives each level the same
-    scale, so the one RPN head serves them alike (without it the coarse levels never scored a fruit)."""
+    scale, so the one RPN head sees them alike."""
     import dataclasses
 
     bn, plain = BACKBONES["efficientnet_lite0_fpn_bn"], BACKBONES["efficientnet_lite0_fpn"]
