@@ -114,7 +114,7 @@ def with_input_size(config: DetectorConfig, input_size: int) -> DetectorConfig:
     """
     if isinstance(input_size, bool) or not isinstance(input_size, int) or not 32 <= input_size <= 4096:
         raise ValueError(f"input_size must be an int in 32-4096 px, got {input_size!r}")
-    max_size = max(input_size, round(config.max_size * input_size / config.min_size))
+    max_size = min(8192, max(input_size, round(config.max_size * input_size / config.min_size)))  # the config's cap
     return dataclasses.replace(config, min_size=input_size, max_size=max_size)
 
 
