@@ -207,6 +207,12 @@ def register(subparsers) -> None:
     p.set_defaults(func=_detect)
 
 
+def _input_size_of(det) -> dict:
+    """``{"input_size": [min, max]}`` of a network detector; ``{}`` for the oracle (it runs no network)."""
+    config = getattr(det, "config", None)
+    return {"input_size": [config.min_size, config.max_size]} if config is not None else {}
+
+
 def _qualities(text: str):
     from pepperq.types import QualityClasses
 
@@ -593,7 +599,7 @@ def _detect(args: argparse.Namespace) -> int:
     annotations = [{**r, "id": i + 1, "area": round(r["bbox"][2] * r["bbox"][3], 2), "iscrowd": 0}
                    for i, r in enumerate(results)]
     doc = {
-        "model": {"name": det.name, "version": det.version, "input_size": [det.config.min_size, det.config.max_size]},
+        "model": {"name": det.name, "version": det.version, **_input_size_of(det)},
         "images": images_doc,
         "categories": [{"id": i, "name": n} for i, n in zip(category_ids, det.qualities.names)],
         "annotations": annotations,

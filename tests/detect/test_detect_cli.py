@@ -115,9 +115,11 @@ def test_a_video_file_and_an_image_folder_with_the_shipped_model(tmp_path, capsy
     cv2.imwrite(str(folder / "a.png"), np.zeros((64, 96, 3), np.uint8))
     (folder / "notes.txt").write_text("beside the frames: not read, not an error")
     out = tmp_path / "det"
-    assert main(["detect", str(video), str(folder), "--out", str(out), "--no-draw", "--threads", "1"]) == 0
-    names = [im["file_name"] for im in json.loads((out / "detections.json").read_text())["images"]]
-    assert names == ["clip_000000.jpg", "clip_000001.jpg", "clip_000002.jpg", "a.png"]
+    assert main(["detect", str(video), str(folder), "--out", str(out), "--no-draw", "--threads", "1",
+                 "--input-size", "320"]) == 0
+    doc = json.loads((out / "detections.json").read_text())
+    assert [im["file_name"] for im in doc["images"]] == ["clip_000000.jpg", "clip_000001.jpg", "clip_000002.jpg", "a.png"]
+    assert doc["model"]["input_size"] == [320, 427]  # the shipped model's 384 / 512, run at 320
 
 
 def test_a_video_capture_with_the_oracle(tmp_path):
