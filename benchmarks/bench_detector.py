@@ -93,6 +93,13 @@ def _child(kind: str, model_path: str | None, threads: int, batch: int, iters: i
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+def _input_size_or_own(text: str) -> int:
+    """``0`` (the model's own input size) or an ``--input-size`` of ``pepperq detect``."""
+    from pepperq.detect.cli import input_size
+
+    return 0 if text.strip() == "0" else input_size(text)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", nargs="+", default=["shipped"],
@@ -104,7 +111,7 @@ def main() -> int:
     ap.add_argument("--backends", nargs="+", default=["torch"], choices=["torch", "onnxruntime"],
                     help="what runs the pepperq models' backbones; each model is timed with each")
     ap.add_argument("--frames", type=Path, default=FRAMES, help="folder of 640x480 .jpg frames")
-    ap.add_argument("--input-sizes", type=int, nargs="+", default=[0], metavar="PX",
+    ap.add_argument("--input-sizes", type=_input_size_or_own, nargs="+", default=[0], metavar="PX",
                     help="shorter sides fed to the pepperq models (pepperq detect --input-size; 0 = the model's own); "
                          "each model is timed at each")
     ap.add_argument("--child", nargs=8, help=argparse.SUPPRESS)
@@ -118,9 +125,8 @@ def main() -> int:
         ap.error(f"--model names a file twice: {args.model}")
     if len(set(args.backends)) != len(args.backends):
         ap.error(f"--backends names a backend twice: {args.backends}")
-    if len(set(args.input_sizes)) != len(args.input_sizes) or any(s != 0 and not 32 <= s <= 4096
-                                                                    for s in args.input_sizes):
-        ap.error(f"--input-sizes must be distinct, each 0 or 32-4096 px: {args.input_sizes}")
+    if len(set(args.input_sizes)) != len(args.input_sizes):
+        ap.error(f"--input-sizes names a size twice: {args.input_sizes}")
     # The torch backend at the model's own size keeps the keys of earlier results ("pepperq", "pepperq:<path>");
     # another backend adds "@<backend>", another input size "#<px>".
     models = [("pepperq", "-" if m == "shipped" else m, b, px,

@@ -57,10 +57,12 @@ def level_stats(model_path: str | None, images: list[Path], input_size: int | No
 
 
 def main(argv: list[str] | None = None) -> int:
+    from pepperq.detect.cli import input_size
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", nargs="+", default=["shipped"], help="model files ('shipped': the shipped model)")
     p.add_argument("--images", nargs="+", type=Path, required=True, help="frames to look at")
-    p.add_argument("--input-size", type=int, default=None, help="network shorter side (default: the model's)")
+    p.add_argument("--input-size", type=input_size, default=None, help="network shorter side, px (default: the model's)")
     p.add_argument("--json", type=Path, default=None, help="also write the table here")
     args = p.parse_args(argv)
     missing = [str(i) for i in args.images if not i.is_file()]

@@ -246,6 +246,12 @@ class TrackerConfig:
                                   f"{getattr(self, frames)}); set one of them ({frames} = {off} with {frac})")
 
 
+#: The network input's shorter side (``DetectorConfig.min_size``, ``pepperq detect --input-size``), px, and the
+#: cap of its longer side.
+MIN_SIZE_RANGE = (32, 4096)
+MAX_SIZE_CAP = 8192
+
+
 @dataclass(frozen=True)
 class DetectorConfig:
     """How a detector is built and run; saved beside its weights."""
@@ -270,8 +276,8 @@ class DetectorConfig:
         src = "DetectorConfig"
         object.__setattr__(self, "qualities", tuple(self.qualities))
         _check_choice(src, "variant", self.variant, DetectorVariant)
-        _check_range(src, "min_size", self.min_size, 32, 4096)
-        _check_range(src, "max_size", self.max_size, self.min_size, 8192)
+        _check_range(src, "min_size", self.min_size, *MIN_SIZE_RANGE)
+        _check_range(src, "max_size", self.max_size, self.min_size, MAX_SIZE_CAP)
         _check_range(src, "score_threshold", self.score_threshold, 0.0, 1.0)
         _check_range(src, "detections_per_img", self.detections_per_img, 1, 10000)
 

@@ -11,8 +11,9 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from pepperq.argtypes import (fraction_below_one, non_negative_int, positive_float, positive_int, scale_range,
-                              probability)
+from pepperq.argtypes import (fraction_below_one, int_in_range, non_negative_int, positive_float, positive_int,
+                              scale_range, probability)
+from pepperq.config import MIN_SIZE_RANGE
 
 log = logging.getLogger(__name__)
 
@@ -59,22 +60,16 @@ def add_backend_option(p: argparse.ArgumentParser) -> None:
                         "model file to ~/.cache/pepperq/onnx and checked against PyTorch when it loads)")
 
 
-def input_size(text: str) -> int:
-    """A ``type=`` for ``--input-size``: the network's shorter side in px, 32-4096."""
-    try:
-        px = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number of px, got {text!r}") from None
-    if not 32 <= px <= 4096:
-        raise argparse.ArgumentTypeError(f"expected 32-4096 px, got {px}")
-    return px
+#: A ``type=`` for ``--input-size``: the network's shorter side, px (DetectorConfig's min_size range).
+input_size = int_in_range(*MIN_SIZE_RANGE)
 
 
 def add_input_size_option(p: argparse.ArgumentParser) -> None:
     """``--input-size``: run the model at another shorter side than it was trained at (speed against small fruit)."""
     p.add_argument("--input-size", type=input_size, default=None, metavar="PX",
-                   help="shorter image side fed to the network, px (default: the model's own, 384 for the shipped "
-                        "one, so a 640x480 frame runs at 512x384); smaller is faster and finds fewer small fruit")
+                   help="shorter image side fed to the network, px (the model's min_size, `pepperq train "
+                        "--min-size`; default: the model's own, 384 for the shipped one, so a 640x480 frame runs at "
+                        "512x384); smaller is faster and finds fewer small fruit")
 
 
 def register(subparsers) -> None:

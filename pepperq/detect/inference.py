@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from pepperq.config import DetectorConfig
+from pepperq.config import MAX_SIZE_CAP, MIN_SIZE_RANGE, DetectorConfig
 from pepperq.detect.backends import BACKENDS
 from pepperq.detect.models import build_model
 from pepperq.detect.weights import file_sha256, load_weights
@@ -110,11 +110,12 @@ def with_input_size(config: DetectorConfig, input_size: int) -> DetectorConfig:
     """``config`` run at another shorter side: ``min_size = input_size``, ``max_size`` scaled with it.
 
     Raises:
-        ValueError: ``input_size`` is not an int in 32-4096.
+        ValueError: ``input_size`` is not an int in :data:`~pepperq.config.MIN_SIZE_RANGE` (32-4096).
     """
-    if isinstance(input_size, bool) or not isinstance(input_size, int) or not 32 <= input_size <= 4096:
-        raise ValueError(f"input_size must be an int in 32-4096 px, got {input_size!r}")
-    max_size = min(8192, max(input_size, round(config.max_size * input_size / config.min_size)))  # the config's cap
+    lo, hi = MIN_SIZE_RANGE
+    if isinstance(input_size, bool) or not isinstance(input_size, int) or not lo <= input_size <= hi:
+        raise ValueError(f"input_size must be an int in {lo}-{hi} px, got {input_size!r}")
+    max_size = min(MAX_SIZE_CAP, max(input_size, round(config.max_size * input_size / config.min_size)))
     return dataclasses.replace(config, min_size=input_size, max_size=max_size)
 
 

@@ -115,12 +115,12 @@ BACKBONES: dict[str, BackboneSpec] = {
     # EfficientNet-Lite0 with ImageNet weights (pepperq/detect/efficientnet.py); stages 2, 3, 4 are strides 8, 16, 32.
     "efficientnet_lite0_fpn": BackboneSpec("efficientnet_lite0", 1.0, (2, 3, 4), 96, 256, (16, 32, 64, 128),
                                            pretrained="imagenet", image_mean=IMAGE_MEAN, image_std=IMAGE_STD),
-    # The same with two anchor sizes per level (x 2^-1/2 and 1: every half octave from 11 to 128 px), where one
-    # size per octave leaves a 22 px fruit (Laboro's cherry tomatoes) at IoU <= 0.53 with its nearest anchor.
     # The same with BatchNorm in the FPN, so every level reaches the shared RPN head at one scale.
     "efficientnet_lite0_fpn_bn": BackboneSpec("efficientnet_lite0", 1.0, (2, 3, 4), 96, 256, (16, 32, 64, 128),
                                               pretrained="imagenet", image_mean=IMAGE_MEAN, image_std=IMAGE_STD,
                                               fpn_norm=True),
+    # The same with two anchor sizes per level (x 2^-1/2 and 1: every half octave from 11 to 128 px), where one
+    # size per octave leaves a 22 px fruit (Laboro's cherry tomatoes) at IoU <= 0.53 with its nearest anchor.
     "efficientnet_lite0_fpn_ms": BackboneSpec("efficientnet_lite0", 1.0, (2, 3, 4), 96, 256, (16, 32, 64, 128),
                                               anchor_scales=(2 ** -0.5, 1.0), pretrained="imagenet",
                                               image_mean=IMAGE_MEAN, image_std=IMAGE_STD),

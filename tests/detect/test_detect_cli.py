@@ -27,8 +27,8 @@ def farm(tmp_path_factory):
     ("--min-score", "nan", "argument --min-score: expected a number from 0 to 1"),
     ("--batch-size", "0", "argument --batch-size: expected a whole number >= 1, got '0'"),
     ("--threads", "-2", "argument --threads: expected a whole number >= 1"),
-    ("--input-size", "16", "argument --input-size: expected 32-4096 px, got 16"),
-    ("--input-size", "320.5", "argument --input-size: expected a whole number of px, got '320.5'"),
+    ("--input-size", "16", "argument --input-size: expected a whole number from 32 to 4096, got '16'"),
+    ("--input-size", "320.5", "argument --input-size: expected a whole number from 32 to 4096, got '320.5'"),
 ])
 def test_out_of_range_flags_exit_2_naming_the_flag(tmp_path, capsys, flag, value, message):
     img = tmp_path / "a.png"

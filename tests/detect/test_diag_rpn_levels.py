@@ -40,3 +40,12 @@ def test_a_missing_image_is_refused_naming_it(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_:
         _load().main(["--images", str(tmp_path / "nope.jpg")])
     assert exit_.value.code == 2 and "no such image" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("value", ["16", "nan", "99999"])
+def test_a_bad_input_size_is_refused_before_any_model_loads(tmp_path, capsys, value):
+    img = tmp_path / "a.png"
+    cv2.imwrite(str(img), np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(SystemExit) as exit_:
+        _load().main(["--model", str(tmp_path / "none.safetensors"), "--images", str(img), "--input-size", value])
+    assert exit_.value.code == 2 and "argument --input-size" in capsys.readouterr().err
