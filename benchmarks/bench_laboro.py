@@ -75,6 +75,9 @@ RECIPES: dict[str, list[str]] = {
     # fruit than at 384 px.
     "few-shot_576_crop384_1500": ["--recipe", "few-shot", "--min-size", "576", "--max-size", "768", "--crop", "384",
                                   "--batch-size", "2", "--max-steps", "1500"],
+    # 384 px crops at the default 384 px input, 2 a batch (the pixels of 4 x 256 px): a large fruit is whole in a crop
+    # more often (the EfficientNet detectors' coarse FPN levels never learnt to score one; model card).
+    "few-shot_crop384_1500": ["--recipe", "few-shot", "--crop", "384", "--batch-size", "2", "--max-steps", "1500"],
 }
 
 
@@ -352,8 +355,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"skipped: no Laboro Tomato data at {args.data}")
         return 0
     if args.work:  # a new folder per invocation: a run folder that exists would make pepperq train number a new one
-        keep = args.work / time.strftime("laboro-%Y%m%d-%H%M%S")
-        keep.mkdir(parents=True)
+        # (mkdtemp: two invocations started in the same second each get their own).
+        args.work.mkdir(parents=True, exist_ok=True)
+        keep = Path(tempfile.mkdtemp(prefix=time.strftime("laboro-%Y%m%d-%H%M%S-"), dir=args.work))
     with contextlib.nullcontext(str(keep)) if args.work else tempfile.TemporaryDirectory(prefix="laboro-") as tmp:
         for n in args.frames:
             for backbone in args.backbones:

@@ -252,6 +252,10 @@ MIN_SIZE_RANGE = (32, 4096)
 MAX_SIZE_CAP = 8192
 
 
+#: Allowed ``DetectorConfig.proposals`` (torchvision's default is 1000).
+PROPOSALS_RANGE = (1, 10000)
+
+
 @dataclass(frozen=True)
 class DetectorConfig:
     """How a detector is built and run; saved beside its weights."""
@@ -271,6 +275,11 @@ class DetectorConfig:
     #: Backbone name, see pepperq.detect.models.BACKBONES (the shipped model's: a plain residual CNN + FPN, which
     #: trained 3.4x faster per step than MobileNetV3 on this CPU; see pepperq/models/MODEL_CARD.md).
     backbone: str = "convnet_fpn"
+    #: Region proposals kept per image at test time, after the RPN's NMS, for a camera frame's input area (they grow
+    #: with a larger input); ``None``: the backbone's own (150: a simulated frame holds a few dozen fruit). A real
+    #: photograph with many fruit and much clutter needs more: a model fine-tuned on 10 Laboro Tomato photographs
+    #: proposed 52 % of the held-out fruit with 150 and 83 % with 1000 (model card, "Proposals").
+    proposals: int | None = None
 
     def __post_init__(self) -> None:
         src = "DetectorConfig"
@@ -280,6 +289,10 @@ class DetectorConfig:
         _check_range(src, "max_size", self.max_size, self.min_size, MAX_SIZE_CAP)
         _check_range(src, "score_threshold", self.score_threshold, 0.0, 1.0)
         _check_range(src, "detections_per_img", self.detections_per_img, 1, 10000)
+        if self.proposals is not None:
+            if isinstance(self.proposals, bool) or not isinstance(self.proposals, int):
+                raise ConfigError(f"{src}: proposals must be an integer or null, got {self.proposals!r}")
+            _check_range(src, "proposals", self.proposals, *PROPOSALS_RANGE)
 
 
 #: The default ``LabourConfig.days_to_ready``: a sweet pepper's days from green, and from mixed, to red.

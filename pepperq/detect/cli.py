@@ -13,7 +13,7 @@ from pathlib import Path
 
 from pepperq.argtypes import (fraction_below_one, int_in_range, non_negative_int, positive_float, positive_int,
                               scale_range, probability)
-from pepperq.config import MIN_SIZE_RANGE
+from pepperq.config import MIN_SIZE_RANGE, PROPOSALS_RANGE
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +72,21 @@ def add_input_size_option(p: argparse.ArgumentParser) -> None:
                         "512x384); smaller is faster and finds fewer small fruit")
 
 
+#: A ``type=`` for ``--proposals``: region proposals kept per image (DetectorConfig's range).
+proposals = int_in_range(*PROPOSALS_RANGE)
+
+
+def add_proposals_option(p: argparse.ArgumentParser, training: bool = False) -> None:
+    """``--proposals``: region proposals kept per image at test time (recall in crowded photographs against time)."""
+    what = ("stored in the model, so detect and evaluate use it (default: the --init model's, else the "
+            "backbone's 150)" if training else "instead of the model's own (default: the model's; 150 for the "
+            "shipped one)")
+    p.add_argument("--proposals", type=proposals, default=None, metavar="N",
+                   help=f"region proposals kept per image at test time, {what}. A simulated frame holds a few "
+                        "dozen fruit; crowded, cluttered photographs need more (1000 is torchvision's default), "
+                        "at some cost in time")
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a Parallel- or MultiClass-FRCNN on a COCO detection export",
                               description="Train a detector. The run folder gets results.csv (losses per step, "
@@ -100,6 +115,7 @@ def register(subparsers) -> None:
                    help="network input shorter side, px (default: the --init model's, else 384)")
     p.add_argument("--max-size", type=positive_int, default=None,
                    help="network input longer side cap, px (default: the --init model's, else 512)")
+    add_proposals_option(p, training=True)
     p.add_argument("--epochs", type=positive_int, default=16, help="passes over the training images")
     p.add_argument("--batch-size", type=positive_int, default=8, help="images per step")
     p.add_argument("--lr", type=positive_float, default=None, help=_recipe_help("lr", "peak learning rate"))
@@ -173,6 +189,7 @@ def register(subparsers) -> None:
                         "blind, and labelling mistakes (default 48; 0 = only review.csv; at most 4000)")
     add_backend_option(p)
     add_input_size_option(p)
+    add_proposals_option(p)
     p.set_defaults(func=_evaluate)
 
     p = subparsers.add_parser("detect", help="run a model on images, videos or capture folders; writes COCO "
@@ -199,13 +216,17 @@ def register(subparsers) -> None:
     p.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: torch's)")
     add_backend_option(p)
     add_input_size_option(p)
+    add_proposals_option(p)
     p.set_defaults(func=_detect)
 
 
 def _input_size_of(det) -> dict:
-    """``{"input_size": [min, max]}`` of a network detector; ``{}`` for the oracle (it runs no network)."""
+    """``{"input_size": [min, max], "proposals": N}`` of a network detector (N ``None``: the backbone's own);
+    ``{}`` for the oracle (it runs no network)."""
     config = getattr(det, "config", None)
-    return {"input_size": [config.min_size, config.max_size]} if config is not None else {}
+    if config is None:
+        return {}
+    return {"input_size": [config.min_size, config.max_size], "proposals": config.proposals}
 
 
 def _qualities(text: str):
@@ -300,6 +321,7 @@ def _train(args: argparse.Namespace) -> int:
         min_size=args.min_size or (init_cfg.min_size if init_cfg else 384),
         max_size=args.max_size or (init_cfg.max_size if init_cfg else 512),
         backbone=args.backbone or (init_cfg.backbone if init_cfg else "convnet_fpn"),
+        proposals=args.proposals or (init_cfg.proposals if init_cfg else None),
     )
     recipe = _recipe(args)
     settings = TrainSettings(
@@ -416,7 +438,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.model == "oracle":
         raise ValueError("--model oracle is the ground truth itself: evaluate scores a model file against the "
                          "COCO ground truth (use `pepperq detect --model oracle` on capture folders to draw it)")
-    det = load_detector(args.model, num_threads=args.threads, backend=args.backend, input_size=args.input_size)
+    det = load_detector(args.model, num_threads=args.threads, backend=args.backend, input_size=args.input_size,
+                         proposals=args.proposals)
     cmap = merge_category_maps(det.category_map, parse_category_map(args.category_map))
     if any(k != v for k, v in det.category_map.items()):
         print(f"category map stored in the model: {det.category_map}", file=sys.stderr)
@@ -429,8 +452,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     truths = [FrameTruth(s.xyxy, s.quality, s.juvenile, s.ignore_xyxy) for s in samples]
     result = evaluate_detections(preds, truths, det.qualities, min_score=args.min_score, per_quality=True)
     result["model"] = {"name": det.name, "version": det.version, "variant": det.config.variant,
-                       "path": str(args.model or "default"), "backend": args.backend,
-                       "input_size": [det.config.min_size, det.config.max_size]}
+                       "path": str(args.model or "default"), "backend": args.backend, **_input_size_of(det)}
     result["data"] = {"coco": str(args.coco), "images": str(args.images), "import": report.to_dict()}
     path = write_results(result, out)
     write_plots(result, out, title=det.config.variant)
@@ -530,7 +552,8 @@ def _detectors(args: argparse.Namespace, items):
         near = difflib.get_close_matches(args.model, ["oracle"], n=1, cutoff=0.6)
         hint = "; did you mean --model oracle?" if near else ""
         raise ValueError(f"{args.model}: model file not found{hint}")
-    det = load_detector(args.model, num_threads=args.threads, backend=args.backend, input_size=args.input_size)
+    det = load_detector(args.model, num_threads=args.threads, backend=args.backend, input_size=args.input_size,
+                         proposals=args.proposals)
     return (lambda item: det), det
 
 

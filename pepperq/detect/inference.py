@@ -121,7 +121,7 @@ def with_input_size(config: DetectorConfig, input_size: int) -> DetectorConfig:
 
 def load_detector(
     path: str | Path | None = None, num_threads: int | None = None, backend: str = "torch",
-    cache_dir: str | Path | None = None, input_size: int | None = None,
+    cache_dir: str | Path | None = None, input_size: int | None = None, proposals: int | None = None,
 ) -> TorchDetector:
     """Load a detector from a ``.safetensors`` model file (``None``: the shipped default).
 
@@ -137,6 +137,9 @@ def load_detector(
         input_size: the shorter image side fed to the network (px, 32-4096) instead of the model's own
             ``min_size``; its ``max_size`` scales with it. Smaller is faster, and small fruit are found less
             (the speed-accuracy table in ``pepperq/models/MODEL_CARD.md``). ``None``: the model's.
+        proposals: region proposals kept per image (``DetectorConfig.proposals``, 1-10000) instead of the
+            model's own: more find more fruit in crowded, cluttered photographs and cost time. ``None``: the
+            model's.
 
     Returns:
         A :class:`TorchDetector`; ``version`` is sha256[:12] of the file (the same for either backend).
@@ -153,6 +156,8 @@ def load_detector(
     state, config, info = load_weights(p)
     if input_size is not None:
         config = with_input_size(config, input_size)
+    if proposals is not None:
+        config = dataclasses.replace(config, proposals=proposals)  # ConfigError (a ValueError) if out of range
     model = build_model(config)
     try:
         missing, unexpected = model.load_state_dict(state, strict=False)

@@ -350,6 +350,10 @@ def build_model(config: DetectorConfig, pretrained_backbone: bool = False) -> Fa
     anchors = AnchorGenerator(tuple(tuple(s * k for k in spec.anchor_scales) for s in spec.anchor_sizes),
                               ((0.5, 1.0, 2.0),) * levels)
     featmap_names = [str(i) for i in range(len(spec.stages))]
+    # The config's proposal count replaces the spec's; the per-level pre-NMS count keeps the spec's ratio to it.
+    post_nms_test = config.proposals or spec.rpn_post_nms_top_n_test
+    pre_nms_test = max(spec.rpn_pre_nms_top_n_test,
+                       round(post_nms_test * spec.rpn_pre_nms_top_n_test / spec.rpn_post_nms_top_n_test))
     roi_pool = MultiScaleRoIAlign(featmap_names=featmap_names, output_size=spec.roi_output_size,
                                   sampling_ratio=spec.roi_sampling_ratio)
     rep = spec.representation_size
@@ -366,8 +370,8 @@ def build_model(config: DetectorConfig, pretrained_backbone: bool = False) -> Fa
         rpn_anchor_generator=anchors,
         rpn_pre_nms_top_n_train=spec.rpn_pre_nms_top_n_train,
         rpn_post_nms_top_n_train=spec.rpn_post_nms_top_n_train,
-        rpn_pre_nms_top_n_test=spec.rpn_pre_nms_top_n_test,
-        rpn_post_nms_top_n_test=spec.rpn_post_nms_top_n_test,
+        rpn_pre_nms_top_n_test=pre_nms_test,
+        rpn_post_nms_top_n_test=post_nms_test,
         rpn_batch_size_per_image=spec.rpn_batch_size_per_image,
         box_roi_pool=roi_pool,
         box_head=box_head,

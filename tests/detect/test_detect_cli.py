@@ -29,6 +29,7 @@ def farm(tmp_path_factory):
     ("--threads", "-2", "argument --threads: expected a whole number >= 1"),
     ("--input-size", "16", "argument --input-size: expected a whole number from 32 to 4096, got '16'"),
     ("--input-size", "320.5", "argument --input-size: expected a whole number from 32 to 4096, got '320.5'"),
+    ("--proposals", "0", "argument --proposals: expected a whole number from 1 to 10000, got '0'"),
 ])
 def test_out_of_range_flags_exit_2_naming_the_flag(tmp_path, capsys, flag, value, message):
     img = tmp_path / "a.png"

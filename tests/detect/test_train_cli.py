@@ -40,6 +40,10 @@ def test_train_resume_evaluate_detect(tmp_path, capsys):
                  str(tmp_path / "data" / "images"), "--out", str(out)]) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["num_images"] == 6 and res["num_gt"] == 12 and "0.4" in res["detection"]
+    assert res["model"]["proposals"] is None  # the backbone's own
+    assert main(["evaluate", "--model", str(run / "model.safetensors"), "--coco", str(js), "--images",
+                 str(tmp_path / "data" / "images"), "--out", str(out), "--exist-ok", "--proposals", "40"]) == 0
+    assert json.loads((out / "results.json").read_text())["model"]["proposals"] == 40
     assert (out / "pr_curves.png").is_file() and (out / "quality_confusion.png").is_file()
 
     det_out = tmp_path / "det"
@@ -47,6 +51,7 @@ def test_train_resume_evaluate_detect(tmp_path, capsys):
                  "--out", str(det_out), "--min-score", "0.0"]) == 0
     doc = json.loads((det_out / "detections.json").read_text())
     assert len(doc["images"]) == 6 and len(list(det_out.glob("*_det.jpg"))) == 6
+    assert doc["model"]["proposals"] is None
     for a in doc["annotations"]:
         assert len(a["quality_probs"]) == 3 and a["quality"] in ("green", "mixed", "red")
 
@@ -150,3 +155,18 @@ def test_a_bad_scale_jitter_is_refused_naming_the_flag(tmp_path, capsys, bad):
               "--scale-jitter", bad, *TINY_ARGS])
     assert exc.value.code == 2
     assert "--scale-jitter" in capsys.readouterr().err and not (tmp_path / "r").exists()
+
+
+def test_train_stores_proposals_in_the_model_and_a_fine_tune_inherits_them(tmp_path, capsys):
+    js = write_coco(tmp_path / "data", n_images=2)
+    base = ["train", "--coco", str(js), "--images", str(tmp_path / "data" / "images"), "--epochs", "1",
+            "--val-fraction", "0", *TINY_ARGS]
+    assert main(base + ["--out", str(tmp_path / "a"), "--proposals", "700"]) == 0
+    assert read_metadata(tmp_path / "a" / "model.safetensors")[0].proposals == 700
+    assert load_detector(tmp_path / "a" / "model.safetensors").model.rpn._post_nms_top_n["testing"] == 700
+    assert main(base + ["--out", str(tmp_path / "b"), "--init", str(tmp_path / "a" / "model.safetensors")]) == 0
+    assert read_metadata(tmp_path / "b" / "model.safetensors")[0].proposals == 700
+    with pytest.raises(SystemExit) as exit_:
+        main(base + ["--out", str(tmp_path / "c"), "--proposals", "0"])
+    assert exit_.value.code == 2 and "argument --proposals" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()

@@ -97,3 +97,42 @@ def test_input_size_runs_the_network_at_another_scale(tmp_path):
     for bad in (16, 5000, 64.0, True):
         with pytest.raises(ValueError, match="input_size must be an int in 32-4096"):
             load_detector(path, input_size=bad)
+
+
+def test_proposals_replace_the_backbones_test_time_count_and_are_stored_with_the_model(tmp_path):
+    """DetectorConfig.proposals sets the RPN's test-time post-NMS count (pre-NMS keeps the spec's ratio, never
+    below the spec's own); it round-trips through the model file; load_detector(proposals=) overrides it; files
+    without the key (older models) keep the backbone's count; bad values are refused naming the key."""
+    from pepperq.detect.models import BACKBONES
+
+    spec = BACKBONES["tiny_fpn"]
+    plain = build_model(DetectorConfig(**TINY))
+    assert plain.rpn._post_nms_top_n["testing"] == spec.rpn_post_nms_top_n_test
+    assert plain.rpn._pre_nms_top_n["testing"] == spec.rpn_pre_nms_top_n_test
+    cfg = DetectorConfig(**TINY, proposals=1000)
+    model = build_model(cfg)
+    assert model.rpn._post_nms_top_n["testing"] == 1000 and model.rpn._pre_nms_top_n["testing"] == 2000
+    assert model.rpn._post_nms_top_n["training"] == spec.rpn_post_nms_top_n_train  # training counts unchanged
+    assert build_model(DetectorConfig(**TINY, proposals=10)).rpn._pre_nms_top_n["testing"] == 300
+    path = save_weights(tmp_path / "m.safetensors", model.state_dict(), cfg)
+    assert load_weights(path)[1].proposals == 1000
+    det = load_detector(path, proposals=20)
+    assert det.config.proposals == 20 and det.model.rpn._post_nms_top_n["testing"] == 20
+    img = np.random.default_rng(0).integers(0, 255, (64, 96, 3), dtype=np.uint8)
+    seen = []
+    det.model.roi_heads.register_forward_pre_hook(lambda m, a: seen.append(len(a[1][0])))
+    det.detect_batch([img], [0])
+    assert 0 < seen[0] <= 20  # the RoI heads see at most the 20 proposals asked for
+    from safetensors import safe_open
+
+    with safe_open(str(path), "pt") as f:  # a file written before the key existed: its stored config lacks it
+        meta, tensors = dict(f.metadata()), {k: f.get_tensor(k) for k in f.keys()}
+    stored = json.loads(meta["pepperq.config"])
+    del stored["proposals"]
+    save_file(tensors, str(tmp_path / "old.safetensors"), {**meta, "pepperq.config": json.dumps(stored)})
+    legacy = load_detector(tmp_path / "old.safetensors")
+    assert legacy.config.proposals is None
+    assert legacy.model.rpn._post_nms_top_n["testing"] == spec.rpn_post_nms_top_n_test
+    for bad in (0, 10001, 2.5, True):
+        with pytest.raises(ValueError, match="proposals"):
+            load_detector(path, proposals=bad)
