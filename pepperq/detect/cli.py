@@ -450,7 +450,11 @@ def _evaluate(args: argparse.Namespace) -> int:
     out = _out_dir(args.out, args.exist_ok)
     preds = predict_samples(det.model, det.config, samples)
     truths = [FrameTruth(s.xyxy, s.quality, s.juvenile, s.ignore_xyxy) for s in samples]
-    result = evaluate_detections(preds, truths, det.qualities, min_score=args.min_score, per_quality=True)
+    # Recall by size in the network input's pixels (the R-CNN transform's scale), where anchors and levels act.
+    c = det.config
+    scales = [min(c.min_size / min(s.width, s.height), c.max_size / max(s.width, s.height)) for s in samples]
+    result = evaluate_detections(preds, truths, det.qualities, min_score=args.min_score, per_quality=True,
+                                 size_scales=scales)
     result["model"] = {"name": det.name, "version": det.version, "variant": det.config.variant,
                        "path": str(args.model or "default"), "backend": args.backend, **_input_size_of(det)}
     result["data"] = {"coco": str(args.coco), "images": str(args.images), "import": report.to_dict()}
@@ -474,7 +478,15 @@ def _evaluate(args: argparse.Namespace) -> int:
     juv = result["juvenile"]
     if juv["num_juvenile"]:
         print(f"  juvenile recall {_pct(juv['recall_juvenile'])} % ({juv['num_juvenile']} boxes)")
+    print("  recall at best F1 by box side at the network input: " + ", ".join(
+        f"{_size_bin(b)} px {_pct(b['recall'])} % (n {b['num_gt']})"
+        for b in result["recall_by_size"]["bins"] if b["num_gt"]))
     return 0
+
+
+def _size_bin(b: dict) -> str:
+    """``"16-24"`` or ``">= 192"``: a ``recall_by_size`` bin's range."""
+    return f">= {b['min_px']:g}" if b["max_px"] is None else f"{b['min_px']:g}-{b['max_px']:g}"
 
 
 def _coco_ids(path: str) -> tuple[dict[str, int], dict[int, str]]:

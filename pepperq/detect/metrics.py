@@ -57,7 +57,11 @@ QUALITY_IOU = 0.4
 UNITS = {"f1": "fraction 0-1", "precision": "fraction 0-1", "recall": "fraction 0-1", "ap_coco": "fraction 0-1",
          "recall_juvenile": "fraction 0-1", "recall_non_juvenile": "fraction 0-1",
          "accuracy_per_quality": "percent", "average_accuracy": "percent", "confusion_row_percent": "percent",
-         "confusion_counts": "matched detections"}
+         "confusion_counts": "matched detections", "recall_by_size": "fraction 0-1 per bin of box side (px)"}
+
+#: Bin edges of ``recall_by_size`` (a box's side, the square root of its area, px): the anchor sizes' octaves
+#: and half octaves, so a bin the model misses points at the FPN level and anchors that should find it.
+SIZE_BINS = (0.0, 16.0, 24.0, 32.0, 48.0, 64.0, 96.0, 128.0, 192.0, float("inf"))
 
 
 @dataclass(frozen=True)
@@ -281,6 +285,48 @@ def _row_percent(cm: np.ndarray) -> np.ndarray:
         return np.where(rows > 0, 100.0 * cm / np.maximum(rows, 1), np.nan)
 
 
+def recall_by_size(
+    predictions: Sequence[Detections], truths: Sequence[FrameTruth], matches: Sequence[np.ndarray],
+    score_threshold: float | None, iou: float, size_scales: Sequence[float] | None = None,
+) -> dict:
+    """How much of the ground truth is found, per bin of box side (:data:`SIZE_BINS`): where a model is blind.
+
+    Args:
+        predictions, truths: as :func:`evaluate_detections`.
+        matches: :func:`match_frame`'s result per image at ``iou``.
+        score_threshold: the operating point (``None``: no detection counts there).
+        iou: the match IoU ``matches`` were made at (recorded).
+        size_scales: per image, the factor from its pixels to the binned ones (``None``: 1).
+
+    Returns:
+        ``{"iou", "score_threshold", "pixels", "bins": [{"min_px", "max_px", "num_gt", "recall",
+        "recall_any_score"}]}``; a bin's recalls are ``None`` when it holds no box.
+    """
+    if size_scales is not None and len(size_scales) != len(truths):
+        raise ValueError(f"{len(size_scales)} size scales for {len(truths)} images")
+    edges = np.asarray(SIZE_BINS)
+    total, found, found_any = (np.zeros(len(edges) - 1, np.int64) for _ in range(3))
+    thr = np.inf if score_threshold is None else score_threshold
+    for i, (d, t, m) in enumerate(zip(predictions, truths, matches)):
+        if not len(t):
+            continue
+        wh = np.clip(t.xyxy[:, 2:] - t.xyxy[:, :2], 0, None)
+        side = np.sqrt(wh[:, 0] * wh[:, 1]) * (1.0 if size_scales is None else float(size_scales[i]))
+        b = np.clip(np.searchsorted(edges, side, side="right") - 1, 0, len(edges) - 2)
+        hit_any = np.zeros(len(t), bool)
+        hit_any[m[m >= 0]] = True
+        hit = np.zeros(len(t), bool)
+        hit[m[(m >= 0) & (d.scores >= thr)]] = True
+        np.add.at(total, b, 1)
+        np.add.at(found, b, hit)
+        np.add.at(found_any, b, hit_any)
+    bins = [{"min_px": float(lo), "max_px": None if np.isinf(hi) else float(hi), "num_gt": int(n),
+             "recall": float(f / n) if n else None, "recall_any_score": float(a / n) if n else None}
+            for lo, hi, n, f, a in zip(edges[:-1], edges[1:], total, found, found_any)]
+    return {"iou": iou, "score_threshold": score_threshold,
+            "pixels": "image" if size_scales is None else "scaled (the network input's)", "bins": bins}
+
+
 def evaluate_detections(
     predictions: Sequence[Detections],
     truths: Sequence[FrameTruth],
@@ -289,6 +335,7 @@ def evaluate_detections(
     quality_iou: float = QUALITY_IOU,
     min_score: float = 0.5,
     per_quality: bool = False,
+    size_scales: Sequence[float] | None = None,
 ) -> dict:
     """The paper's evaluation over a set of images.
 
@@ -300,11 +347,14 @@ def evaluate_detections(
         quality_iou: IoU for the quality confusion matrix and juvenile recall (paper: 0.4).
         min_score: detections below this are left out of the confusion matrix.
         per_quality: also compute curves per quality class (MultiClass-FRCNN).
+        size_scales: per image, the factor from its pixels to the ones ``recall_by_size`` bins by (the
+            network input's, for a detector's scale); ``None``: the image's own pixels.
 
     Returns:
         A JSON-able dict: ``detection`` (per IoU: F1 at P=R, best F1, curve), ``quality``
         (confusion counts and row %, per-class and average accuracy), ``per_quality`` (if asked),
-        ``juvenile`` (recall), ``num_images``, ``num_gt``.
+        ``juvenile`` (recall), ``recall_by_size`` (per :data:`SIZE_BINS` bin of the true box's side: its
+        count and recall at the best-F1 score and at any score, at IoU 0.4), ``num_images``, ``num_gt``.
 
     Raises:
         ValueError: different numbers of images, or quality counts differing from ``qualities``.
@@ -367,6 +417,9 @@ def evaluate_detections(
         "recall_juvenile": (juv_found / juv_total) if juv_total else None,
         "recall_non_juvenile": (adult_found / adult_total) if adult_total else None,
     }
+
+    result["recall_by_size"] = recall_by_size(predictions, truths, matches_at_q,
+                                              curve_at_q.best_point()["score_threshold"], quality_iou, size_scales)
 
     if per_quality:
         result["per_quality"] = {}

@@ -110,6 +110,28 @@ def test_juvenile_recall_at_operating_point():
     assert r["juvenile"]["recall_non_juvenile"] == pytest.approx(1.0)
 
 
+def test_recall_by_size_bins_the_true_boxes_and_counts_them_found_at_best_f1_and_at_any_score():
+    """Three 10 px boxes and one 100 px box: the big one found only below the best-F1 score; scaled x4 the small
+    boxes move into the 32-48 px bin. An image without boxes adds nothing."""
+    truths = [FrameTruth([[0, 0, 10, 10], [20, 0, 30, 10], [40, 0, 50, 10], [100, 100, 200, 200]], [0, 0, 0, 2]),
+              FrameTruth(np.zeros((0, 4)), [])]
+    preds = [_det([[0, 0, 10, 10], [20, 0, 30, 10], [40, 0, 50, 10], [100, 100, 200, 200], [300, 300, 310, 310],
+                   [320, 300, 330, 310]], [0.9, 0.9, 0.9, 0.1, 0.5, 0.5], [0, 0, 0, 2, 0, 0]),
+             _det([[0, 0, 10, 10]], [0.05], [0])]
+    r = evaluate_detections(preds, truths, Q, iou_thresholds=(0.4,))["recall_by_size"]
+    assert r["score_threshold"] == pytest.approx(0.9) and r["pixels"] == "image"
+    by = {b["min_px"]: b for b in r["bins"]}
+    assert (by[0.0]["num_gt"], by[0.0]["recall"], by[0.0]["recall_any_score"]) == (3, 1.0, 1.0)
+    assert (by[96.0]["num_gt"], by[96.0]["recall"], by[96.0]["recall_any_score"]) == (1, 0.0, 1.0)
+    assert by[16.0]["num_gt"] == 0 and by[16.0]["recall"] is None
+    assert sum(b["num_gt"] for b in r["bins"]) == 4 and r["bins"][-1]["max_px"] is None
+    scaled = evaluate_detections(preds, truths, Q, iou_thresholds=(0.4,), size_scales=[4.0, 1.0])["recall_by_size"]
+    by = {b["min_px"]: b["num_gt"] for b in scaled["bins"]}
+    assert by[32.0] == 3 and by[192.0] == 1 and by[0.0] == 0
+    with pytest.raises(ValueError, match="1 size scales for 2 images"):
+        evaluate_detections(preds, truths, Q, size_scales=[1.0])
+
+
 def test_empty_frames_and_no_detections(tmp_path):
     r = evaluate_detections([Detections.empty(3)] * 2, [FrameTruth(np.zeros((0, 4)), []), FrameTruth([[0, 0, 5, 5]], [1])], Q)
     assert r["detection"]["0.4"]["f1_equal_pr"]["f1"] == 0.0 and r["num_gt"] == 1
