@@ -155,6 +155,11 @@ def register(subparsers) -> None:
                         "class-specific layers start fresh (logged) (default: none, train from scratch)")
     p.add_argument("--freeze-backbone-iters", type=non_negative_int, default=None,
                    help=_recipe_help("freeze_backbone_iters", "keep the backbone fixed for the first N steps"))
+    p.add_argument("--backbone-lr-factor", type=probability, default=1.0, metavar="F",
+                   help="the backbone's learning rate as a fraction of --lr (the FPN and heads take --lr); 0 keeps "
+                        "it fixed throughout. A pretrained backbone needs less than 1: at AdamW lr 1e-3 the "
+                        "EfficientNet's stride-32 stage stopped depending on the image (default: 1, or the "
+                        "recipe's)")
     p.add_argument("--patience", type=positive_int, default=None,
                    help="early stopping: stop after N validations without a better val F1@0.4 (best.safetensors "
                         "keeps the best weights either way) (default: none, never stop early)")
@@ -327,7 +332,8 @@ def _train(args: argparse.Namespace) -> int:
     settings = TrainSettings(
         epochs=args.epochs, batch_size=args.batch_size, lr=recipe["lr"], warmup_iters=recipe["warmup_iters"],
         seed=args.seed, max_minutes=args.max_minutes, num_threads=args.threads, crop_px=args.crop or None,
-        freeze_backbone_iters=recipe["freeze_backbone_iters"], patience_vals=args.patience,
+        freeze_backbone_iters=recipe["freeze_backbone_iters"], backbone_lr_factor=args.backbone_lr_factor,
+        patience_vals=args.patience,
         quality_weights=quality_weights, quality_ramp_iters=args.quality_ramp_iters,
         max_steps=args.max_steps, val_every_steps=args.val_every_steps,
         augment=named.augment if args.scale_jitter is None else

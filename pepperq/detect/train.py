@@ -75,6 +75,10 @@ class TrainSettings:
             frames). A 256 px crop costs about a third of a 512x384 frame.
         freeze_backbone_iters: fine-tuning: keep the backbone (not the FPN) fixed for the first this
             many steps, so the fresh layers settle before their gradients reach it (0 = never).
+        backbone_lr_factor: the backbone body's learning rate as a fraction of ``lr`` (the FPN and heads take
+            ``lr``); 0 keeps the body fixed throughout. AdamW at lr 1e-3 moves every pretrained weight by about
+            1e-3 a step: it drove EfficientNet-Lite0's stride-32 stage to saturate its ReLU6 everywhere, so that
+            level's output no longer depended on the image (model card, "The dead stride-32 stage").
         patience_vals: early stopping: stop when this many validations in a row did not improve the
             best validation F1 @ IoU 0.4 (``None`` = never; the count is saved with the checkpoint, so
             it carries across ``--resume``). With ``val_every_steps`` the patience is
@@ -104,6 +108,7 @@ class TrainSettings:
     augment: AugmentSettings = field(default_factory=AugmentSettings)
     crop_px: int | None = None
     freeze_backbone_iters: int = 0
+    backbone_lr_factor: float = 1.0
     patience_vals: int | None = None
     quality_weights: tuple[float, ...] | None = None
     quality_ramp_iters: int = 0
@@ -119,6 +124,8 @@ class TrainSettings:
             raise ValueError(f"quality_ramp_iters must be >= 0, got {self.quality_ramp_iters}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not 0.0 <= self.backbone_lr_factor <= 1.0:
+            raise ValueError(f"backbone_lr_factor must be in [0, 1], got {self.backbone_lr_factor}")
         if self.quality_weights is not None:
             w = tuple(float(v) for v in self.quality_weights)
             if not w or any(not math.isfinite(v) or v <= 0 for v in w):
@@ -391,7 +398,7 @@ def train_detector(
     pretrained = not resume and init is None and BACKBONES[config.backbone].pretrained is not None
     model = _new_model(config, settings, pretrained)
     params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = _optimizer(params, settings)
+    optimizer = _optimizer(params, settings, list(model.backbone.body.parameters()))
     dataset = DetectionDataset(train_samples, config.variant, settings.augment, seed=settings.seed,
                                crop_px=settings.crop_px, network_min_size=config.min_size,
                                network_max_size=config.max_size)
@@ -435,14 +442,23 @@ def _new_model(config: DetectorConfig, settings: TrainSettings, pretrained: bool
     return model
 
 
-def _optimizer(params: list[torch.nn.Parameter], settings: TrainSettings) -> torch.optim.Optimizer:
-    """AdamW, with weight decay on weight matrices and kernels only (not on biases and norm scales)."""
-    decay = [p for p in params if p.ndim > 1]
-    no_decay = [p for p in params if p.ndim <= 1]
-    return torch.optim.AdamW(
-        [{"params": decay, "weight_decay": settings.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=settings.lr,
-    )
+def _optimizer(params: list[torch.nn.Parameter], settings: TrainSettings,
+               body: Sequence[torch.nn.Parameter] = ()) -> torch.optim.Optimizer:
+    """AdamW, with weight decay on weight matrices and kernels only (not on biases and norm scales).
+
+    Each group's ``lr_factor`` scales the scheduled learning rate: ``settings.backbone_lr_factor`` for the
+    backbone body's parameters (``body``), 1 for the rest. At a factor of 1 the body shares the two groups, as
+    before the factor existed, so the optimiser state of earlier runs still resumes.
+    """
+    in_body = {id(p) for p in body} if settings.backbone_lr_factor != 1.0 else set()
+    groups = []
+    for factor, members in ((1.0, [p for p in params if id(p) not in in_body]),
+                            (settings.backbone_lr_factor, [p for p in params if id(p) in in_body])):
+        decay = [p for p in members if p.ndim > 1]
+        no_decay = [p for p in members if p.ndim <= 1]
+        groups += [{"params": g, "weight_decay": wd, "lr_factor": factor}
+                   for g, wd in ((decay, settings.weight_decay), (no_decay, 0.0)) if g or factor == 1.0]
+    return torch.optim.AdamW(groups, lr=settings.lr)
 
 
 def _run_meta(info: Mapping[str, Any] | None, settings: TrainSettings, config: DetectorConfig,
@@ -583,7 +599,11 @@ class _Run:
         """Train from the saved position to the last epoch, the time limit or an early stop; returns epochs done."""
         p, s = self.progress, self.settings
         _set_transform_size(self.model, s.crop_px, self.config)
-        if p.step < s.freeze_backbone_iters:
+        if s.backbone_lr_factor == 0.0:
+            for param in self.backbone_params:
+                param.requires_grad_(False)
+            log.info("backbone fixed throughout (backbone_lr_factor 0)")
+        elif p.step < s.freeze_backbone_iters:
             for param in self.backbone_params:
                 param.requires_grad_(False)
             log.info("backbone frozen for the first %d steps", s.freeze_backbone_iters)
@@ -663,13 +683,13 @@ class _Run:
         lr = s.lr * _lr_factor(p.step, self.total_steps, s.warmup_iters,
                                0.0 if self.budget_s is None else self.elapsed_s() / self.budget_s)
         for g in self.optimizer.param_groups:
-            g["lr"] = lr
+            g["lr"] = lr * g.get("lr_factor", 1.0)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.params, s.grad_clip)
         self.optimizer.step()
         p.step += 1
-        if p.step == s.freeze_backbone_iters:
+        if p.step == s.freeze_backbone_iters and s.backbone_lr_factor > 0.0:
             for param in self.backbone_params:
                 param.requires_grad_(True)
             log.info("backbone unfrozen at step %d", p.step)

@@ -170,3 +170,40 @@ def test_train_stores_proposals_in_the_model_and_a_fine_tune_inherits_them(tmp_p
         main(base + ["--out", str(tmp_path / "c"), "--proposals", "0"])
     assert exit_.value.code == 2 and "argument --proposals" in capsys.readouterr().err
     assert not (tmp_path / "c").exists()
+
+
+def test_backbone_lr_factor_scales_the_bodys_steps_and_zero_keeps_it_fixed(tmp_path):
+    """From one initial model (same seed), the body moves not at all at factor 0 and about half as far at 0.5 as at 1
+    (AdamW's step is proportional to the learning rate); the FPN and heads train at the full rate every time."""
+    from pepperq.detect.weights import load_weights
+
+    js = write_coco(tmp_path, n_images=2)
+    samples, _ = load_coco(js, tmp_path / "images", QualityClasses())
+    cfg = DetectorConfig(backbone="tiny_fpn", min_size=64, max_size=96)
+    moved = {}
+    for factor in (0.0, 0.5, 1.0):
+        settings = TrainSettings(epochs=4, batch_size=2, lr=1e-3, warmup_iters=0, backbone_lr_factor=factor,
+                                 checkpoint_every_iters=10_000, val_every_epochs=10_000, num_threads=1, seed=3)
+        torch.manual_seed(3)
+        start = {k: v.clone() for k, v in build_model_state(cfg).items()}
+        result = train_detector(samples, [], cfg, settings, tmp_path / f"run{factor}")
+        end = load_weights(result.final_model)[0]
+        step = {part: max(float((end[k] - start[k].to(end[k].dtype)).abs().max()) for k in end
+                          if k.startswith(part) and end[k].is_floating_point() and "running" not in k)
+                for part in ("backbone.body.", "backbone.fpn.", "roi_heads.")}
+        moved[factor] = step
+    assert moved[0.0]["backbone.body."] < 1e-3  # fp16 storage rounding only
+    assert 0.3 < moved[0.5]["backbone.body."] / moved[1.0]["backbone.body."] < 0.7
+    for factor in (0.0, 0.5):
+        assert moved[factor]["backbone.fpn."] > 0.5 * moved[1.0]["backbone.fpn."]
+    with pytest.raises(ValueError, match="backbone_lr_factor"):
+        TrainSettings(backbone_lr_factor=1.5)
+
+
+def build_model_state(cfg):
+    """The state a seeded run starts from (train_detector seeds torch with the settings' seed first)."""
+    from pepperq.detect.models import build_model
+    from pepperq.detect.train import _seed_everything
+
+    _seed_everything(3)
+    return build_model(cfg).state_dict()
