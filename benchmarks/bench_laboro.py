@@ -78,6 +78,10 @@ RECIPES: dict[str, list[str]] = {
     # 384 px crops at the default 384 px input, 2 a batch (the pixels of 4 x 256 px): a large fruit is whole in a crop
     # more often (the EfficientNet detectors' coarse FPN levels never learnt to score one; model card).
     "few-shot_crop384_1500": ["--recipe", "few-shot", "--crop", "384", "--batch-size", "2", "--max-steps", "1500"],
+    # The backbone body at a tenth of the learning rate, and fixed: at lr 1e-3 the EfficientNet's stride-32 stage
+    # stopped depending on the image (model card, "The dead stride-32 stage").
+    "few-shot_bodylr0.1_1500": ["--recipe", "few-shot", "--max-steps", "1500", "--backbone-lr-factor", "0.1"],
+    "few-shot_bodylr0_1500": ["--recipe", "few-shot", "--max-steps", "1500", "--backbone-lr-factor", "0"],
 }
 
 

@@ -20,7 +20,8 @@ sys.path.insert(0, str(ROOT))
 
 
 def level_stats(model_path: str | None, images: list[Path], input_size: int | None = None) -> dict:
-    """{"model", "levels": {name: {"stride", "body_std", "fpn_std", "max_objectness_logit"}}} over ``images``."""
+    """{"model", "levels": {name: {"stride", "body_std", "body_image_spread", "fpn_std", "max_objectness_logit"}}}
+    over ``images`` (``body_image_spread``: ``None`` for the pool level or a single image)."""
     import cv2
     import numpy as np
     import torch
@@ -31,6 +32,7 @@ def level_stats(model_path: str | None, images: list[Path], input_size: int | No
     det = load_detector(model_path, num_threads=1, input_size=input_size)
     model = det.model.eval()
     levels: dict[str, dict] = {}
+    pooled: dict[str, list] = {}  # per body level, each image's channel means: how much the level varies by image
     for path in images:
         img = cv2.imread(str(path))
         if img is None:
@@ -42,6 +44,8 @@ def level_stats(model_path: str | None, images: list[Path], input_size: int | No
             fpn = model.backbone.fpn(body)
             objectness, _ = model.rpn.head(list(fpn.values()))
         body_std = [float(v.std()) for v in body.values()] + [None]  # the pool level has no body map
+        for name, v in body.items():
+            pooled.setdefault(name, []).append(v.mean(dim=(0, 2, 3)))
         for (name, f), o, b in zip(fpn.items(), objectness, body_std):
             lv = levels.setdefault(name, {"stride": int(round(batch.tensors.shape[-1] / f.shape[-1])),
                                           "body_std": [], "fpn_std": [], "max_objectness_logit": -1e9})
@@ -49,7 +53,11 @@ def level_stats(model_path: str | None, images: list[Path], input_size: int | No
                 lv["body_std"].append(b)
             lv["fpn_std"].append(float(f.std()))
             lv["max_objectness_logit"] = max(lv["max_objectness_logit"], float(o.max()))
-    for lv in levels.values():
+    for name, lv in levels.items():
+        # The std across images of each channel's mean, over channels: 0 for a level whose output is the same
+        # for every image (a dead stage; EfficientNet's stride-32 stage after lr 1e-3, model card).
+        means = torch.stack(pooled[name]) if name in pooled and len(pooled[name]) > 1 else None
+        lv["body_image_spread"] = None if means is None else round(float(means.std(dim=0).mean()), 4)
         for key in ("body_std", "fpn_std"):
             lv[key] = round(sum(lv[key]) / len(lv[key]), 3) if lv[key] else None
         lv["max_objectness_logit"] = round(lv["max_objectness_logit"], 2)
@@ -72,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     for row in rows:
         print(row["model"])
         for name, lv in row["levels"].items():
-            print(f"  level {name:>4} stride {lv['stride']:>2}: body std {lv['body_std']}, FPN std {lv['fpn_std']}, "
+            print(f"  level {name:>4} stride {lv['stride']:>2}: body std {lv['body_std']}, "
+                  f"spread across images {lv['body_image_spread']}, FPN std {lv['fpn_std']}, "
                   f"max objectness logit {lv['max_objectness_logit']:+.2f}")
     if args.json:
         args.json.write_text(json.dumps({"images": [str(i) for i in args.images], "rows": rows}, indent=1) + "\n")

@@ -24,7 +24,7 @@ import math
 import threading
 from dataclasses import dataclass
 from functools import partial
-from typing import Any
+from typing import Any, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -246,6 +246,39 @@ def _backbone(spec: BackboneSpec, pretrained: bool = False) -> BackboneWithFPN:
     return BackboneWithFPN(
         features, return_layers, in_channels, spec.fpn_channels, extra_blocks=LastLevelMaxPool()
     )
+
+
+def dead_levels(model: nn.Module, images: Sequence[Tensor], rel_tol: float = 1e-5) -> list[str]:
+    """The backbone body's FPN inputs whose output does not depend on the image: a dead stage.
+
+    Such a stage hands the FPN the same map for every image, so its levels can never score a fruit. AdamW at lr 1e-3
+    did this to EfficientNet-Lite0's stride-32 stage (ReLU6 saturated everywhere; model card, "The dead stride-32
+    stage"). A level counts as dead when the spread of its channel means across ``images`` is below ``rel_tol``
+    of their size.
+
+    Args:
+        model: a detector from :func:`build_model` (put in eval mode for the check, then back).
+        images: at least two different float (3, H, W) RGB tensors in [0, 1].
+
+    Returns:
+        The names of the dead levels (``"0"`` ... at strides 8, 16, 32); ``[]`` with fewer than two images.
+    """
+    if len(images) < 2:
+        return []
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            batch, _ = model.transform(list(images))
+            body = model.backbone.body(batch.tensors)
+    finally:
+        model.train(was_training)
+    dead = []
+    for name, f in body.items():
+        means = f.mean(dim=(2, 3))  # (N, C)
+        if float(means.std(dim=0).mean()) <= rel_tol * max(float(f.abs().mean()), 1e-12):
+            dead.append(name)
+    return dead
 
 
 def quality_loss(

@@ -34,7 +34,7 @@ import torch
 from pepperq.config import DetectorConfig
 from pepperq.detect.data import AugmentSettings, DetectionDataset, Sample, collate
 from pepperq.detect.inference import outputs_to_detections
-from pepperq.detect.models import BACKBONES, build_model
+from pepperq.detect.models import BACKBONES, build_model, dead_levels
 from pepperq.detect.run_log import RunLog
 from pepperq.detect.weights import load_weights, save_weights
 from pepperq.detect.metrics import FrameTruth, evaluate_detections
@@ -415,6 +415,9 @@ def train_detector(
     run = _Run(model, optimizer, params, dataset, val_samples, config, settings, run_dir, meta, progress, on_step)
     try:
         epochs_done = run.fit()
+        dead = _check_levels(model, dataset)
+        if dead is not None:
+            meta["dead_levels"] = dead
         final = save_weights(run_dir / "model.safetensors", model.state_dict(), config,
                              {**meta, "step": progress.step}, half=True)
     finally:
@@ -423,6 +426,19 @@ def train_detector(
     log.info("training finished: %d steps in %.1f min", progress.step, wall / 60)
     return TrainResult(run_dir, final, run.best_path if run.best_path.is_file() else None, progress.step,
                        epochs_done, wall, progress.best_f1, run.history)
+
+
+def _check_levels(model: torch.nn.Module, dataset: DetectionDataset, n: int = 4) -> list[str] | None:
+    """The trained model's dead FPN inputs (:func:`~pepperq.detect.models.dead_levels`) on the first ``n``
+    training images, warned about; ``None`` when there are too few images to tell."""
+    plain = DetectionDataset(dataset.samples[:n], dataset.variant, augment=None)
+    if len(plain) < 2:
+        return None
+    dead = dead_levels(model, [plain[i][0] for i in range(len(plain))])
+    if dead:
+        log.warning("backbone level(s) %s give the same output for every image: that stage is dead and its FPN "
+                    "levels cannot find fruit (train the backbone slower: --backbone-lr-factor 0.1)", ", ".join(dead))
+    return dead
 
 
 def _new_model(config: DetectorConfig, settings: TrainSettings, pretrained: bool) -> torch.nn.Module:

@@ -274,3 +274,21 @@ def test_fpn_norm_brings_every_level_of_a_pretrained_body_to_one_scale():
     plain_stds, bn_stds = level_stds("efficientnet_lite0_fpn"), level_stds("efficientnet_lite0_fpn_bn")
     assert max(plain_stds) / min(plain_stds) > 2.0, plain_stds
     assert max(bn_stds) / min(bn_stds) < 1.5, bn_stds
+
+
+def test_dead_levels_names_a_stage_whose_output_ignores_the_image():
+    """Zeroing the last stage's kernels leaves it a constant map (the EfficientNet failure, made on purpose): it and
+    only it is named; an untouched model has none; one image cannot tell."""
+    from pepperq.detect.models import dead_levels
+
+    torch.manual_seed(0)
+    cfg = DetectorConfig(backbone="tiny_fpn", min_size=96, max_size=128)
+    images = [torch.rand(3, 96, 128), torch.rand(3, 96, 128)]
+    model = build_model(cfg).train()
+    assert dead_levels(model, images) == [] and model.training  # the mode is restored
+    with torch.no_grad():
+        for name, p in model.backbone.body.named_parameters():
+            if name.startswith("4.") and p.ndim == 4:
+                p.zero_()
+    assert dead_levels(model, images) == ["2"]
+    assert dead_levels(model, images[:1]) == []

@@ -187,7 +187,8 @@ def test_backbone_lr_factor_scales_the_bodys_steps_and_zero_keeps_it_fixed(tmp_p
         torch.manual_seed(3)
         start = {k: v.clone() for k, v in build_model_state(cfg).items()}
         result = train_detector(samples, [], cfg, settings, tmp_path / f"run{factor}")
-        end = load_weights(result.final_model)[0]
+        end, _, info = load_weights(result.final_model)
+        assert info["dead_levels"] == []  # checked after training on the training images
         step = {part: max(float((end[k] - start[k].to(end[k].dtype)).abs().max()) for k in end
                           if k.startswith(part) and end[k].is_floating_point() and "running" not in k)
                 for part in ("backbone.body.", "backbone.fpn.", "roi_heads.")}
