@@ -50,6 +50,9 @@ CATEGORY_MAP = ("b_green=green,l_green=green,b_half_ripened=mixed,l_half_ripened
                 "b_fully_ripened=red,l_fully_ripened=red")
 #: Training recipes compared here (``--recipe``); "readme" is the earlier README recipe
 #: ("Train on your own images"), the others are candidates for few-frame fine-tuning.
+#: The rows measured before the few-shot recipe trained the backbone at a tenth of its rate keep the full rate.
+_FULL_RATE = ["--backbone-lr-factor", "1"]
+
 RECIPES: dict[str, list[str]] = {
     "readme": ["--lr", "2e-4", "--warmup-iters", "20", "--freeze-backbone-iters", "100", "--crop", "256",
                "--batch-size", "4", "--epochs", "400", "--val-fraction", "0.17"],
@@ -59,28 +62,33 @@ RECIPES: dict[str, list[str]] = {
     "lr1e-3_noval_576": ["--lr", "1e-3", "--warmup-iters", "50", "--freeze-backbone-iters", "100", "--crop", "256",
                          "--batch-size", "4", "--epochs", "400", "--val-fraction", "0", "--min-size", "576",
                          "--max-size", "768"],
-    # pepperq train --recipe few-shot (pepperq/detect/recipes.py): what the README recommends.
-    "few-shot": ["--recipe", "few-shot"],  # 600 steps in the runs before 2026-12-22, 1500 since (its "steps")
+    # pepperq train --recipe few-shot (pepperq/detect/recipes.py) as it was: 600 steps in the runs before 2026-12-22,
+    # 1500 since (its "steps").
+    "few-shot": ["--recipe", "few-shot", *_FULL_RATE],
     # The same at a larger network input (small fruit: Laboro's 768x1024 photos at 576 px instead of 384).
-    "few-shot_576": ["--recipe", "few-shot", "--min-size", "576", "--max-size", "768"],
+    "few-shot_576": ["--recipe", "few-shot", "--min-size", "576", "--max-size", "768", *_FULL_RATE],
     # The same with a short frozen-backbone phase and warm-up (for short budgets: ~120 steps on a busy CPU).
-    "few-shot_fz20": ["--recipe", "few-shot", "--freeze-backbone-iters", "20", "--warmup-iters", "20"],
+    "few-shot_fz20": ["--recipe", "few-shot", "--freeze-backbone-iters", "20", "--warmup-iters", "20", *_FULL_RATE],
     # The same with the README recipe's learning rate (is lr 1e-3 what hurts?).
-    "few-shot_lr2e-4": ["--recipe", "few-shot", "--lr", "2e-4", "--warmup-iters", "20"],
+    "few-shot_lr2e-4": ["--recipe", "few-shot", "--lr", "2e-4", "--warmup-iters", "20", *_FULL_RATE],
     # Longer: on a random 10-frame sample, 600 steps leave the model at F1 77 on its own training frames.
-    "few-shot_1500": ["--recipe", "few-shot", "--max-steps", "1500"],
-    "few-shot_3000": ["--recipe", "few-shot", "--max-steps", "3000"],
-    "few-shot_576_1500": ["--recipe", "few-shot", "--min-size", "576", "--max-size", "768", "--max-steps", "1500"],
+    "few-shot_1500": ["--recipe", "few-shot", "--max-steps", "1500", *_FULL_RATE],
+    "few-shot_3000": ["--recipe", "few-shot", "--max-steps", "3000", *_FULL_RATE],
+    "few-shot_576_1500": ["--recipe", "few-shot", "--min-size", "576", "--max-size", "768", "--max-steps", "1500",
+                          *_FULL_RATE],
     # The same with 384 px crops, 2 a batch (about the pixels of 4 x 256 px): at 576 a 256 px crop holds 2.25x fewer
     # fruit than at 384 px.
     "few-shot_576_crop384_1500": ["--recipe", "few-shot", "--min-size", "576", "--max-size", "768", "--crop", "384",
-                                  "--batch-size", "2", "--max-steps", "1500"],
+                                  "--batch-size", "2", "--max-steps", "1500", *_FULL_RATE],
     # 384 px crops at the default 384 px input, 2 a batch (the pixels of 4 x 256 px): a large fruit is whole in a crop
     # more often (the EfficientNet detectors' coarse FPN levels never learnt to score one; model card).
-    "few-shot_crop384_1500": ["--recipe", "few-shot", "--crop", "384", "--batch-size", "2", "--max-steps", "1500"],
+    "few-shot_crop384_1500": ["--recipe", "few-shot", "--crop", "384", "--batch-size", "2", "--max-steps", "1500",
+                              *_FULL_RATE],
     # The backbone body at a tenth of the learning rate, and fixed: at lr 1e-3 the EfficientNet's stride-32 stage
     # stopped depending on the image (model card, "The dead stride-32 stage").
     "few-shot_bodylr0.1_1500": ["--recipe", "few-shot", "--max-steps", "1500", "--backbone-lr-factor", "0.1"],
+    # The recipe as it is now (the backbone at 0.1 since 2026-12-22 15:40): the same as the row above.
+    "few-shot_now_1500": ["--recipe", "few-shot", "--max-steps", "1500"],
     "few-shot_bodylr0_1500": ["--recipe", "few-shot", "--max-steps", "1500", "--backbone-lr-factor", "0"],
 }
 

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from pepperq.argtypes import scale_range  # noqa: E402
+from pepperq.argtypes import probability, scale_range  # noqa: E402
 from pepperq.simulate import FarmSpec  # noqa: E402
 from pepperq.simulate.crops import CROPS  # noqa: E402
 from bench_laboro import CATEGORY_MAP, DATA, eval_sets, run, scores  # noqa: E402  (the benchmark folder is not a package)
@@ -49,7 +49,8 @@ def train_args(args: argparse.Namespace) -> list[str]:
     return ["--recipe", "few-shot", "--backbone", args.backbone, "--max-steps", str(args.max_steps),
             "--val-fraction", "0", "--seed", str(args.seed), "--threads", str(args.threads),
             "--max-minutes", str(args.max_minutes),
-            *(["--scale-jitter", args.scale_jitter] if args.scale_jitter else [])]
+            *(["--scale-jitter", args.scale_jitter] if args.scale_jitter else []),
+            *(["--backbone-lr-factor", str(args.backbone_lr_factor)] if args.backbone_lr_factor is not None else [])]
 
 
 SETTINGS = "bench_settings.json"
@@ -124,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scale-jitter", type=_range_text, default=None, metavar="LO,HI",
                    help="pepperq train --scale-jitter (default: the few-shot recipe's); e.g. 0.8,2.5: simulated "
                         "fruit up to 2.5x their rendered size, for Laboro's close-up tomatoes")
+    p.add_argument("--backbone-lr-factor", type=probability, default=None, metavar="F",
+                   help="pepperq train --backbone-lr-factor (default: the few-shot recipe's)")
     p.add_argument("--out", type=Path, default=OUT)
     args = p.parse_args(argv)
     if not (args.data / "test" / "annotations.json").is_file():

@@ -58,6 +58,10 @@ RECIPES: Mapping[str, Recipe] = MappingProxyType({
         "fine-tuning on 5-50 labelled real photographs: ImageNet backbone, no validation split below "
         f"{MIN_IMAGES_FOR_VAL_SPLIT} images, a step budget, real-photo augmentation",
         options={"backbone": "efficientnet_lite0_fpn", "lr": 1e-3, "warmup_iters": 50, "freeze_backbone_iters": 100,
+                 # The backbone at a tenth of lr: at the full rate its stride-32 stage died (output the same for
+                 # every image); on 10 random Laboro frames (seed 0, held out) best F1@0.4 56.1 at 1, 63.5 with
+                 # the backbone fixed (0), 68.7 at 0.1.
+                 "backbone_lr_factor": 0.1,
                  # 1500 steps: on 10 random Laboro frames best F1@0.4 47.6 after 600, 50.8 after 1500, 51.7 after
                  # 2540 (twice the time for 0.9 more); ~27 min on one core of this machine.
                  "crop": 256, "batch_size": 4, "epochs": 100_000, "max_steps": 1500, "val_every_steps": 100,

@@ -88,6 +88,7 @@ def test_few_shot_recipe_fills_what_the_command_line_leaves_out(tmp_path):
     few = RECIPES["few-shot"].options
     assert cfg.backbone == "tiny_fpn" and ts["lr"] == 5e-4 and ts["max_steps"] == 3
     assert ts["warmup_iters"] == few["warmup_iters"] and ts["freeze_backbone_iters"] == few["freeze_backbone_iters"]
+    assert ts["backbone_lr_factor"] == few["backbone_lr_factor"] == 0.1
     assert ts["augment"]["white_balance"] == RECIPES["few-shot"].augment.white_balance > 0
     assert info["recipe"] == "few-shot" and info["step"] == 3
 
