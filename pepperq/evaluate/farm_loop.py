@@ -74,7 +74,7 @@ def finetune(coco: str | Path, images: str | Path, out_dir: str | Path, *, steps
     init = Path(init) if init is not None else DEFAULT_MODEL_PATH
     cfg, _ = read_metadata(init)
     config = DetectorConfig(variant=cfg.variant, qualities=cfg.qualities, min_size=cfg.min_size,
-                            max_size=cfg.max_size, backbone=cfg.backbone)
+                            max_size=cfg.max_size, backbone=cfg.backbone, proposals=cfg.proposals)
     samples, _ = load_coco(coco, images, _qualities(cfg.qualities))
     batch = 4
     epochs = max(1, math.ceil(steps / max(1, math.ceil(len(samples) / batch))))
