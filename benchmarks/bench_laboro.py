@@ -89,6 +89,8 @@ RECIPES: dict[str, list[str]] = {
     "few-shot_bodylr0.1_1500": ["--recipe", "few-shot", "--max-steps", "1500", "--backbone-lr-factor", "0.1"],
     # The recipe as it is now (the backbone at 0.1 since 2026-12-22 15:40): the same as the row above.
     "few-shot_now_1500": ["--recipe", "few-shot", "--max-steps", "1500"],
+    # The same at a 576 px input: with the stride-32 stage alive, do the small fruit gain without the large losing?
+    "few-shot_now_576_1500": ["--recipe", "few-shot", "--min-size", "576", "--max-size", "768", "--max-steps", "1500"],
     "few-shot_bodylr0_1500": ["--recipe", "few-shot", "--max-steps", "1500", "--backbone-lr-factor", "0"],
 }
 
