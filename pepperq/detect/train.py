@@ -517,6 +517,13 @@ def _resume(run_dir: Path, model: torch.nn.Module, optimizer: torch.optim.Optimi
         raise ValueError(f"{last_path}: saved config {saved_cfg} differs from the requested {config}")
     model.load_state_dict(state)
     st = torch.load(state_path, weights_only=True)
+    # The optimiser's groups carry the backbone's rate (lr_factor): a resume with another one would either fail
+    # inside torch (another number of groups) or silently keep the saved rate (load_state_dict restores it).
+    saved = sorted({float(g.get("lr_factor", 1.0)) for g in st["optimizer"]["param_groups"]})
+    wanted = sorted({float(g.get("lr_factor", 1.0)) for g in optimizer.param_groups})
+    if saved != wanted:
+        raise ValueError(f"{state_path}: the run was trained with the backbone's learning-rate factor(s) {saved}, "
+                         f"not {wanted}: resume with its --backbone-lr-factor")
     optimizer.load_state_dict(st["optimizer"])
     progress = _Progress(
         step=int(st["step"]), epoch=int(st["epoch"]), batch_in_epoch=int(st["batch_in_epoch"]),

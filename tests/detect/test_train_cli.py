@@ -208,3 +208,15 @@ def build_model_state(cfg):
 
     _seed_everything(3)
     return build_model(cfg).state_dict()
+
+
+def test_a_resume_with_another_backbone_lr_factor_is_refused_naming_the_run(tmp_path, capsys):
+    js = write_coco(tmp_path / "data", n_images=2)
+    base = ["train", "--coco", str(js), "--images", str(tmp_path / "data" / "images"), "--out", str(tmp_path / "run"),
+            "--val-fraction", "0", *TINY_ARGS]
+    assert main(base + ["--epochs", "1", "--backbone-lr-factor", "0.5"]) == 0
+    for other in ("1", "0.25"):  # another number of optimiser groups, and the same number with another rate
+        assert main(base + ["--epochs", "2", "--resume", "--backbone-lr-factor", other]) == 2
+        err = capsys.readouterr().err
+        assert "state.pt" in err and "resume with its --backbone-lr-factor" in err
+    assert main(base + ["--epochs", "2", "--resume", "--backbone-lr-factor", "0.5"]) == 0
